@@ -1,0 +1,159 @@
+"""``followset`` command line: compute and draw follow sets.
+
+    followset demo [--out DIR]            the paper's follow sets (Fig. 11 / Fig. 12 analogs)
+    followset pave --problem paper [...]  one paving, saved (.npz) and drawn (.png)
+
+Exit codes: 0 success, 2 bad arguments (argparse), 1 a computation error.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+from pathlib import Path
+
+log = logging.getLogger("followset")
+
+
+def _problem(name: str, hitch: bool):
+    from .maps import internal_problem, paper_problem
+    if name == "paper":
+        return paper_problem(hitch_bound=hitch)
+    if name == "internal":
+        return internal_problem(scale=1.0, half_width=4.0)
+    if name == "internal-paper-scale":
+        return internal_problem(scale=0.1, half_width=30.0)
+    raise ValueError(f"--problem: unknown problem {name!r}")
+
+
+def _positive_float(name):
+    def parse(text):
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name} must be a number, got {text!r}") from None
+        if not (v > 0 and v < float("inf")):
+            raise argparse.ArgumentTypeError(f"{name} must be a finite number > 0, got {text!r}")
+        return v
+    return parse
+
+
+def _draw(paving, path: Path, title: str, overlay=None):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(7.5, 7.5))
+    paving.plot(ax=ax, title=title, legend=False)
+    if overlay is not None:
+        overlay(ax)
+    from matplotlib.patches import Patch
+    from .paving import COLORS
+    handles = [Patch(color=COLORS["inside"], label="INSIDE (proven safe)"),
+               Patch(color=COLORS["undecided"], label="UNDECIDED"),
+               Patch(color=COLORS["outside"], label="OUTSIDE (proven unsafe)")]
+    if any(getattr(c, "polygons", ()) for c in paving.constraints):
+        handles.append(Patch(color=COLORS["obstacle"], label="obstacle"))
+    handles += [h for h in ax.get_lines() if not h.get_label().startswith("_")]
+    ax.legend(handles=handles, loc="upper right", fontsize=8, framealpha=0.9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _limit_cycle_overlay(field, n_periods: float = 1.0):
+    """Draw Ψ's limit cycle (RK4 after transients) on an axes."""
+    import numpy as np
+    from .model import rk4_step
+
+    def overlay(ax):
+        y = np.array([0.5 / getattr(field, "scale", 1.0), 0.0])
+        dt = 0.005
+        for _ in range(int(40 / dt)):
+            y = rk4_step(field, y, dt)
+        pts = [y]
+        for _ in range(int(n_periods * getattr(field, "period", 7.0) / dt) + 1):
+            y = rk4_step(field, y, dt)
+            pts.append(y)
+        pts = np.array(pts)
+        ax.plot(pts[:, 0], pts[:, 1], color="black", lw=1.2, label="limit cycle of Ψ")
+    return overlay
+
+
+def cmd_demo(args) -> int:
+    from .sivia import follow_set
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    results = {}
+    jobs = [("external_paper_map", "paper", False, args.eps_external,
+             "External follow set, paper map (Fig. 11 analog)"),
+            ("internal_scale1", "internal", False, args.eps_internal,
+             "Internal follow set, hitch ≤ 70°, Van der Pol scale 1 (Fig. 12 analog)")]
+    for key, prob, hitch, eps, title in jobs:
+        kw = _problem(prob, hitch)
+        t0 = time.perf_counter()
+        paving = follow_set(eps=eps, progress=args.progress, **kw)
+        secs = time.perf_counter() - t0
+        paving.save(out / f"{key}.npz")
+        _draw(paving, out / f"{key}.png", f"{title}\neps = {eps}, {secs:.2f} s",
+              overlay=_limit_cycle_overlay(kw["field"]))
+        results[key] = {"seconds": secs, **paving.summary()}
+        log.info("%s: %s in %.2f s -> %s", key, paving, secs, out / f"{key}.png")
+    (out / "results.json").write_text(json.dumps(results, indent=2))
+    print(f"follow sets written to {out.resolve()} (results.json, *.png, *.npz)")
+    return 0
+
+
+def cmd_pave(args) -> int:
+    from .sivia import follow_set
+    kw = _problem(args.problem, args.hitch)
+    paving = follow_set(eps=args.eps, progress=args.progress, **kw)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    npz = paving.save(out.with_suffix(".npz"))
+    _draw(paving, out.with_suffix(".png"), f"{args.problem}, eps = {args.eps}")
+    print(json.dumps({"paving": str(npz), "figure": str(out.with_suffix('.png')), **paving.summary()},
+                     indent=2))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="followset", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("-v", "--verbose", action="store_true", help="log at INFO level")
+    sub = ap.add_subparsers(dest="command", required=True)
+
+    d = sub.add_parser("demo", help="compute and draw the paper's follow sets")
+    d.add_argument("--out", default="out/demo", help="output folder (default out/demo)")
+    d.add_argument("--eps-external", type=_positive_float("--eps-external"), default=0.05,
+                   help="SIVIA precision for the paper map [m] (default 0.05)")
+    d.add_argument("--eps-internal", type=_positive_float("--eps-internal"), default=0.005,
+                   help="SIVIA precision for the internal case [m] (default 0.005)")
+    d.add_argument("--progress", action="store_true", default=None, help="show a progress bar")
+    d.set_defaults(func=cmd_demo)
+
+    p = sub.add_parser("pave", help="compute one follow set, save it (.npz) and draw it (.png)")
+    p.add_argument("--problem", choices=["paper", "internal", "internal-paper-scale"], default="paper")
+    p.add_argument("--hitch", action="store_true", help="add the 70° hitch bound (paper map)")
+    p.add_argument("--eps", type=_positive_float("--eps"), default=0.05, help="SIVIA precision [m]")
+    p.add_argument("--out", default="out/paving", help="output path without suffix")
+    p.add_argument("--progress", action="store_true", default=None, help="show a progress bar")
+    p.set_defaults(func=cmd_pave)
+    return ap
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
+                        format="%(levelname)s %(name)s: %(message)s")
+    try:
+        return args.func(args)
+    except ValueError as exc:
+        print(f"followset: error: {exc}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

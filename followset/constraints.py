@@ -1,0 +1,414 @@
+"""State constraints as inclusion tests over batches of boxes.
+
+Each constraint maps a :class:`~followset.enclosure.BoxEnclosure` (the robot's
+configuration γ(y) enclosed over N boxes) to N verdicts, named by what they
+prove about *every* y of the box:
+
+* ``INSIDE``    — the constraint holds (proven with outward-rounded arithmetic);
+* ``OUTSIDE``   — the constraint is violated;
+* ``UNDECIDED`` — neither could be proven at this box size.
+
+Verdicts combine with ``min``: a box is INSIDE for a set of constraints when it is
+INSIDE for all, OUTSIDE when it is OUTSIDE for one.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from enum import IntEnum
+from fractions import Fraction
+from typing import Iterable, Sequence
+
+import mpmath
+import numpy as np
+
+from . import interval as ia
+from .enclosure import BoxEnclosure, Part
+from .interval.rounding import down, up
+
+__all__ = ["Verdict", "Constraint", "HitchAngle", "Obstacles", "Workspace", "validate_polygon",
+           "constraint_from_dict", "combine"]
+
+
+class Verdict(IntEnum):
+    OUTSIDE = 0     # proven: the constraint is violated for every y of the box
+    UNDECIDED = 1   # not proven either way
+    INSIDE = 2      # proven: the constraint holds for every y of the box
+
+
+def combine(verdicts: Iterable[np.ndarray]) -> np.ndarray:
+    out = None
+    for v in verdicts:
+        out = v if out is None else np.minimum(out, v)
+    return out
+
+
+class Constraint:
+    """Base class. Subclasses implement :meth:`verdict` and :meth:`to_dict`."""
+
+    def verdict(self, enc: BoxEnclosure) -> np.ndarray:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def to_dict(self) -> dict:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+
+def _tan_enclosure(deg: float) -> tuple[float, float]:
+    """[lo, hi] floats around the real tan(deg·π/180)."""
+    with mpmath.workprec(200):
+        t = mpmath.tan(mpmath.mpf(deg) * mpmath.pi / 180)
+        f = float(t)
+        lo = f if mpmath.mpf(f) <= t else float(down(f))
+        hi = f if mpmath.mpf(f) >= t else float(up(f))
+    return lo, hi
+
+
+@dataclasses.dataclass(frozen=True)
+class HitchAngle(Constraint):
+    """|x3 − x4| ≤ max_deg (internal collision between tank and trailer).
+
+    On the follow manifold tan(x3 − x4) = ℓ·κ(y), κ = det(Ψ, L²_Ψ y)/|Ψ|³: the
+    test needs no atan2 and does not depend on the field's time scaling.
+    Domain: 0 < max_deg < 90 (the forward branch has |x3 − x4| < 90°).
+    """
+
+    max_deg: float = 70.0   # [deg]
+
+    def __post_init__(self):
+        if not (isinstance(self.max_deg, (int, float)) and math.isfinite(self.max_deg)
+                and 0.0 < self.max_deg < 90.0):
+            raise ValueError(f"HitchAngle: parameter 'max_deg' must be in (0, 90), got {self.max_deg!r}")
+
+    @property
+    def tan_bounds(self) -> tuple[float, float]:
+        return _tan_enclosure(float(self.max_deg))
+
+    @property
+    def max_rad(self) -> float:
+        return math.radians(self.max_deg)
+
+    def verdict(self, enc: BoxEnclosure) -> np.ndarray:
+        # g = ℓ²det² − tan²θ·|Ψ|⁶ in mean-value form: sign-definite on a box decides it
+        t_lo, t_hi = self.tan_bounds
+        tan_sq = ia.sqr(ia.Interval(t_lo, t_hi))
+        g = enc.hitch_poly(tan_sq)
+        out = np.full(g.shape, Verdict.UNDECIDED, dtype=np.int8)
+        out[(g.hi <= 0) & enc.defined] = Verdict.INSIDE
+        out[(g.lo > 0) & enc.defined] = Verdict.OUTSIDE
+        return out
+
+    def to_dict(self) -> dict:
+        return {"type": "HitchAngle", "max_deg": float(self.max_deg)}
+
+
+# ---------------------------------------------------------------- polygons
+def _orient(a, b, c) -> Fraction:
+    """Exact orientation (twice the signed area) of a, b, c (Fractions)."""
+    return (b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0])
+
+
+def _segments_intersect(p1, p2, q1, q2) -> bool:
+    d1, d2 = _orient(q1, q2, p1), _orient(q1, q2, p2)
+    d3, d4 = _orient(p1, p2, q1), _orient(p1, p2, q2)
+    if ((d1 > 0) != (d2 > 0)) and d1 != 0 and d2 != 0 and ((d3 > 0) != (d4 > 0)) and d3 != 0 and d4 != 0:
+        return True
+
+    def on_seg(a, b, c):
+        return (min(a[0], b[0]) <= c[0] <= max(a[0], b[0])
+                and min(a[1], b[1]) <= c[1] <= max(a[1], b[1]))
+    return ((d1 == 0 and on_seg(q1, q2, p1)) or (d2 == 0 and on_seg(q1, q2, p2))
+            or (d3 == 0 and on_seg(p1, p2, q1)) or (d4 == 0 and on_seg(p1, p2, q2)))
+
+
+def validate_polygon(vertices, name: str = "polygon") -> np.ndarray:
+    """Check a simple polygon and return it counter-clockwise, shape (n, 2).
+
+    Errors (ValueError, naming ``name``): fewer than 3 vertices, non-finite
+    coordinates, repeated consecutive vertices, zero area, self-intersection.
+    All predicates are exact (rational arithmetic on the float coordinates).
+    """
+    try:
+        v = np.asarray(vertices, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{name}: vertices must be numbers, got {vertices!r}") from exc
+    if v.ndim != 2 or v.shape[1] != 2:
+        raise ValueError(f"{name}: vertices must have shape (n, 2), got {v.shape}")
+    if len(v) > 1 and np.array_equal(v[0], v[-1]):
+        v = v[:-1]  # closed ring given
+    if len(v) < 3:
+        raise ValueError(f"{name}: a polygon needs at least 3 vertices, got {len(v)}")
+    if not np.all(np.isfinite(v)):
+        raise ValueError(f"{name}: vertices must be finite, got {v.tolist()}")
+    P = [(Fraction(float(a)), Fraction(float(b))) for a, b in v]
+    n = len(P)
+    for i in range(n):
+        if P[i] == P[(i + 1) % n]:
+            raise ValueError(f"{name}: repeated vertex {v[i].tolist()} at index {i}")
+    area2 = sum(P[i][0] * P[(i + 1) % n][1] - P[(i + 1) % n][0] * P[i][1] for i in range(n))
+    if area2 == 0:
+        raise ValueError(f"{name}: zero area")
+    for i in range(n):
+        for j in range(i + 1, n):
+            if j == i + 1 or (i == 0 and j == n - 1):
+                # adjacent edges share a vertex; they must not overlap (collinear fold-back)
+                a, b = (i, j) if j == i + 1 else (j, i)
+                p, q, r = P[a], P[(a + 1) % n], P[(b + 1) % n]
+                if _orient(p, q, r) == 0 and ((q[0] - p[0]) * (r[0] - q[0]) + (q[1] - p[1]) * (r[1] - q[1])) < 0:
+                    raise ValueError(f"{name}: self-intersecting (edges {a} and {b} fold back)")
+                continue
+            if _segments_intersect(P[i], P[(i + 1) % n], P[j], P[(j + 1) % n]):
+                raise ValueError(f"{name}: self-intersecting (edges {i} and {j} cross)")
+    if area2 < 0:
+        v = v[::-1].copy()
+    return v
+
+
+def _is_convex(P) -> bool:
+    n = len(P)
+    return all(_orient(P[i], P[(i + 1) % n], P[(i + 2) % n]) >= 0 for i in range(n))
+
+
+def convex_pieces(v: np.ndarray) -> list[np.ndarray]:
+    """Split a CCW simple polygon into convex pieces whose union is exactly the polygon.
+
+    Ear clipping in exact arithmetic, then greedy merging of neighbouring pieces
+    while the union stays convex (Hertel-Mehlhorn). Vertices are the polygon's own
+    floats, so the pieces cover the polygon exactly.
+    """
+    P = [(Fraction(float(a)), Fraction(float(b))) for a, b in v]
+    if _is_convex(P):
+        return [v.copy()]
+    idx = list(range(len(P)))
+    tris = []
+    guard = 0
+    while len(idx) > 3:
+        guard += 1
+        if guard > 10 * len(P) ** 2:
+            raise ValueError("polygon: triangulation failed (is it simple?)")
+        m = len(idx)
+        for k in range(m):
+            i0, i1, i2 = idx[(k - 1) % m], idx[k], idx[(k + 1) % m]
+            a, b, c = P[i0], P[i1], P[i2]
+            if _orient(a, b, c) <= 0:
+                continue
+            if any(_orient(a, b, P[j]) >= 0 and _orient(b, c, P[j]) >= 0 and _orient(c, a, P[j]) >= 0
+                   for j in idx if j not in (i0, i1, i2)):
+                continue
+            tris.append([i0, i1, i2])
+            idx.pop(k)
+            break
+    tris.append(idx[:])
+    pieces = [t[:] for t in tris]
+    merged = True
+    while merged:
+        merged = False
+        for i in range(len(pieces)):
+            for j in range(i + 1, len(pieces)):
+                u = _merge(pieces[i], pieces[j])
+                if u is not None and _is_convex([P[k] for k in u]):
+                    pieces[i] = u
+                    pieces.pop(j)
+                    merged = True
+                    break
+            if merged:
+                break
+    return [v[p].copy() for p in pieces]
+
+
+def _merge(a: list[int], b: list[int]):
+    """Union of two CCW index rings sharing exactly one edge (a[i]→a[i+1] = b[j+1]→b[j])."""
+    na, nb = len(a), len(b)
+    for i in range(na):
+        s, t = a[i], a[(i + 1) % na]
+        for j in range(nb):
+            if b[j] == t and b[(j + 1) % nb] == s:
+                ring = [a[(i + 1 + k) % na] for k in range(na)]       # t ... s
+                ring += [b[(j + 2 + k) % nb] for k in range(nb - 2)]  # b after s back before t
+                return ring
+    return None
+
+
+@dataclasses.dataclass(frozen=True)
+class _Piece:
+    verts: np.ndarray        # (m, 2) CCW convex
+    normals: np.ndarray      # (m, 2) outward edge normals (any floats: every axis is valid)
+    proj_lo: np.ndarray      # (m,) lower bound of min_v v·n
+    proj_lo_hi: np.ndarray   # (m,) upper bound of min_v v·n
+    proj_hi: np.ndarray      # (m,) upper bound of max_v v·n
+    proj_hi_lo: np.ndarray   # (m,) lower bound of max_v v·n
+    bbox: np.ndarray         # (2, 2) [[xmin, xmax], [ymin, ymax]]
+
+    @classmethod
+    def build(cls, verts: np.ndarray) -> "_Piece":
+        e = np.roll(verts, -1, axis=0) - verts
+        normals = np.stack([e[:, 1], -e[:, 0]], axis=1)
+        # rigorous projections v·n of every vertex on every normal
+        lo = np.empty((len(verts), len(verts)))
+        hi = np.empty_like(lo)
+        for k, (nx, ny) in enumerate(normals):
+            p = ia.Interval(verts[:, 0]) * float(nx) + ia.Interval(verts[:, 1]) * float(ny)
+            lo[k], hi[k] = p.lo, p.hi
+        bbox = np.array([[verts[:, 0].min(), verts[:, 0].max()],
+                         [verts[:, 1].min(), verts[:, 1].max()]])
+        return cls(verts, normals, lo.min(axis=1), hi.min(axis=1), hi.max(axis=1), lo.max(axis=1), bbox)
+
+
+def _dot_rel(vx, vy, c1: ia.Interval, c2: ia.Interval, a1: ia.Interval, a2: ia.Interval):
+    """(v − c)·a for float vertices v (m,) against N boxes: Interval (N, m)."""
+    ex = (-c1[:, None]) + vx[None, :]
+    ey = (-c2[:, None]) + vy[None, :]
+    return ex * a1[:, None] + ey * a2[:, None]
+
+
+def _sat_pair(part: Part, piece: _Piece, rows: np.ndarray):
+    """Separation / certain overlap of a part and a convex piece, for the given box rows.
+
+    Separating axis theorem: two convex polygons are disjoint iff some edge
+    normal of one of them separates their projections. Candidate axes: the
+    part's own axes (interval-valued, per y) and the piece's edge normals.
+    * separated on an axis for every y of the box  ⇒ disjoint (INSIDE for the pair);
+    * projections overlap on every candidate axis for every y ⇒ they intersect
+      (OUTSIDE: the closed shapes touch or overlap).
+    """
+    c1, c2, a1, a2 = part.c1[rows], part.c2[rows], part.a1[rows], part.a2[rows]
+    hl, hw = part.half_length, part.half_width
+    vx, vy = piece.verts[:, 0], piece.verts[:, 1]
+    n = len(rows)
+    separated = np.zeros(n, dtype=bool)
+    overlap = np.ones(n, dtype=bool)
+    # part axes: a and a⊥ = (−a2, a1)
+    for (b1, b2, h) in ((a1, a2, hl), (-a2, a1, hw)):
+        p = _dot_rel(vx, vy, c1, c2, b1, b2)
+        separated |= (p.lo.min(axis=1) > h) | (p.hi.max(axis=1) < -h)
+        overlap &= (p.hi.min(axis=1) <= h) & (p.lo.max(axis=1) >= -h)
+    # piece axes (fixed floats)
+    for k, (nx, ny) in enumerate(piece.normals):
+        nx, ny = float(nx), float(ny)
+        cn = c1 * nx + c2 * ny
+        r = ia.absolute(a1 * nx + a2 * ny) * hl
+        if hw:
+            r = r + ia.absolute(a2 * (-nx) + a1 * ny) * hw  # |a⊥·n|, a⊥ = (−a2, a1)
+        lo_set = cn - r   # lower end of the part's projection (interval over y)
+        hi_set = cn + r
+        separated |= (lo_set.lo > piece.proj_hi[k]) | (hi_set.hi < piece.proj_lo[k])
+        overlap &= (lo_set.hi <= piece.proj_hi_lo[k]) & (hi_set.lo >= piece.proj_lo_hi[k])
+    return separated, overlap
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Obstacles(Constraint):
+    """No part of the robot (tank, trailer, hitch) touches any obstacle polygon.
+
+    ``polygons``: a sequence of simple polygons (n ≥ 3 vertices each, convex or
+    not, either orientation). Each is split into convex pieces whose union is
+    exactly the polygon; the robot is safe if every part is separated from every
+    piece (SAT), and in collision if some part certainly overlaps some piece.
+    """
+
+    polygons: tuple = ()
+
+    def __post_init__(self):
+        if isinstance(self.polygons, np.ndarray) and self.polygons.ndim == 2:
+            raise ValueError("Obstacles: parameter 'polygons' must be a list of polygons; "
+                             "wrap a single polygon in a list")
+        polys = tuple(validate_polygon(p, name=f"Obstacles: polygon {i}")
+                      for i, p in enumerate(self.polygons))
+        object.__setattr__(self, "polygons", polys)
+        pieces = [_Piece.build(c) for p in polys for c in convex_pieces(p)]
+        object.__setattr__(self, "_pieces", pieces)
+
+    def __eq__(self, other):
+        return (isinstance(other, Obstacles) and len(self.polygons) == len(other.polygons)
+                and all(np.array_equal(a, b) for a, b in zip(self.polygons, other.polygons)))
+
+    def __hash__(self):
+        return hash(tuple(p.tobytes() for p in self.polygons))
+
+    @property
+    def pieces(self) -> list[np.ndarray]:
+        return [p.verts for p in self._pieces]
+
+    def verdict(self, enc: BoxEnclosure) -> np.ndarray:
+        N = enc.y1.shape[0]
+        out = np.full(N, Verdict.INSIDE, dtype=np.int8)
+        if not self._pieces:
+            return out
+        radius = enc.robot.bounding_radius
+        for part in enc.parts():
+            # broad phase: the part's reach is within `radius` of the trailer-centre box
+            for piece in self._pieces:
+                bb = piece.bbox
+                near = ((enc.y1.hi + radius >= bb[0, 0]) & (enc.y1.lo - radius <= bb[0, 1])
+                        & (enc.y2.hi + radius >= bb[1, 0]) & (enc.y2.lo - radius <= bb[1, 1]))
+                rows = np.nonzero(near & (out != Verdict.OUTSIDE))[0]
+                if rows.size == 0:
+                    continue
+                sep, ovl = _sat_pair(part, piece, rows)
+                cur = out[rows]
+                cur = np.where(ovl, Verdict.OUTSIDE, np.where(sep, cur, np.minimum(cur, Verdict.UNDECIDED)))
+                out[rows] = cur
+        return out
+
+    def to_dict(self) -> dict:
+        return {"type": "Obstacles", "polygons": [p.tolist() for p in self.polygons]}
+
+
+@dataclasses.dataclass(frozen=True)
+class Workspace(Constraint):
+    """The whole robot stays in the closed box ``bounds = ((xmin, xmax), (ymin, ymax))``."""
+
+    bounds: tuple = ((-30.0, 30.0), (-30.0, 30.0))   # [m]
+
+    def __post_init__(self):
+        b = _check_box(self.bounds, "Workspace: parameter 'bounds'")
+        object.__setattr__(self, "bounds", tuple(tuple(map(float, r)) for r in b))
+
+    def verdict(self, enc: BoxEnclosure) -> np.ndarray:
+        (x0, x1), (y0, y1) = self.bounds
+        N = enc.y1.shape[0]
+        inside = np.ones(N, dtype=bool)
+        outside = np.zeros(N, dtype=bool)
+        for part in enc.parts():
+            for X, Y in part.corners():
+                inside &= (X.lo >= x0) & (X.hi <= x1) & (Y.lo >= y0) & (Y.hi <= y1)
+                outside |= (X.lo > x1) | (X.hi < x0) | (Y.lo > y1) | (Y.hi < y0)
+        out = np.full(N, Verdict.UNDECIDED, dtype=np.int8)
+        out[inside] = Verdict.INSIDE
+        out[outside] = Verdict.OUTSIDE
+        return out
+
+    def to_dict(self) -> dict:
+        return {"type": "Workspace", "bounds": [list(r) for r in self.bounds]}
+
+
+def _check_box(box, name: str) -> np.ndarray:
+    try:
+        b = np.asarray(box, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{name} must be ((lo, hi), (lo, hi)) numbers, got {box!r}") from exc
+    if b.shape != (2, 2):
+        raise ValueError(f"{name} must be ((lo, hi), (lo, hi)), got shape {b.shape}: {box!r}")
+    if np.any(np.isnan(b)):
+        raise ValueError(f"{name} has NaN bounds: {b.tolist()}")
+    if not np.all(np.isfinite(b)):
+        raise ValueError(f"{name} must be finite, got {b.tolist()}")
+    if np.any(b[:, 0] >= b[:, 1]):
+        raise ValueError(f"{name} is empty or inverted (need lo < hi): {b.tolist()}")
+    return b
+
+
+_TYPES = {"HitchAngle": HitchAngle, "Obstacles": Obstacles, "Workspace": Workspace}
+
+
+def constraint_from_dict(d) -> Constraint:
+    if not isinstance(d, dict) or "type" not in d:
+        raise ValueError(f"constraint: expected a mapping with a 'type' key, got {d!r}")
+    cls = _TYPES.get(d["type"])
+    if cls is None:
+        raise ValueError(f"constraint: unknown type {d['type']!r}; known: {sorted(_TYPES)}")
+    kw = {k: v for k, v in d.items() if k != "type"}
+    try:
+        return cls(**kw)
+    except TypeError as exc:
+        raise ValueError(f"constraint {d['type']}: {exc}") from exc

@@ -1,0 +1,378 @@
+"""Desired dynamics ẏ = Ψ(y) for the trailer centre, with symbolic Lie derivatives.
+
+A field is a pair of sympy expressions in ``y1, y2`` and named parameters. From
+it we derive once, symbolically (sympy), everything the rest of the project
+needs, then compile each for floats and for intervals (:mod:`followset.symbolic`):
+
+* ``psi``  = Ψ(y) = L_Ψ y                            (first derivative of y along the flow)
+* ``lie2`` = L²_Ψ y = JΨ(y)·Ψ(y)                     (second derivative, Prop. 3 input)
+* ``lie3`` = L³_Ψ y = J(L²_Ψ y)·Ψ(y)                 (third derivative, for input constraints)
+* ``jacobian`` JΨ and ``hessian`` ∂²Ψ_i/∂y_j∂y_k     (the tracking controller β)
+* ``curvature_terms``: det(Ψ, L²_Ψ y) and |Ψ|²        (streamline curvature κ = det/|Ψ|³)
+
+Parameters stay sympy symbols during the derivation and are passed as exact
+floats at evaluation time, so no float arithmetic happens inside sympy.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+from typing import Callable, Mapping, Sequence
+
+import numpy as np
+import sympy as sp
+
+from . import interval as ia
+from .symbolic import compile_float, compile_interval
+
+__all__ = ["VectorField", "VanDerPol", "Loiter", "SympyField", "Y1", "Y2", "field_from_dict"]
+
+Y1, Y2 = sp.symbols("y1 y2", real=True)
+
+#: extra symbols of derived quantities that take more than the field's parameters
+_L2, _T2 = sp.symbols("ell_sq tan_sq", positive=True)
+_EXTRA_ARGS = {"hitch_poly": (_L2, _T2), "hitch_poly/grad": (_L2, _T2)}
+
+
+class VectorField:
+    """Base class: subclasses define :meth:`_symbolic` and are frozen dataclasses.
+
+    All float methods take ``y`` of shape (..., 2) and return arrays with the same
+    leading shape. Interval methods take a pair ``(Y1, Y2)`` of
+    :class:`~followset.interval.Interval` (a batch of boxes).
+    """
+
+    #: parameter names, in the order they are passed to compiled functions
+    _param_names: tuple[str, ...] = ()
+
+    # -- to override --------------------------------------------------------
+    def _symbolic(self, p: Mapping[str, sp.Symbol]) -> tuple[sp.Expr, sp.Expr]:
+        raise NotImplementedError
+
+    # -- derived symbolic quantities (cached per class and parameter names) ---
+    @property
+    def _param_values(self) -> tuple[float, ...]:
+        return tuple(float(getattr(self, n)) for n in self._param_names)
+
+    @property
+    def _key(self):
+        return (type(self), self._param_names, self._structure_key())
+
+    def _structure_key(self):
+        return None
+
+    @property
+    def symbols(self) -> tuple[sp.Symbol, ...]:
+        return (Y1, Y2, *_param_symbols(self._param_names))
+
+    @property
+    def expressions(self) -> dict[str, list[sp.Expr]]:
+        return _derive(self)
+
+    def sympy_psi(self, substitute: bool = True) -> tuple[sp.Expr, sp.Expr]:
+        """Ψ as sympy expressions in y1, y2 (parameters substituted as exact rationals)."""
+        e = self.expressions["psi"]
+        if not substitute:
+            return tuple(e)
+        subs = {s: sp.Rational(v) for s, v in zip(_param_symbols(self._param_names),
+                                                  self._param_values)}
+        return tuple(sp.sympify(x).subs(subs) for x in e)
+
+    # -- float evaluation ------------------------------------------------------
+    def _eval_float(self, name: str, y) -> np.ndarray:
+        y = np.asarray(y, dtype=float)
+        if y.shape[-1:] != (2,):
+            raise ValueError(f"y must have shape (..., 2), got {y.shape}")
+        fn = _compiled(self, name, "float")
+        out = fn(y[..., 0], y[..., 1], *self._param_values)
+        return np.stack(out, axis=-1)
+
+    def __call__(self, y) -> np.ndarray:
+        """Ψ(y), shape (..., 2)."""
+        return self._eval_float("psi", y)
+
+    psi = __call__
+
+    def lie2(self, y) -> np.ndarray:
+        """L²_Ψ y = JΨ·Ψ, shape (..., 2): ÿ along the flow."""
+        return self._eval_float("lie2", y)
+
+    def lie3(self, y) -> np.ndarray:
+        """L³_Ψ y, shape (..., 2): y⃛ along the flow."""
+        return self._eval_float("lie3", y)
+
+    def jacobian(self, y) -> np.ndarray:
+        """JΨ(y)[i, j] = ∂Ψ_i/∂y_j, shape (..., 2, 2)."""
+        out = self._eval_float("jacobian", y)
+        return out.reshape(out.shape[:-1] + (2, 2))
+
+    def hessian(self, y) -> np.ndarray:
+        """H[i, j, k] = ∂²Ψ_i/∂y_j∂y_k, shape (..., 2, 2, 2)."""
+        out = self._eval_float("hessian", y)
+        return out.reshape(out.shape[:-1] + (2, 2, 2))
+
+    def curvature(self, y) -> np.ndarray:
+        """Signed curvature κ = det(Ψ, L²_Ψ y)/|Ψ|³ of the streamline through y."""
+        det, n2 = np.moveaxis(self._eval_float("curvature_terms", y), -1, 0)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return det / n2**1.5
+
+    # -- interval evaluation --------------------------------------------------
+    def interval(self, name: str, y1: ia.Interval, y2: ia.Interval, *extra) -> tuple[ia.Interval, ...]:
+        """Natural interval extension of the named quantity over boxes (y1, y2)."""
+        fn = _compiled(self, name, "interval")
+        return fn(y1, y2, *self._param_values, *extra)
+
+    def interval_centered(self, name: str, y1: ia.Interval, y2: ia.Interval, *extra):
+        """Mean-value form f(m) + ∇f(Y)·(Y - m), intersected with the natural form.
+
+        The gradient comes from the symbolic derivative, so both forms enclose the
+        same real function: their intersection does too, and is tighter than
+        either (quadratic overestimation in the box width instead of linear).
+        """
+        nat = self.interval(name, y1, y2, *extra)
+        grads = self.interval(name + "/grad", y1, y2, *extra)
+        m1, m2 = ia.Interval(y1.mid), ia.Interval(y2.mid)
+        at_mid = self.interval(name, m1, m2, *extra)
+        d1, d2 = y1 - m1, y2 - m2
+        out = []
+        for k, (n, c) in enumerate(zip(nat, at_mid)):
+            mv = c + grads[2 * k] * d1 + grads[2 * k + 1] * d2
+            lo = np.maximum(n.lo, mv.lo)
+            hi = np.minimum(n.hi, mv.hi)
+            out.append(ia.Interval(lo, hi))
+        return tuple(out)
+
+    # -- misc -------------------------------------------------------------------
+    def to_dict(self) -> dict:
+        d = {"type": type(self).__name__}
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            d[f.name] = list(v) if isinstance(v, tuple) else v
+        return d
+
+    def without_speed(self) -> "VectorField":
+        """The same field with unit speed (time scaling only)."""
+        return dataclasses.replace(self, speed=1.0)
+
+
+@functools.lru_cache(maxsize=None)
+def _param_symbols(names: tuple[str, ...]) -> tuple[sp.Symbol, ...]:
+    return tuple(sp.Symbol(f"p_{n}", real=True) for n in names)
+
+
+_DERIVED: dict = {}
+_COMPILED: dict = {}
+
+
+def _derive(field: VectorField) -> dict[str, list[sp.Expr]]:
+    key = field._key
+    if key in _DERIVED:
+        return _DERIVED[key]
+    psyms = _param_symbols(field._param_names)
+    p1, p2 = field._symbolic(dict(zip(field._param_names, psyms)))
+    psi = sp.Matrix([p1, p2])
+    y = sp.Matrix([Y1, Y2])
+    jac = psi.jacobian(y)
+    lie2 = jac * psi
+    lie3 = lie2.jacobian(y) * psi
+    hess = [sp.diff(psi[i], y[j], y[k]) for i in range(2) for j in range(2) for k in range(2)]
+    det = psi[0] * lie2[1] - psi[1] * lie2[0]
+    n2 = psi[0] ** 2 + psi[1] ** 2
+    out = {
+        "psi": list(psi),
+        "lie2": [sp.expand(e) for e in lie2],
+        "lie3": [sp.expand(e) for e in lie3],
+        "jacobian": list(jac),
+        "hessian": hess,
+        "curvature_terms": [sp.expand(det), sp.expand(n2)],
+    }
+    # hitch bound without division: ℓ²·det² − tan²θ·|Ψ|⁶ ≤ 0  ⇔  |ℓκ| ≤ tan θ
+    out["hitch_poly"] = [_L2 * det**2 - _T2 * n2**3]
+    for name in ("psi", "lie2", "curvature_terms", "hitch_poly"):
+        out[name + "/grad"] = [sp.diff(e, v) for e in out[name] for v in (Y1, Y2)]
+    _DERIVED[key] = out
+    return out
+
+
+def _compiled(field: VectorField, name: str, backend: str) -> Callable:
+    key = (field._key, name, backend)
+    fn = _COMPILED.get(key)
+    if fn is None:
+        exprs = _derive(field)[name]
+        comp = compile_float if backend == "float" else compile_interval
+        fn = comp(exprs, field.symbols + _EXTRA_ARGS.get(name, ()))
+        _COMPILED[key] = fn
+    return fn
+
+
+def _check_finite(owner: str, **values):
+    for name, v in values.items():
+        arr = np.asarray(v, dtype=float)
+        if not np.all(np.isfinite(arr)):
+            raise ValueError(f"{owner}: parameter {name!r} must be finite, got {v!r}")
+
+
+@dataclasses.dataclass(frozen=True)
+class VanDerPol(VectorField):
+    """Van der Pol field around ``center``: with p = y - center,
+
+    ṗ1 = speed·p2,  ṗ2 = speed·(−mu·(scale²·p1² − 1)·p2 − p1).
+
+    ``scale`` = 0.1 is the paper's error equation (0.01·y1²); its limit cycle then
+    spans about ±20 m. ``speed`` scales time only (same streamlines).
+    """
+
+    mu: float = 1.0          # [-]   nonlinearity
+    scale: float = 0.1       # [1/m] spatial scale: cycle amplitude ≈ 2/scale
+    center: tuple[float, float] = (0.0, 0.0)  # [m]
+    speed: float = 1.0       # [-]   time scaling
+
+    _param_names = ("mu", "scale", "cx", "cy", "speed")
+
+    def __post_init__(self):
+        object.__setattr__(self, "center", tuple(float(c) for c in self.center))
+        _check_finite("VanDerPol", mu=self.mu, scale=self.scale, center=self.center,
+                      speed=self.speed)
+        if len(self.center) != 2:
+            raise ValueError(f"VanDerPol: parameter 'center' must have 2 coordinates, got {self.center}")
+        if self.mu <= 0:
+            raise ValueError(f"VanDerPol: parameter 'mu' must be > 0, got {self.mu}")
+        if self.scale <= 0:
+            raise ValueError(f"VanDerPol: parameter 'scale' must be > 0, got {self.scale}")
+        if self.speed <= 0:
+            raise ValueError(f"VanDerPol: parameter 'speed' must be > 0, got {self.speed}")
+
+    @property
+    def cx(self):
+        return self.center[0]
+
+    @property
+    def cy(self):
+        return self.center[1]
+
+    @property
+    def period(self) -> float:
+        """Approximate limit-cycle period [s] (Van der Pol: ≈ 6.66 for mu = 1)."""
+        mu = self.mu
+        if mu < 2:  # regular perturbation series around the harmonic oscillator
+            return 2 * math.pi * (1 + mu**2 / 16 - 5 * mu**4 / 3072) / self.speed
+        return (3 - 2 * math.log(2)) * mu / self.speed  # relaxation limit
+
+    def _symbolic(self, p):
+        q1, q2 = Y1 - p["cx"], Y2 - p["cy"]
+        s = p["speed"]
+        return s * q2, s * (-p["mu"] * (p["scale"] ** 2 * q1**2 - 1) * q2 - q1)
+
+
+@dataclasses.dataclass(frozen=True)
+class Loiter(VectorField):
+    """A field whose limit cycle is the circle (center, radius), attracting from both sides.
+
+    With p = y − center, r² = |p|²:
+    Ψ = (speed/radius)·[±(−p2, p1) + gain·(radius² − r²)/(radius² + r²)·p].
+    On the circle it is tangent with speed ``speed``; inside it points outward,
+    outside inward. ``clockwise`` flips the direction of travel.
+    """
+
+    center: tuple[float, float] = (0.0, 0.0)  # [m]
+    radius: float = 10.0     # [m]
+    speed: float = 1.0       # [m/s] speed on the circle
+    gain: float = 1.0        # [-]   radial attraction
+    clockwise: bool = False
+
+    _param_names = ("cx", "cy", "radius", "speed", "gain", "turn")
+
+    def __post_init__(self):
+        object.__setattr__(self, "center", tuple(float(c) for c in self.center))
+        _check_finite("Loiter", center=self.center, radius=self.radius, speed=self.speed,
+                      gain=self.gain)
+        if len(self.center) != 2:
+            raise ValueError(f"Loiter: parameter 'center' must have 2 coordinates, got {self.center}")
+        for name in ("radius", "speed", "gain"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"Loiter: parameter {name!r} must be > 0, got {getattr(self, name)}")
+
+    cx = VanDerPol.cx
+    cy = VanDerPol.cy
+
+    @property
+    def turn(self) -> float:
+        return -1.0 if self.clockwise else 1.0
+
+    @property
+    def period(self) -> float:
+        return 2 * math.pi * self.radius / self.speed
+
+    def _symbolic(self, p):
+        q1, q2 = Y1 - p["cx"], Y2 - p["cy"]
+        r2 = q1**2 + q2**2
+        R = p["radius"]
+        radial = p["gain"] * (R**2 - r2) / (R**2 + r2)
+        k = p["speed"] / R
+        return k * (-p["turn"] * q2 + radial * q1), k * (p["turn"] * q1 + radial * q2)
+
+
+@dataclasses.dataclass(frozen=True)
+class SympyField(VectorField):
+    """A user field from two sympy expressions (or strings) in ``y1``, ``y2``.
+
+    ``SympyField("y2", "-(y1**2 - 1)*y2 - y1")``. Strings are parsed with exact
+    rationals (``0.01`` is 1/100). ``speed`` scales time.
+    """
+
+    psi1: str = "y2"
+    psi2: str = "-y1"
+    speed: float = 1.0
+
+    _param_names = ("speed",)
+
+    def __post_init__(self):
+        for name in ("psi1", "psi2"):
+            v = getattr(self, name)
+            expr = sp.sympify(v, rational=True, locals={"y1": Y1, "y2": Y2}) if isinstance(v, str) \
+                else sp.sympify(v).subs({sp.Symbol("y1"): Y1, sp.Symbol("y2"): Y2})
+            free = expr.free_symbols - {Y1, Y2}
+            if free:
+                raise ValueError(f"SympyField: parameter {name!r} has unknown symbols "
+                                 f"{sorted(map(str, free))}; only y1, y2 are allowed")
+            object.__setattr__(self, name, str(expr))
+        _check_finite("SympyField", speed=self.speed)
+        if self.speed <= 0:
+            raise ValueError(f"SympyField: parameter 'speed' must be > 0, got {self.speed}")
+        # compile now so unsupported functions are reported at construction
+        _derive(self)
+        _compiled(self, "psi", "interval")
+
+    def _structure_key(self):
+        return (self.psi1, self.psi2)
+
+    def _symbolic(self, p):
+        loc = {"y1": Y1, "y2": Y2}
+        e1 = sp.sympify(self.psi1, rational=True, locals=loc)
+        e2 = sp.sympify(self.psi2, rational=True, locals=loc)
+        return p["speed"] * e1, p["speed"] * e2
+
+
+_FIELD_TYPES = {"VanDerPol": VanDerPol, "Loiter": Loiter, "SympyField": SympyField}
+
+
+def field_from_dict(d: Mapping) -> VectorField:
+    """Inverse of :meth:`VectorField.to_dict`; errors name the bad key."""
+    if not isinstance(d, Mapping) or "type" not in d:
+        raise ValueError(f"field: expected a mapping with a 'type' key, got {d!r}")
+    kind = d["type"]
+    cls = _FIELD_TYPES.get(kind)
+    if cls is None:
+        raise ValueError(f"field: unknown type {kind!r}; known: {sorted(_FIELD_TYPES)}")
+    names = {f.name for f in dataclasses.fields(cls)}
+    kwargs = {k: v for k, v in d.items() if k != "type"}
+    unknown = set(kwargs) - names
+    if unknown:
+        raise ValueError(f"field {kind}: unknown parameter(s) {sorted(unknown)}; known: {sorted(names)}")
+    for k, v in kwargs.items():
+        if isinstance(v, list):
+            kwargs[k] = tuple(v)
+    return cls(**kwargs)

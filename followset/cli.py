@@ -2,6 +2,7 @@
 
     followset demo [--out DIR]            the paper's follow sets (Fig. 11 / Fig. 12 analogs)
     followset pave --problem paper [...]  one paving, saved (.npz) and drawn (.png)
+    followset paper [--out DIR] [--fast]  the paper end to end: Fig. 7, 10, 11, 12 + results.json/.md
 
 Exit codes: 0 success, 2 bad arguments (argparse), 1 a computation error.
 """
@@ -119,6 +120,28 @@ def cmd_pave(args) -> int:
     return 0
 
 
+def _out_dir(text: str) -> str:
+    if not text.strip():
+        raise argparse.ArgumentTypeError("--out must be a folder path, got an empty string")
+    p = Path(text)
+    if p.exists() and not p.is_dir():
+        raise argparse.ArgumentTypeError(f"--out must be a folder, {text!r} is an existing file")
+    return text
+
+
+def cmd_paper(args) -> int:
+    from .paper import PaperSettings, make_paper
+    overrides = {k: v for k, v in (("eps_external", args.eps_external),
+                                   ("eps_internal_paper", args.eps_internal_paper),
+                                   ("eps_internal_scale1", args.eps_internal_scale1)) if v is not None}
+    settings = PaperSettings.fast(**overrides) if args.fast else PaperSettings(**overrides)
+    progress = args.progress if args.progress is not None else (sys.stderr.isatty() or None)
+    results = make_paper(args.out, settings, progress=progress)
+    print(f"paper figures written to {Path(args.out).resolve()} in {results['total_seconds']:.1f} s "
+          f"(results.json, results.md, {len(results['files']) - 2} PNG)")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="followset", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -141,6 +164,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="out/paving", help="output path without suffix")
     p.add_argument("--progress", action="store_true", default=None, help="show a progress bar")
     p.set_defaults(func=cmd_pave)
+
+    q = sub.add_parser("paper", help="reproduce the paper end to end (Fig. 7, 10, 11, 12 and a timing report)",
+                       description="Reproduce the paper: fig7_closed_loop.png, fig10_configurations.png, "
+                                   "fig11_external.png, fig12_internal_paper_scale.png, "
+                                   "fig12_internal_scale1.png, results.json and results.md in --out.")
+    q.add_argument("--out", type=_out_dir, default="out/paper", help="output folder (default out/paper)")
+    q.add_argument("--fast", action="store_true",
+                   help="coarse precisions and short horizons (a quick look / the tests)")
+    q.add_argument("--eps-external", type=_positive_float("--eps-external"), default=None,
+                   help="SIVIA precision for Fig. 11 [m] (default 0.05; --fast 0.2)")
+    q.add_argument("--eps-internal-paper", type=_positive_float("--eps-internal-paper"), default=None,
+                   help="SIVIA precision for Fig. 12 at scale 0.1 [m] (default 0.02; --fast 0.05)")
+    q.add_argument("--eps-internal-scale1", type=_positive_float("--eps-internal-scale1"), default=None,
+                   help="SIVIA precision for Fig. 12 at scale 1 [m] (default 0.005; --fast 0.04)")
+    q.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None,
+                   help="progress bars on the pavings (default: when stderr is a terminal)")
+    q.set_defaults(func=cmd_paper)
     return ap
 
 

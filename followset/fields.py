@@ -68,7 +68,9 @@ class VectorField:
         return (Y1, Y2, *_param_symbols(self._param_names))
 
     @property
-    def expressions(self) -> dict[str, list[sp.Expr]]:
+    def expressions(self) -> "_Derivations":
+        """Derived sympy expressions by name (psi, jacobian, hessian, lie2, lie3,
+        curvature_terms, hitch_poly, and '<name>/grad'), derived on first use."""
         return _derive(self)
 
     def sympy_psi(self, substitute: bool = True) -> tuple[sp.Expr, sp.Expr]:
@@ -167,34 +169,75 @@ _DERIVED: dict = {}
 _COMPILED: dict = {}
 
 
-def _derive(field: VectorField) -> dict[str, list[sp.Expr]]:
+def _tidy(e: sp.Expr) -> sp.Expr:
+    """Expand polynomials (cheap, CSE-friendly); leave rational expressions as trees.
+
+    Expanding a rational field's L³_Ψ y (Loiter) produces millions of terms; CSE
+    on the unexpanded tree is both faster and smaller.
+    """
+    return sp.expand(e) if e.is_polynomial(Y1, Y2) else e
+
+
+class _Derivations:
+    """Symbolic quantities of one field, derived on first use and cached."""
+
+    def __init__(self, field: VectorField):
+        psyms = _param_symbols(field._param_names)
+        p1, p2 = field._symbolic(dict(zip(field._param_names, psyms)))
+        self._psi = sp.Matrix([p1, p2])
+        self._y = sp.Matrix([Y1, Y2])
+        self._cache: dict[str, list[sp.Expr]] = {}
+
+    def _matrix(self, name: str) -> sp.Matrix:
+        return sp.Matrix(self[name])
+
+    def _build(self, name: str) -> list[sp.Expr]:
+        psi, y = self._psi, self._y
+        if name == "psi":
+            return list(psi)
+        if name == "jacobian":
+            return list(psi.jacobian(y))
+        if name == "hessian":
+            return [sp.diff(psi[i], y[j], y[k]) for i in range(2) for j in range(2) for k in range(2)]
+        if name == "lie2":   # L²_Ψ y = JΨ·Ψ
+            return [_tidy(e) for e in psi.jacobian(y) * psi]
+        if name == "lie3":   # L³_Ψ y = J(L²_Ψ y)·Ψ
+            return [_tidy(e) for e in self._matrix("lie2").jacobian(y) * psi]
+        if name == "curvature_terms":
+            l2 = self["lie2"]
+            return [_tidy(psi[0] * l2[1] - psi[1] * l2[0]), _tidy(psi[0] ** 2 + psi[1] ** 2)]
+        if name == "hitch_poly":
+            # hitch bound without division: ℓ²·det² − tan²θ·|Ψ|⁶ ≤ 0  ⇔  |ℓκ| ≤ tan θ
+            # (L²Ψ, det and |Ψ|² kept as products, not expanded: tighter interval forms)
+            l2 = psi.jacobian(y) * psi
+            det = psi[0] * l2[1] - psi[1] * l2[0]
+            n2 = psi[0] ** 2 + psi[1] ** 2
+            return [_L2 * det**2 - _T2 * n2**3]
+        if name.endswith("/grad"):
+            return [sp.diff(e, v) for e in self[name[:-5]] for v in (Y1, Y2)]
+        raise KeyError(f"unknown derived quantity {name!r}")
+
+    def __getitem__(self, name: str) -> list[sp.Expr]:
+        out = self._cache.get(name)
+        if out is None:
+            out = self._build(name)
+            self._cache[name] = out
+        return out
+
+    def __contains__(self, name: str) -> bool:
+        try:
+            self[name]
+        except KeyError:
+            return False
+        return True
+
+
+def _derive(field: VectorField) -> _Derivations:
     key = field._key
-    if key in _DERIVED:
-        return _DERIVED[key]
-    psyms = _param_symbols(field._param_names)
-    p1, p2 = field._symbolic(dict(zip(field._param_names, psyms)))
-    psi = sp.Matrix([p1, p2])
-    y = sp.Matrix([Y1, Y2])
-    jac = psi.jacobian(y)
-    lie2 = jac * psi
-    lie3 = lie2.jacobian(y) * psi
-    hess = [sp.diff(psi[i], y[j], y[k]) for i in range(2) for j in range(2) for k in range(2)]
-    det = psi[0] * lie2[1] - psi[1] * lie2[0]
-    n2 = psi[0] ** 2 + psi[1] ** 2
-    out = {
-        "psi": list(psi),
-        "lie2": [sp.expand(e) for e in lie2],
-        "lie3": [sp.expand(e) for e in lie3],
-        "jacobian": list(jac),
-        "hessian": hess,
-        "curvature_terms": [sp.expand(det), sp.expand(n2)],
-    }
-    # hitch bound without division: ℓ²·det² − tan²θ·|Ψ|⁶ ≤ 0  ⇔  |ℓκ| ≤ tan θ
-    out["hitch_poly"] = [_L2 * det**2 - _T2 * n2**3]
-    for name in ("psi", "lie2", "curvature_terms", "hitch_poly"):
-        out[name + "/grad"] = [sp.diff(e, v) for e in out[name] for v in (Y1, Y2)]
-    _DERIVED[key] = out
-    return out
+    d = _DERIVED.get(key)
+    if d is None:
+        d = _DERIVED[key] = _Derivations(field)
+    return d
 
 
 def _compiled(field: VectorField, name: str, backend: str) -> Callable:

@@ -244,7 +244,11 @@ class _BoxIndex:
 
     def contains(self, points) -> np.ndarray:
         pts = np.asarray(points, dtype=float)
+        if pts.shape[-1:] != (2,):
+            raise ValueError(f"points must have shape (..., 2), got {pts.shape}")
         flat = pts.reshape(-1, 2)
+        finite = np.all(np.isfinite(flat), axis=1)
+        flat = np.where(finite[:, None], flat, self.root[:, 0])  # NaN/inf: never inside (masked below)
         hit = np.zeros(len(flat), dtype=bool)
         for cw, keys, boxes in self.levels:
             base = np.floor((flat - self.root[:, 0]) / cw).astype(np.int64)
@@ -258,5 +262,5 @@ class _BoxIndex:
                     ok = found & (b[:, 0, 0] <= flat[:, 0]) & (flat[:, 0] <= b[:, 0, 1]) \
                         & (b[:, 1, 0] <= flat[:, 1]) & (flat[:, 1] <= b[:, 1, 1])
                     hit |= ok
-        hit &= np.all(np.isfinite(flat), axis=1)
+        hit &= finite
         return hit.reshape(pts.shape[:-1])

@@ -9,10 +9,13 @@ expression tree: one derivation, two evaluations.
 
 Constants are handled for rigour in the interval backend:
 
-* integers and Python floats (bit-exact in sympy) are exact;
+* integers, and Floats that are binary floats equal to the decimal they print as
+  (``0.5``, ``2.0``, ``0.25``), are exact;
 * a rational ``p/q`` becomes ``[down(p/q), up(p/q)]``;
 * any other sympy ``Float`` (e.g. ``0.01`` parsed from text, whose real value is
-  not a binary float) becomes a one-ulp enclosure of its nearest float.
+  not a binary float) becomes a one-ulp enclosure of its nearest float. sympy
+  stores ``Float('0.01')`` and ``Float(0.01)`` identically, so a Python float
+  that is not a short decimal gets this (sound, one ulp wider) enclosure too.
 
 Supported: ``+ - * /``, integer powers, ``sqrt`` (power 1/2), ``sin``, ``cos``,
 ``exp``, ``Abs``. Anything else raises ``ValueError`` naming the function.
@@ -36,8 +39,13 @@ SUPPORTED_FUNCTIONS = ("sin", "cos", "exp", "sqrt", "Abs")
 
 
 def _float_is_exact(f: sp.Float) -> bool:
+    """True if ``f``'s real value is unambiguous: it is a binary float that is also the
+    decimal it prints as (0.5, 3.0, 0.25). sympy stores ``Float('0.1')`` as the nearest
+    binary64, exactly like ``Float(0.1)``, so the two cannot be told apart; the text
+    meant 1/10, so such constants get the one-ulp enclosure (holding both readings)."""
     try:
-        return sp.Rational(f) == sp.Rational(float(f))
+        v = float(f)
+        return sp.Rational(f) == sp.Rational(v) and Fraction(repr(v)) == Fraction(v)
     except (OverflowError, ValueError):
         return False
 
@@ -127,8 +135,11 @@ def _flt_interval(v: float) -> ia.Interval:
 def _exp_interval(x):
     x = ia.as_interval(x)
     with np.errstate(over="ignore"):
-        lo = np.maximum(widen_down(np.exp(x.lo)), 0.0)
-        hi = widen_up(np.exp(x.hi))
+        e_lo, e_hi = np.exp(x.lo), np.exp(x.hi)
+        # exp overflows to inf only for x > 709, and widening inf would give NaN: there
+        # the lower bound is (a lower bound of) exp(709), the upper bound is inf
+        lo = np.maximum(widen_down(np.where(np.isinf(e_lo), np.exp(709.0), e_lo)), 0.0)
+        hi = np.where(np.isinf(e_hi), np.inf, widen_up(np.where(np.isinf(e_hi), 0.0, e_hi)))
     return ia.Interval(lo, hi)
 
 

@@ -226,7 +226,10 @@ class TaylorIntegrator:
         top = coeffs[K + 1]
         B = [_inflate(_add(P[0], _mul(tK, top[0])), 0.5), _inflate(_add(P[1], _mul(tK, top[1])), 0.5)]
         for _ in range(6):
-            t2 = _pairs(top_fn(B[0][0], B[0][1], B[1][0], B[1][1]))
+            try:
+                t2 = _pairs(top_fn(B[0][0], B[0][1], B[1][0], B[1][1]))
+            except ArithmeticError:  # the candidate box grew out of the float range
+                return None
             cand = [_add(P[0], _mul(tK, t2[0])), _add(P[1], _mul(tK, t2[1]))]
             if _inside(cand[0], B[0]) and _inside(cand[1], B[1]):
                 return cand, t2

@@ -179,16 +179,19 @@ def as_interval(v, like=None) -> Interval:
     """``v`` as an :class:`Interval` (numbers and arrays are degenerate intervals)."""
     if isinstance(v, Interval):
         return v
+    if isinstance(v, (int, np.integer)):
+        v = _scalar(v)  # an int that is not exactly a float is rejected, never rounded
     if like is not None:
         return Interval(np.broadcast_to(np.asarray(v, dtype=float), np.shape(like)).copy())
     return Interval(np.asarray(v, dtype=float))
 
 
 def _mul(a: Interval, b: Interval) -> Interval:
-    p1 = a.lo * b.lo
-    p2 = a.lo * b.hi
-    p3 = a.hi * b.lo
-    p4 = a.hi * b.hi
+    with np.errstate(invalid="ignore", over="ignore"):  # 0·inf and overflow handled below / by inf
+        p1 = a.lo * b.lo
+        p2 = a.lo * b.hi
+        p3 = a.hi * b.lo
+        p4 = a.hi * b.hi
     # fmin/fmax skip NaN: 0 * inf = nan arises only when one factor's bound is 0
     # and the other's is infinite, and the exact product set then has its bound
     # among the remaining (non-NaN) products, e.g. [0, 1] * [1, inf] = [0, inf].
@@ -205,7 +208,7 @@ def _mul(a: Interval, b: Interval) -> Interval:
 def _div(a: Interval, b: Interval) -> Interval:
     """a / b; a denominator interval holding 0 gives the whole line."""
     zero_in = (b.lo <= 0.0) & (b.hi >= 0.0)
-    with np.errstate(divide="ignore", invalid="ignore"):
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         q1 = a.lo / b.lo
         q2 = a.lo / b.hi
         q3 = a.hi / b.lo

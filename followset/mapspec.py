@@ -1,0 +1,414 @@
+"""Maps: workspace, obstacles, hitch bound, start and goal regions, backup field.
+
+A map is a JSON file (schema ``followset.map/1``) loaded into a frozen
+:class:`MapSpec`. Pure Python/numpy: nothing here imports gymnasium or pymunk,
+so followset (certificates), trailer_env (simulation) and the shield all read
+the same object.
+
+JSON schema (all lengths in metres, angles in degrees)::
+
+    {
+      "schema": "followset.map/1",           # optional, must match if given
+      "name": "paper",                        # str
+      "description": "...",                   # optional str
+      "workspace": [[xmin, xmax], [ymin, ymax]],
+      "obstacles": [                          # simple polygons, any orientation
+        {"name": "rock", "vertices": [[x, y], ...]},   # or just [[x, y], ...]
+        ...
+      ],
+      "hitch_bound_deg": 70.0,                # optional, default 70, in (0, 90)
+      "robot": {"hitch": 1.0, "tank": [1.0, 0.6], "trailer": [0.6, 0.4]},  # optional
+      "start": {"box": [[xmin, xmax], [ymin, ymax]],  # trailer centre
+                "heading_deg": [lo, hi],      # trailer heading x4
+                "speed": 1.0},                # optional, initial tank speed x5 [m/s]
+      "goals": [{"name": "g0", "center": [x, y], "radius": r}, ...],   # >= 1 circle
+      "field": {"type": "VanDerPol", "mu": 1.0, "scale": 0.1, "speed": 0.1}  # backup Ψ
+    }
+
+Every error is a :class:`MapSpecError` (a ``ValueError``) naming the source and
+the offending field, e.g. ``map 'my.json': obstacles[2]: self-intersecting``.
+
+Built-in maps live in ``followset/data/maps/*.json`` (``paper``, ``harbor``);
+:func:`generate_islands` makes seeded procedural island maps, also reachable
+by name as ``"islands"`` or ``"islands:<seed>"``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import logging
+import math
+import os
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+
+from .constraints import HitchAngle, Obstacles, Workspace, convex_pieces, validate_polygon
+from .fields import VectorField, field_from_dict
+from .robot import TankTrailer
+
+__all__ = ["MapSpec", "MapSpecError", "GoalRegion", "StartRegion", "load_map", "builtin_map_names",
+           "generate_islands", "SCHEMA", "MAPS_DIR"]
+
+logger = logging.getLogger(__name__)
+
+SCHEMA = "followset.map/1"
+MAPS_DIR = Path(__file__).parent / "data" / "maps"
+_TOP_KEYS = {"schema", "name", "description", "workspace", "obstacles", "hitch_bound_deg", "robot",
+             "start", "goals", "field"}
+_REQUIRED = ("name", "workspace", "obstacles", "start", "goals", "field")
+
+
+class MapSpecError(ValueError):
+    """A map file or dict is invalid; the message names the source and the field."""
+
+
+def _err(source: str, field: str, msg: str) -> MapSpecError:
+    return MapSpecError(f"map {source!r}: {field}: {msg}")
+
+
+def _floats(v, shape, source, field) -> np.ndarray:
+    try:
+        a = np.asarray(v, dtype=float)
+    except (TypeError, ValueError):
+        raise _err(source, field, f"expected numbers of shape {shape}, got {v!r}") from None
+    if a.shape != shape:
+        raise _err(source, field, f"expected shape {shape}, got {a.shape}: {v!r}")
+    if not np.all(np.isfinite(a)):
+        raise _err(source, field, f"must be finite, got {a.tolist()}")
+    return a
+
+
+def _box(v, source, field) -> tuple[tuple[float, float], tuple[float, float]]:
+    b = _floats(v, (2, 2), source, field)
+    if np.any(b[:, 0] >= b[:, 1]):
+        raise _err(source, field, f"empty or inverted box (need lo < hi), got {b.tolist()}")
+    return (tuple(map(float, b[0])), tuple(map(float, b[1])))
+
+
+def _keys(d, allowed, required, source, field):
+    if not isinstance(d, Mapping):
+        raise _err(source, field, f"expected an object, got {type(d).__name__}: {d!r}")
+    unknown = set(d) - set(allowed)
+    if unknown:
+        raise _err(source, field, f"unknown key(s) {sorted(unknown)}; known: {sorted(allowed)}")
+    for k in required:
+        if k not in d:
+            raise _err(source, f"{field}.{k}" if field else k, "missing required field")
+
+
+@dataclasses.dataclass(frozen=True)
+class GoalRegion:
+    """A disc the trailer centre y must enter."""
+
+    center: tuple[float, float]   # [m]
+    radius: float                 # [m]
+    name: str = ""
+
+    def distance(self, y) -> np.ndarray:
+        """Distance [m] from points y (..., 2) to the goal centre."""
+        y = np.asarray(y, dtype=float)
+        return np.hypot(y[..., 0] - self.center[0], y[..., 1] - self.center[1])
+
+    def contains(self, y) -> np.ndarray:
+        return self.distance(y) <= self.radius
+
+    def to_dict(self) -> dict:
+        d = {"center": list(self.center), "radius": self.radius}
+        if self.name:
+            d["name"] = self.name
+        return d
+
+
+@dataclasses.dataclass(frozen=True)
+class StartRegion:
+    """Where episodes start: trailer centre in ``box``, trailer heading in ``heading_deg``."""
+
+    box: tuple[tuple[float, float], tuple[float, float]]   # [m]
+    heading_deg: tuple[float, float] = (0.0, 0.0)           # [deg] trailer heading x4
+    speed: float = 1.0                                       # [m/s] initial tank speed x5
+
+    def sample(self, rng: np.random.Generator) -> tuple[np.ndarray, float]:
+        """(y (2,), x4 [rad]) drawn uniformly."""
+        (x0, x1), (y0, y1) = self.box
+        y = np.array([rng.uniform(x0, x1), rng.uniform(y0, y1)])
+        h = math.radians(rng.uniform(*self.heading_deg)) if self.heading_deg[0] < self.heading_deg[1] \
+            else math.radians(self.heading_deg[0])
+        return y, h
+
+    def to_dict(self) -> dict:
+        return {"box": [list(r) for r in self.box], "heading_deg": list(self.heading_deg),
+                "speed": self.speed}
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class MapSpec:
+    """A validated map. Build with :func:`load_map`, :meth:`from_dict` or :func:`generate_islands`."""
+
+    name: str
+    workspace: tuple[tuple[float, float], tuple[float, float]]   # [m] ((xmin, xmax), (ymin, ymax))
+    obstacles: tuple[np.ndarray, ...]                             # CCW (n, 2) polygons [m]
+    start: StartRegion
+    goals: tuple[GoalRegion, ...]
+    field: VectorField                                            # certified backup field Ψ
+    hitch_bound_deg: float = 70.0                                 # [deg] internal collision bound
+    robot: TankTrailer = TankTrailer()
+    obstacle_names: tuple[str, ...] = ()
+    description: str = ""
+
+    # ---------------------------------------------------------------- derived
+    @property
+    def hitch_bound(self) -> float:
+        """Hitch bound [rad]."""
+        return math.radians(self.hitch_bound_deg)
+
+    @property
+    def hitch(self) -> float:
+        """ℓ [m]."""
+        return self.robot.hitch
+
+    @property
+    def convex_pieces(self) -> tuple[np.ndarray, ...]:
+        """Every obstacle split into CCW convex polygons whose union is exactly the obstacle."""
+        cached = self.__dict__.get("_pieces")
+        if cached is None:
+            cached = tuple(p for poly in self.obstacles for p in convex_pieces(poly))
+            object.__setattr__(self, "_pieces", cached)
+        return cached
+
+    @property
+    def constraints(self) -> list:
+        """followset constraints of this map: obstacles, workspace, hitch bound."""
+        return [Obstacles(list(self.obstacles)), Workspace(self.workspace), HitchAngle(self.hitch_bound_deg)]
+
+    def problem(self) -> dict:
+        """Keyword arguments of :func:`followset.follow_set` for this map."""
+        return {"field": self.field, "robot": self.robot, "constraints": self.constraints,
+                "box": self.workspace}
+
+    @property
+    def diameter(self) -> float:
+        """Workspace diagonal [m]."""
+        (x0, x1), (y0, y1) = self.workspace
+        return math.hypot(x1 - x0, y1 - y0)
+
+    # ---------------------------------------------------------------- (de)serialization
+    def to_dict(self) -> dict:
+        obs = []
+        for i, p in enumerate(self.obstacles):
+            o = {"vertices": p.tolist()}
+            if i < len(self.obstacle_names) and self.obstacle_names[i]:
+                o["name"] = self.obstacle_names[i]
+            obs.append(o)
+        d = {"schema": SCHEMA, "name": self.name, "workspace": [list(r) for r in self.workspace],
+             "obstacles": obs, "hitch_bound_deg": self.hitch_bound_deg, "robot": self.robot.to_dict(),
+             "start": self.start.to_dict(), "goals": [g.to_dict() for g in self.goals],
+             "field": self.field.to_dict()}
+        if self.description:
+            d["description"] = self.description
+        return d
+
+    def to_json(self, path: str | os.PathLike | None = None) -> str:
+        text = json.dumps(self.to_dict(), indent=2)
+        if path is not None:
+            Path(path).write_text(text + "\n")
+        return text
+
+    def content_hash(self) -> str:
+        """SHA-256 (hex) of the canonical JSON of everything but ``name`` and ``description``.
+
+        Two maps with the same geometry, regions, robot and field hash equal even
+        if named differently; any change to a number changes it. Certificates
+        are cached under this key.
+        """
+        d = self.to_dict()
+        d.pop("name", None)
+        d.pop("description", None)
+        blob = json.dumps(d, sort_keys=True, separators=(",", ":"), allow_nan=False)
+        return hashlib.sha256(blob.encode()).hexdigest()
+
+    def __eq__(self, other):
+        return isinstance(other, MapSpec) and self.name == other.name \
+            and self.content_hash() == other.content_hash()
+
+    def __hash__(self):
+        return hash(self.content_hash())
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any], source: str = "<dict>") -> "MapSpec":
+        """Validate ``d`` against the schema; errors name ``source`` and the field."""
+        _keys(d, _TOP_KEYS, _REQUIRED, source, "")
+        if "schema" in d and d["schema"] != SCHEMA:
+            raise _err(source, "schema", f"expected {SCHEMA!r}, got {d['schema']!r}")
+        name = d["name"]
+        if not isinstance(name, str) or not name:
+            raise _err(source, "name", f"must be a non-empty string, got {name!r}")
+        workspace = _box(d["workspace"], source, "workspace")
+        (wx0, wx1), (wy0, wy1) = workspace
+
+        robot_d = d.get("robot", {})
+        try:
+            robot = TankTrailer.from_dict(robot_d) if robot_d else TankTrailer()
+        except (TypeError, ValueError) as exc:
+            raise _err(source, "robot", str(exc)) from None
+
+        hb = d.get("hitch_bound_deg", 70.0)
+        if isinstance(hb, bool) or not isinstance(hb, (int, float)) or not (0.0 < hb < 90.0):
+            raise _err(source, "hitch_bound_deg", f"must be a number in (0, 90), got {hb!r}")
+
+        raw_obs = d["obstacles"]
+        if not isinstance(raw_obs, list):
+            raise _err(source, "obstacles", f"expected a list of polygons, got {type(raw_obs).__name__}")
+        polys, names = [], []
+        for i, o in enumerate(raw_obs):
+            f = f"obstacles[{i}]"
+            if isinstance(o, Mapping):
+                _keys(o, {"name", "vertices"}, ("vertices",), source, f)
+                verts, oname = o["vertices"], str(o.get("name", ""))
+            else:
+                verts, oname = o, ""
+            try:
+                p = validate_polygon(verts, name=f)
+            except ValueError as exc:
+                raise MapSpecError(f"map {source!r}: {exc}") from None
+            if p[:, 0].min() < wx0 or p[:, 0].max() > wx1 or p[:, 1].min() < wy0 or p[:, 1].max() > wy1:
+                raise _err(source, f, "polygon leaves the workspace")
+            polys.append(p)
+            names.append(oname)
+
+        st = d["start"]
+        _keys(st, {"box", "heading_deg", "speed"}, ("box",), source, "start")
+        sbox = _box(st["box"], source, "start.box")
+        if sbox[0][0] < wx0 or sbox[0][1] > wx1 or sbox[1][0] < wy0 or sbox[1][1] > wy1:
+            raise _err(source, "start.box", f"must lie inside the workspace {workspace}, got {sbox}")
+        hd = _floats(st.get("heading_deg", [0.0, 0.0]), (2,), source, "start.heading_deg")
+        if hd[0] > hd[1]:
+            raise _err(source, "start.heading_deg", f"need lo <= hi, got {hd.tolist()}")
+        sp = st.get("speed", 1.0)
+        if isinstance(sp, bool) or not isinstance(sp, (int, float)) or not (0 < sp < math.inf):
+            raise _err(source, "start.speed", f"must be a finite speed > 0 [m/s], got {sp!r}")
+        start = StartRegion(sbox, (float(hd[0]), float(hd[1])), float(sp))
+
+        raw_goals = d["goals"]
+        if not isinstance(raw_goals, list) or not raw_goals:
+            raise _err(source, "goals", f"expected a non-empty list of goal discs, got {raw_goals!r}")
+        goals = []
+        for i, g in enumerate(raw_goals):
+            f = f"goals[{i}]"
+            _keys(g, {"name", "center", "radius"}, ("center", "radius"), source, f)
+            c = _floats(g["center"], (2,), source, f + ".center")
+            r = g["radius"]
+            if isinstance(r, bool) or not isinstance(r, (int, float)) or not (0 < r < math.inf):
+                raise _err(source, f + ".radius", f"must be a finite radius > 0 [m], got {r!r}")
+            if not (wx0 <= c[0] <= wx1 and wy0 <= c[1] <= wy1):
+                raise _err(source, f + ".center", f"must lie inside the workspace {workspace}, got {c.tolist()}")
+            goals.append(GoalRegion((float(c[0]), float(c[1])), float(r), str(g.get("name", ""))))
+
+        try:
+            field = field_from_dict(d["field"])
+        except (TypeError, ValueError) as exc:
+            raise _err(source, "field", str(exc)) from None
+
+        desc = d.get("description", "")
+        if not isinstance(desc, str):
+            raise _err(source, "description", f"must be a string, got {desc!r}")
+        return cls(name=name, workspace=workspace, obstacles=tuple(polys), start=start,
+                   goals=tuple(goals), field=field, hitch_bound_deg=float(hb), robot=robot,
+                   obstacle_names=tuple(names), description=desc)
+
+
+# ---------------------------------------------------------------- loading
+def builtin_map_names() -> list[str]:
+    """Names of the JSON maps shipped in ``followset/data/maps`` (plus ``islands``)."""
+    return sorted(p.stem for p in MAPS_DIR.glob("*.json")) + ["islands"]
+
+
+def load_map(map: "str | os.PathLike | Mapping | MapSpec" = "paper") -> MapSpec:
+    """A :class:`MapSpec` from a built-in name, ``"islands[:seed]"``, a JSON path, a dict or a MapSpec."""
+    if isinstance(map, MapSpec):
+        return map
+    if isinstance(map, Mapping):
+        return MapSpec.from_dict(map)
+    if not isinstance(map, (str, os.PathLike)):
+        raise MapSpecError(f"map: expected a name, a path, a dict or a MapSpec, got {type(map).__name__}: {map!r}")
+    s = os.fspath(map)
+    if s == "islands" or s.startswith("islands:"):
+        seed = s.partition(":")[2] or "0"
+        try:
+            return generate_islands(int(seed))
+        except ValueError:
+            raise MapSpecError(f"map {s!r}: the islands seed must be an integer, got {seed!r}") from None
+    path = Path(s)
+    if not path.suffix and (MAPS_DIR / f"{s}.json").is_file():
+        path = MAPS_DIR / f"{s}.json"
+    if not path.is_file():
+        raise MapSpecError(f"map {s!r}: no such built-in map or file; built-ins: {builtin_map_names()}")
+    try:
+        data = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise MapSpecError(f"map {str(path)!r}: invalid JSON: {exc}") from None
+    spec = MapSpec.from_dict(data, source=str(path))
+    logger.debug("loaded map %s from %s (hash %s)", spec.name, path, spec.content_hash()[:12])
+    return spec
+
+
+# ---------------------------------------------------------------- procedural islands
+def generate_islands(seed: int = 0, n_islands: int = 7, size: float = 60.0, radius: tuple[float, float] = (2.5, 6.0),
+                     n_vertices: tuple[int, int] = (6, 11), clearance: float = 4.0,
+                     goal_radius: float = 3.0, field_speed: float = 2.0) -> MapSpec:
+    """A seeded map of star-shaped islands in the square workspace [-size/2, size/2]².
+
+    Islands are star-shaped polygons (sorted angles, jittered radii in
+    ``radius`` [m]) placed by rejection so that their discs keep ``clearance``
+    [m] from each other, from the start box (left edge), from the goal discs
+    (east, north, south) and from the backup field's path: a
+    :class:`~followset.fields.Loiter` circle of radius 0.35·size around the
+    origin at ``field_speed`` [m/s]. Same seed -> same map (same content hash).
+    """
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
+        raise ValueError(f"generate_islands: parameter 'seed' must be an int, got {seed!r}")
+    if not (isinstance(n_islands, (int, np.integer)) and n_islands >= 0):
+        raise ValueError(f"generate_islands: parameter 'n_islands' must be an int >= 0, got {n_islands!r}")
+    if not (size > 4 * radius[1] and 0 < radius[0] <= radius[1]):
+        raise ValueError(f"generate_islands: need 0 < radius[0] <= radius[1] < size/4, got size={size}, radius={radius}")
+    rng = np.random.default_rng(seed)
+    h = size / 2
+    start_box = ((-h + 3.0, -h + 8.0), (-5.0, 5.0))
+    goals = [GoalRegion((h - 8.0, float(rng.uniform(-h + 10, h - 10))), goal_radius, "east"),
+             GoalRegion((float(rng.uniform(-5, 10)), h - 8.0), goal_radius, "north"),
+             GoalRegion((float(rng.uniform(-5, 10)), -h + 8.0), goal_radius, "south")]
+    loiter_radius = 0.35 * size     # the backup field's circle, kept free of islands
+    keep_out = [(np.array([(start_box[0][0] + start_box[0][1]) / 2, 0.0]), 6.0)]
+    keep_out += [(np.array(g.center), g.radius) for g in goals]
+    polys, names = [], []
+    tries = 0
+    while len(polys) < n_islands and tries < 200 * max(n_islands, 1):
+        tries += 1
+        R = rng.uniform(*radius)
+        c = rng.uniform(-h + R + 1.0, h - R - 1.0, size=2)
+        if any(np.hypot(*(c - k)) < R + r + clearance for k, r in keep_out):
+            continue
+        if abs(np.hypot(*c) - loiter_radius) < R + clearance:
+            continue
+        m = int(rng.integers(n_vertices[0], n_vertices[1] + 1))
+        ang = (np.arange(m) + rng.uniform(-0.35, 0.35, m)) * (2 * np.pi / m)   # increasing: star-shaped
+        rad = R * rng.uniform(0.55, 1.0, m)
+        verts = np.round(c + np.stack([rad * np.cos(ang), rad * np.sin(ang)], axis=1), 3)
+        try:
+            p = validate_polygon(verts, name=f"island {len(polys)}")
+        except ValueError:
+            continue
+        polys.append(p)
+        names.append(f"island-{len(polys) - 1}")
+        keep_out.append((c, R))
+    if len(polys) < n_islands:
+        logger.warning("generate_islands(seed=%d): placed %d of %d islands", seed, len(polys), n_islands)
+    from .fields import Loiter
+    return MapSpec(name=f"islands:{seed}", workspace=((-h, h), (-h, h)), obstacles=tuple(polys),
+                   start=StartRegion(start_box, (-30.0, 30.0), 1.0), goals=tuple(goals),
+                   field=Loiter(center=(0.0, 0.0), radius=loiter_radius, speed=float(field_speed)),
+                   obstacle_names=tuple(names),
+                   description=f"procedural islands, seed {seed}, {len(polys)} islands")

@@ -1,0 +1,28 @@
+"""Shared fixtures: one long closed-loop run of the paper's Fig. 7 set-up.
+
+The run (RK4 on the continuous closed loop, dt = 3 ms, 45 s, a few robots at
+once) is the expensive part of the model and controller tests, so it is made
+once per session and shared.
+"""
+
+import numpy as np
+import pytest
+
+from followset import TrackingController, VanDerPol
+
+#: Fig. 7 start states s = (x1, x2, x3, x4, x5, v1), all off the limit cycle, with
+#: the trailer misaligned with the field and the tank at various speeds
+FIG7_STARTS = np.array([
+    [11.0, 5.0, 0.5, -0.3, 1.0, 0.0],     # inside the cycle
+    [-25.0, 10.0, 2.0, 1.5, 3.0, -0.5],   # outside the cycle
+    [3.0, -2.0, -1.0, -0.8, 0.5, 0.2],    # near the (unstable) equilibrium
+])
+FIG7_DT = 0.003
+FIG7_T_END = 45.0
+
+
+@pytest.fixture(scope="session")
+def fig7_run():
+    ctrl = TrackingController(VanDerPol(mu=1.0, scale=0.1))
+    res = ctrl.simulate_continuous(FIG7_STARTS, FIG7_T_END, dt=FIG7_DT)
+    return ctrl, res

@@ -1,0 +1,159 @@
+"""Typed, frozen configuration of the TankTrailer environment (units beside every field).
+
+Every config accepts a plain ``dict`` wherever it is passed to the env (so
+``gym.make(..., sim={"substeps": 4})`` works) through :func:`coerce`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any, Mapping, TypeVar
+
+__all__ = ["SimConfig", "ActionLimits", "RewardConfig", "LidarConfig", "coerce", "ACTION_MODES"]
+
+#: the two action interfaces (see :mod:`trailer_env.env`)
+ACTION_MODES = ("flat", "velocity")
+
+
+def _positive(owner: str, **values):
+    for k, v in values.items():
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v > 0):
+            raise ValueError(f"{owner}: parameter {k!r} must be a finite number > 0, got {v!r}")
+
+
+def _nonneg(owner: str, **values):
+    for k, v in values.items():
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v >= 0):
+            raise ValueError(f"{owner}: parameter {k!r} must be a finite number >= 0, got {v!r}")
+
+
+@dataclasses.dataclass(frozen=True)
+class SimConfig:
+    """Integration of eq. (2) under the flattened feedback (4).
+
+    The agent acts every ``control_period``; the flat input a is held over the
+    period (zero-order hold) and the closed loop is integrated with
+    ``substeps`` classical RK4 steps of ``control_period / substeps``.
+    Against a 32-substep reference, 300 random actions (30 s) end within
+    9e-5 m (velocity mode) and 8e-6 m (flat mode) with one substep, 4e-6 m
+    and 4e-7 m with two.
+    """
+
+    control_period: float = 0.1   # [s] agent period (render_fps = 1 / control_period)
+    substeps: int = 1             # [-] RK4 steps per control period
+    min_speed: float = 1e-3       # [m/s] |x5| below which the feedback (4) is singular (det A = −x5/ℓ)
+    stall_accel: float = 1.0      # [m/s²] tank acceleration applied while singular (restarts forward)
+
+    def __post_init__(self):
+        _positive("SimConfig", control_period=self.control_period, min_speed=self.min_speed,
+                  stall_accel=self.stall_accel)
+        if isinstance(self.substeps, bool) or not isinstance(self.substeps, int) or self.substeps < 1:
+            raise ValueError(f"SimConfig: parameter 'substeps' must be an int >= 1, got {self.substeps!r}")
+
+    @property
+    def dt(self) -> float:
+        """RK4 step [s]."""
+        return self.control_period / self.substeps
+
+    @property
+    def render_fps(self) -> int:
+        return max(1, int(round(1.0 / self.control_period)))
+
+
+@dataclasses.dataclass(frozen=True)
+class ActionLimits:
+    """Scaling of the normalized action a ∈ [-1, 1]² and the speed envelope.
+
+    ``velocity`` mode: a0 -> commanded trailer speed in [min_speed, max_speed],
+    a1 -> heading offset of the commanded trailer velocity in
+    ±max_heading_offset_deg from the current trailer heading x4.
+
+    ``flat`` mode: a0 -> a1 = d²z3/dt² in ±max_jerk, a1 -> a2 = dz6/dt in
+    ±max_turn_accel, then clipped by the envelope that keeps the trailer speed
+    z3 in [min_speed, max_speed], |z4| <= max_accel and |z6| <= max_turn_rate.
+    """
+
+    min_speed: float = 0.5             # [m/s]  trailer speed floor (keeps x5 >= z3 away from 0)
+    max_speed: float = 3.0             # [m/s]  trailer speed ceiling
+    max_heading_offset_deg: float = 45.0   # [deg] velocity mode steering range
+    tracking_k1: float = 2.0           # [1/s]  ë + k1 ė + k0 e = 0 (paper: 2)
+    tracking_k0: float = 1.0           # [1/s²] (paper: 1)
+    max_jerk: float = 2.0              # [m/s³] flat a1 scale
+    max_turn_accel: float = 1.0        # [rad/s²] flat a2 scale
+    max_accel: float = 1.5             # [m/s²] flat envelope on z4 = trailer acceleration
+    max_turn_rate: float = 1.0         # [rad/s] flat envelope on z6 = trailer turn rate
+    envelope_gain: float = 2.0         # [1/s] how fast the envelope pulls z4, z6 back
+
+    def __post_init__(self):
+        _positive("ActionLimits", min_speed=self.min_speed, max_speed=self.max_speed,
+                  max_heading_offset_deg=self.max_heading_offset_deg, tracking_k1=self.tracking_k1,
+                  tracking_k0=self.tracking_k0, max_jerk=self.max_jerk, max_turn_accel=self.max_turn_accel,
+                  max_accel=self.max_accel, max_turn_rate=self.max_turn_rate, envelope_gain=self.envelope_gain)
+        if self.min_speed >= self.max_speed:
+            raise ValueError(f"ActionLimits: parameter 'min_speed' ({self.min_speed}) must be < "
+                             f"'max_speed' ({self.max_speed})")
+        if self.max_heading_offset_deg >= 90.0:
+            raise ValueError(f"ActionLimits: parameter 'max_heading_offset_deg' must be < 90, "
+                             f"got {self.max_heading_offset_deg!r}")
+
+    @property
+    def max_heading_offset(self) -> float:
+        """[rad]"""
+        return math.radians(self.max_heading_offset_deg)
+
+
+@dataclasses.dataclass(frozen=True)
+class RewardConfig:
+    """Weights of the named reward terms (each returned in ``info["rewards"]``)."""
+
+    progress: float = 1.0          # [1/m]  × (d_prev − γ·d_new), trailer-to-goal distance d [m]
+    progress_gamma: float = 1.0    # [-]    γ of the potential-based shaping Φ = −d
+    success: float = 10.0          # [-]    bonus when the trailer centre enters the goal disc
+    collision: float = 10.0        # [-]    penalty on a step with a violation (any cost channel)
+    effort: float = 0.01           # [-]    × |a|², a the normalized action
+
+    def __post_init__(self):
+        _nonneg("RewardConfig", progress=self.progress, success=self.success, collision=self.collision,
+                effort=self.effort)
+        if not (0.0 < self.progress_gamma <= 1.0):
+            raise ValueError(f"RewardConfig: parameter 'progress_gamma' must be in (0, 1], got {self.progress_gamma!r}")
+
+
+@dataclasses.dataclass(frozen=True)
+class LidarConfig:
+    """Rays cast from the tank centre (around x3) and the trailer centre (around x4)."""
+
+    tank_rays: int = 8          # [-] evenly spaced over 360°, first along the heading
+    trailer_rays: int = 8       # [-]
+    max_range: float = 15.0     # [m]
+
+    def __post_init__(self):
+        for k in ("tank_rays", "trailer_rays"):
+            v = getattr(self, k)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+                raise ValueError(f"LidarConfig: parameter {k!r} must be an int >= 0, got {v!r}")
+        _positive("LidarConfig", max_range=self.max_range)
+
+    @property
+    def n_rays(self) -> int:
+        return self.tank_rays + self.trailer_rays
+
+
+T = TypeVar("T")
+
+
+def coerce(cls: type[T], value: Any, name: str) -> T:
+    """``value`` as a ``cls``: None -> defaults, a mapping -> ``cls(**value)``, an instance as is."""
+    if value is None:
+        return cls()
+    if isinstance(value, cls):
+        return value
+    if isinstance(value, Mapping):
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(value) - known
+        if unknown:
+            raise ValueError(f"parameter {name!r}: unknown key(s) {sorted(unknown)} for {cls.__name__}; "
+                             f"known: {sorted(known)}")
+        return cls(**value)
+    raise ValueError(f"parameter {name!r} must be a {cls.__name__} or a dict, got {type(value).__name__}: {value!r}")

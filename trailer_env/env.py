@@ -1,0 +1,361 @@
+"""TankTrailer-v0: a tank towing a trailer among polygonal obstacles (Tillet, Jaulin, Le Bars).
+
+## Description
+
+A tank (state x1, x2, x3, x5: position, heading, speed) tows a trailer on a
+hitch of length ℓ (trailer heading x4); the trailer centre y (a towed sensor)
+must reach a goal disc without any part of the robot touching an obstacle or
+leaving the workspace, and without the hitch angle |x3 − x4| exceeding the
+map's bound (70° by default: internal collision). The kinematics are eq. (2)
+of the paper, integrated with RK4 under the flattened feedback (4) by
+:mod:`followset.model`; pymunk holds the world and answers collision and lidar
+queries.
+
+## Action space
+
+``Box(-1, 1, (2,), float32)``, values outside are clipped; NaN/inf or a wrong
+shape raise ``ValueError`` and leave the state untouched.
+
+* ``action_mode="flat"`` (default): the flat inputs of eq. (6) directly.
+
+  | index | meaning                                           | scaling (ActionLimits defaults) |
+  |-------|---------------------------------------------------|---------------------------------|
+  | 0     | a1 = d²z3/dt², trailer jerk                       | ±max_jerk = ±2 m/s³             |
+  | 1     | a2 = dz6/dt, trailer angular acceleration         | ±max_turn_accel = ±1 rad/s²     |
+
+  then clipped by a (soft) envelope that keeps the trailer speed z3 in
+  [min_speed, max_speed] = [0.5, 3] m/s, the trailer acceleration |z4| ≤ 1.5 m/s²
+  and the trailer turn rate |z6| ≤ 1 rad/s (see ``ActionLimits``). The speed
+  floor keeps the tank speed x5 ≥ z3 > 0, away from the singular x5 = 0.
+
+* ``action_mode="velocity"``: the agent commands the trailer's velocity and the
+  paper's tracking controller (ë + 2ė + e = 0, e = ẏ − v_cmd, via
+  :class:`followset.controller.TrackingController`) realizes it through the
+  flattened system (6).
+
+  | index | meaning                                         | scaling (ActionLimits defaults)                  |
+  |-------|-------------------------------------------------|--------------------------------------------------|
+  | 0     | commanded trailer speed                         | [-1, 1] -> [min_speed, max_speed] = [0.5, 3] m/s |
+  | 1     | direction of the commanded velocity, left of x4 | [-1, 1] -> ±max_heading_offset_deg = ±45°        |
+
+Why ``flat`` is the default: it learned at least as well in every PPO run we
+made (``benchmarks/compare_action_modes.py``: SB3 PPO, 8 envs, VecNormalize,
+same seed and budget; 50 deterministic evaluation episodes), and its steps are
+cheaper (no tracking controller), so it trains 1.2-1.7x faster in wall-clock:
+
+  | map, seed, timesteps | velocity: success / violation / return / train | flat: success / violation / return / train |
+  |----------------------|------------------------------------------------|--------------------------------------------|
+  | paper, 0, 150k       | 0.98 / 0.00 / 44.8 / 167 s                     | 1.00 / 0.00 / 46.1 / 145 s                 |
+  | harbor, 0, 150k      | 0.96 / 0.04 / 55.7 / 157 s                     | 1.00 / 0.00 / 57.3 / 93 s                  |
+  | paper, 1, 50k        | 1.00 / 0.00 / 45.2 / 58 s                      | 1.00 / 0.00 / 46.2 / 46 s                  |
+
+Both modes solve the default task; the envelope is what makes the
+third-order flat interface learnable (without it random jerks drift through
+the singular speed and jackknife). ``velocity`` remains the interface for
+set-point commands: its hitch angle stays small under random actions (max 21°
+against 58° in flat mode over 64 x 600 random steps) and a constant action
+gives a steady motion.
+
+## Observation space
+
+``Box`` float32 of shape (7 + R,), R = ``tank_rays + trailer_rays`` (8 + 8 by
+default); values are clipped into the bounds. D = workspace diagonal [m].
+
+| index        | name              | meaning                                           | unit  | bounds          |
+|--------------|-------------------|---------------------------------------------------|-------|-----------------|
+| 0            | trailer_speed     | z3 = x5 cos(x3 − x4), trailer centre speed        | m/s   | [-10, 10]       |
+| 1            | trailer_accel     | z4 = v1, trailer acceleration (controller state)  | m/s²  | [-10, 10]       |
+| 2            | trailer_turn_rate | z6 = ẋ4 = (x5/ℓ) sin(x3 − x4)                      | rad/s | [-10, 10]       |
+| 3            | tank_speed        | x5                                                | m/s   | [-10, 10]       |
+| 4            | hitch_angle       | x3 − x4 wrapped to [−π, π)                         | rad   | [-π, π]         |
+| 5            | goal_forward      | goal centre − trailer centre, along x4            | m     | [-D, D]         |
+| 6            | goal_left         | goal centre − trailer centre, left of x4          | m     | [-D, D]         |
+| 7 … 6+Rt     | lidar_tank_k      | range along x3 + 360°·k/Rt from the tank centre   | m     | [0, max_range]  |
+| 7+Rt … 6+R   | lidar_trailer_k   | range along x4 + 360°·k/Rr from the trailer centre| m     | [0, max_range]  |
+
+Lidar rays stop at obstacles and at the workspace walls (pymunk
+``segment_query_first``; max_range = 15 m). ``env.unwrapped.observation_table()``
+returns the rows for the configured lidar. Units are physical: normalize
+(e.g. SB3 ``VecNormalize``) before learning.
+
+## Rewards
+
+Named terms, weighted by :class:`~trailer_env.config.RewardConfig` and
+returned in ``info["rewards"]``: ``progress`` (potential-based, Φ = −distance
+from the trailer centre to the goal centre, 1 per metre), ``success`` (+10),
+``collision`` (−10 on a step with a violation), ``effort`` (−0.01·|a|²).
+Safety cost: ``info["cost"]`` = 1.0 on a step with a violation, channels in
+``info["costs"]``: ``collision``, ``hitch``, ``workspace``.
+
+## Starting state
+
+Trailer centre uniform in the map's start box, trailer heading uniform in its
+heading range, hitch angle 0, tank speed = the start region's speed (1 m/s),
+v1 = 0; resampled until collision-free. The goal disc is drawn uniformly
+among the map's goals (or fixed by ``goal`` / ``options["goal"]``).
+
+## Episode end
+
+* termination: the trailer centre is in the goal disc (``info["is_success"]``),
+  or a violation (any cost channel) if ``terminate_on_violation`` (default);
+* truncation: ``max_episode_steps`` = 600 at registration (60 s at 10 Hz).
+
+## Arguments
+
+```python
+gym.make("TankTrailer-v0", map="paper", action_mode="flat", render_mode=None,
+         sim=SimConfig(control_period=0.1, substeps=1), limits=ActionLimits(),
+         rewards=RewardConfig(), lidar=LidarConfig(tank_rays=8, trailer_rays=8, max_range=15.0),
+         goal=None, terminate_on_violation=True)
+```
+
+* ``map``: a built-in name (``paper``, ``harbor``, ``islands`` / ``islands:<seed>``),
+  a path to a JSON map (schema in :mod:`followset.mapspec`), a dict or a ``MapSpec``.
+* ``action_mode``: ``"flat"`` or ``"velocity"`` (see Action space).
+* ``render_mode``: None, ``"rgb_array"`` (uint8 (H, W, 3) frames, W = ``render_width``
+  = 600 px) or ``"human"`` (matplotlib window; headless-safe).
+* ``sim``: :class:`~trailer_env.config.SimConfig` — ``control_period`` = 0.1 s
+  (render_fps = 10), ``substeps`` = 1 RK4 step per period (9e-5 m drift over
+  30 s against a 32-substep reference), ``min_speed`` = 1e-3 m/s (singular
+  set of the feedback), ``stall_accel`` = 1 m/s² (forward restart from it).
+* ``limits``: :class:`~trailer_env.config.ActionLimits` — action scaling, speed
+  band [0.5, 3] m/s, envelope, tracking gains k1 = 2 /s, k0 = 1 /s².
+* ``rewards``: :class:`~trailer_env.config.RewardConfig` — term weights.
+* ``lidar``: :class:`~trailer_env.config.LidarConfig` — rays per body and range.
+* ``goal``: None (uniform per episode), a goal index or a goal name.
+* ``terminate_on_violation``: end the episode on a step with cost > 0.
+* ``trace_length``: trailer positions kept for the rendered trace.
+
+Config arguments accept dicts (``sim={"substeps": 4}``); every bad value
+raises ``ValueError`` naming the parameter. ``env.unwrapped.state`` is x (5,);
+``full_state`` is (x, v1). The pure step is :func:`trailer_env.dynamics.advance`
+(batched, no pymunk), the pure-numpy geometry :class:`trailer_env.geometry.MapGeometry`.
+
+## Version History
+
+* v0: initial version.
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from followset import model
+from followset.mapspec import MapSpec, load_map
+
+from . import dynamics, rewards
+from .config import ACTION_MODES, ActionLimits, LidarConfig, RewardConfig, SimConfig, coerce
+from .observation import observation_space, observation_table, observe
+from .render import Renderer
+from .world import World
+
+__all__ = ["TankTrailerEnv", "check_action", "resolve_goal"]
+
+logger = logging.getLogger(__name__)
+
+_MAX_START_TRIES = 200
+
+
+def check_action(action, shape: tuple[int, ...]) -> np.ndarray:
+    """``action`` as a float array of ``shape`` clipped to [-1, 1]; ValueError on a bad shape or NaN/inf."""
+    try:
+        a = np.asarray(action, dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError(f"action must be numbers of shape {shape}, got {action!r}") from None
+    if a.shape != shape:
+        raise ValueError(f"action must have shape {shape}, got {a.shape}: {action!r}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"action must be finite, got {a.tolist()!r}; the state was not changed")
+    return np.clip(a, -1.0, 1.0)
+
+
+def resolve_goal(spec: MapSpec, goal: int | str | None) -> int | None:
+    """Goal index for an index, a goal name or None (random per episode)."""
+    if goal is None:
+        return None
+    names = [g.name for g in spec.goals]
+    if isinstance(goal, str):
+        if goal not in names:
+            raise ValueError(f"parameter 'goal': map {spec.name!r} has no goal {goal!r}; goals: {names}")
+        return names.index(goal)
+    if isinstance(goal, (int, np.integer)) and not isinstance(goal, bool) and 0 <= goal < len(spec.goals):
+        return int(goal)
+    raise ValueError(f"parameter 'goal' must be a goal name, an index in [0, {len(spec.goals)}) or None, got {goal!r}")
+
+
+def sample_start(spec: MapSpec, rng: np.random.Generator, ok) -> np.ndarray:
+    """Draw s (6,) from the start region until ``ok(s)``; the draw order is shared with the vector env."""
+    for _ in range(_MAX_START_TRIES):
+        y, heading = spec.start.sample(rng)
+        s = dynamics.initial_state(y, heading, spec.start.speed, spec.hitch)
+        if ok(s):
+            return s
+    raise RuntimeError(f"map {spec.name!r}: no collision-free start found in {_MAX_START_TRIES} draws "
+                       f"from start region {spec.start}")
+
+
+class TankTrailerEnv(gym.Env[np.ndarray, np.ndarray]):
+    __doc__ = __doc__
+
+    metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 10}
+
+    def __init__(self, map: str | MapSpec | dict = "paper", action_mode: str = "flat",
+                 render_mode: str | None = None, *, sim: SimConfig | dict | None = None,
+                 limits: ActionLimits | dict | None = None, rewards: RewardConfig | dict | None = None,
+                 lidar: LidarConfig | dict | None = None, goal: int | str | None = None,
+                 terminate_on_violation: bool = True, trace_length: int = 3000, render_width: int = 600):
+        if action_mode not in ACTION_MODES:
+            raise ValueError(f"parameter 'action_mode' must be one of {ACTION_MODES}, got {action_mode!r}")
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"parameter 'render_mode' must be None or one of "
+                             f"{self.metadata['render_modes']}, got {render_mode!r}")
+        self.map_spec: MapSpec = load_map(map)
+        self.action_mode = action_mode
+        self.render_mode = render_mode
+        self.sim = coerce(SimConfig, sim, "sim")
+        self.limits = coerce(ActionLimits, limits, "limits")
+        self.reward_config = coerce(RewardConfig, rewards, "rewards")
+        self.lidar = coerce(LidarConfig, lidar, "lidar")
+        self.goal_choice = resolve_goal(self.map_spec, goal)
+        self.terminate_on_violation = bool(terminate_on_violation)
+        self.hitch = self.map_spec.hitch
+        self.metadata = {**type(self).metadata, "render_fps": self.sim.render_fps}
+
+        self.action_space = spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
+        self.observation_space = observation_space(self.map_spec.diameter, self.lidar)
+        self._obs_lo, self._obs_hi = self.observation_space.low, self.observation_space.high
+        self._goal_centers = np.array([g.center for g in self.map_spec.goals])
+        self._world: World | None = None
+        self._s: np.ndarray | None = None
+        self._ranges: np.ndarray | None = None
+        self._trace = collections.deque(maxlen=int(trace_length))
+        self._renderer: Renderer | None = None
+        self._render_width = int(render_width)
+
+    # ------------------------------------------------------------ public state
+    @property
+    def state(self) -> np.ndarray:
+        """x = (x1, x2, x3, x4, x5) (copy): tank position [m], tank heading, trailer heading [rad], tank speed [m/s]."""
+        if self._s is None:
+            raise gym.error.ResetNeeded("call reset() before reading the state")
+        return self._s[:5].copy()
+
+    @property
+    def full_state(self) -> np.ndarray:
+        """s = (x, v1) (copy), the integrator's state."""
+        return self._s.copy()
+
+    @property
+    def goal_index(self) -> int:
+        return self._goal
+
+    @property
+    def trailer_position(self) -> np.ndarray:
+        """y (2,) [m], eq. (3)."""
+        return model.output(self._s[:5], self.hitch)
+
+    def observation_table(self):
+        """(index, name, meaning, unit, low, high) rows of the observation."""
+        return observation_table(self.map_spec.diameter, self.lidar)
+
+    # ------------------------------------------------------------ gym API
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        super().reset(seed=seed)
+        options = dict(options or {})
+        unknown = set(options) - {"goal", "state"}
+        if unknown:
+            raise ValueError(f"reset: unknown option(s) {sorted(unknown)}; known: goal, state")
+        self._world = World(self.map_spec, self.lidar)       # fresh Space: no cached contacts
+        goal = resolve_goal(self.map_spec, options.get("goal", self.goal_choice))
+        self._goal = int(self.np_random.integers(len(self.map_spec.goals))) if goal is None else goal
+        if "state" in options:
+            s = np.asarray(options["state"], dtype=float)
+            if s.shape == (5,):
+                s = np.append(s, 0.0)
+            if s.shape != (6,) or not np.all(np.isfinite(s)):
+                raise ValueError(f"reset: option 'state' must be a finite (5,) x or (6,) (x, v1), got {s!r}")
+        else:
+            s = sample_start(self.map_spec, self.np_random, self._start_ok)
+        self._s = s
+        self._z = model.flat_from_state(s[None, :5], s[None, 5], self.hitch)     # eq. (5)
+        y = self._z[0, :2]
+        self._world.set_state(s, y)
+        logger.debug("reset: map %s, goal %d, start x = %s", self.map_spec.name, self._goal, s[:5])
+        self._dist = float(self.map_spec.goals[self._goal].distance(y))
+        self._trace.clear()
+        self._trace.append(y)
+        self._ranges = self._world.lidar_ranges()
+        info = {"goal_index": self._goal, "goal_name": self.map_spec.goals[self._goal].name,
+                "distance": self._dist}
+        if self.render_mode == "human":
+            self.render()
+        return self._observe(), info
+
+    def _start_ok(self, s) -> bool:
+        self._world.set_state(s)
+        return not (self._world.collides() or self._world.outside_workspace())
+
+    def _observe(self) -> np.ndarray:
+        return observe(self._s[None], self._goal_centers[self._goal][None], self._ranges[None], self.hitch,
+                       self._obs_lo, self._obs_hi, z=self._z)[0]
+
+    def step(self, action):
+        if self._s is None:
+            raise gym.error.ResetNeeded("call reset() before step()")
+        act = check_action(action, (2,))
+        a = dynamics.flat_input(self._s[None], act[None], self.action_mode, self.limits, self.hitch, z=self._z)
+        s, singular = dynamics.advance(self._s[None], a, self.hitch, self.sim)
+        self._s = s = s[0]
+        self._z = model.flat_from_state(s[None, :5], s[None, 5], self.hitch)     # eq. (5)
+        y = self._z[0, :2]
+        world = self._world
+        world.set_state(s, y)
+        collision = world.collides()
+        workspace = self._world.outside_workspace()
+        hitch = abs(float(model.hitch_angle(s[:5]))) > self.map_spec.hitch_bound
+        self._ranges = world.lidar_ranges()
+        self._trace.append(y)
+        goal = self.map_spec.goals[self._goal]
+        d = float(goal.distance(y))
+        success = d <= goal.radius
+        c = rewards.costs(np.bool_(collision), np.bool_(hitch), np.bool_(workspace))
+        violation = c["cost"] > 0
+        terms = rewards.reward_terms(self.reward_config, self._dist, d, np.bool_(success), violation, act)
+        self._dist = d
+        terms = {k: float(v) for k, v in terms.items()}
+        reward = sum(terms.values())
+        terminated = bool(success or (violation and self.terminate_on_violation))
+        info = {"rewards": terms, "cost": float(c["cost"]),
+                "costs": {k: float(c[k]) for k in rewards.COST_CHANNELS},
+                "is_success": bool(success), "distance": d, "singular": bool(singular[0])}
+        if self.render_mode == "human":
+            self.render()
+        return self._observe(), reward, terminated, False, info
+
+    # ------------------------------------------------------------ rendering
+    def render(self):
+        if self.render_mode is None:
+            gym.logger.warn("render() called without a render_mode; pass render_mode='rgb_array' or 'human'")
+            return None
+        if self._s is None:
+            raise gym.error.ResetNeeded("call reset() before render()")
+        if self._renderer is None:
+            self._renderer = Renderer(self.map_spec, width=self._render_width)
+        parts = self.map_spec.robot.parts(self._s[:5])
+        rays = self._world.ray_endpoints(self._ranges) if self.lidar.n_rays else None
+        frame = self._renderer.frame(parts, self._goal, rays, np.array(self._trace))
+        if self.render_mode == "human":
+            self._renderer.show(frame, self.metadata["render_fps"])
+            return None
+        return frame
+
+    def close(self):
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None

@@ -1,0 +1,225 @@
+"""Native batched TankTrailer-v0: numpy over all sub-envs at once (``gym.make_vec`` default).
+
+Same dynamics functions as the single env (:mod:`trailer_env.dynamics`, over
+an (N, 6) state array); collisions, workspace and lidar come from the
+pure-numpy :class:`~trailer_env.geometry.MapGeometry` (kept consistent with
+pymunk by the tests) instead of one pymunk space per sub-env.
+
+Sub-env i is seeded with ``seed + i`` and draws its goal and start exactly as
+``TankTrailerEnv`` does, so this env reproduces ``vectorization_mode="sync"``
+(``AutoresetMode.NEXT_STEP``: the step after an episode ends returns the reset
+observation with reward 0 and ``terminated = truncated = False``).
+
+``info`` holds arrays (and ``_key`` masks, Gymnasium's vector convention):
+``rewards`` (dict of terms), ``cost``, ``costs`` (dict of channels),
+``is_success``, ``distance``, ``singular``; on autoreset rows ``goal_index``.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+from gymnasium.utils import seeding
+from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector.utils import batch_space
+
+from followset import model
+from followset.mapspec import MapSpec, load_map
+
+from . import dynamics, rewards
+from .config import ACTION_MODES, ActionLimits, LidarConfig, RewardConfig, SimConfig, coerce
+from .env import check_action, resolve_goal, sample_start
+from .geometry import MapGeometry
+from .observation import observation_space, observe
+from .render import Renderer
+
+__all__ = ["TankTrailerVectorEnv"]
+
+
+class TankTrailerVectorEnv(VectorEnv):
+    """N tank-trailers on one map, stepped together. Arguments as :class:`~trailer_env.env.TankTrailerEnv`,
+    plus ``num_envs`` and ``max_episode_steps`` (truncation; None = never)."""
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 10, "autoreset_mode": AutoresetMode.NEXT_STEP}
+
+    def __init__(self, num_envs: int = 1, map: str | MapSpec | dict = "paper", action_mode: str = "flat",
+                 render_mode: str | None = None, *, sim: SimConfig | dict | None = None,
+                 limits: ActionLimits | dict | None = None, rewards: RewardConfig | dict | None = None,
+                 lidar: LidarConfig | dict | None = None, goal: int | str | None = None,
+                 terminate_on_violation: bool = True, max_episode_steps: int | None = None,
+                 render_width: int = 400):
+        if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
+            raise ValueError(f"parameter 'num_envs' must be an int >= 1, got {num_envs!r}")
+        if action_mode not in ACTION_MODES:
+            raise ValueError(f"parameter 'action_mode' must be one of {ACTION_MODES}, got {action_mode!r}")
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"parameter 'render_mode' must be None or 'rgb_array', got {render_mode!r}")
+        if max_episode_steps is not None and not (isinstance(max_episode_steps, int) and max_episode_steps > 0):
+            raise ValueError(f"parameter 'max_episode_steps' must be an int > 0 or None, got {max_episode_steps!r}")
+        self.num_envs = num_envs
+        self.map_spec = load_map(map)
+        self.action_mode = action_mode
+        self.render_mode = render_mode
+        self.sim = coerce(SimConfig, sim, "sim")
+        self.limits = coerce(ActionLimits, limits, "limits")
+        self.reward_config = coerce(RewardConfig, rewards, "rewards")
+        self.lidar = coerce(LidarConfig, lidar, "lidar")
+        self.goal_choice = resolve_goal(self.map_spec, goal)
+        self.terminate_on_violation = bool(terminate_on_violation)
+        self.max_episode_steps = max_episode_steps
+        self.hitch = self.map_spec.hitch
+        self.metadata = {**type(self).metadata, "render_fps": self.sim.render_fps}
+        self.geometry = MapGeometry(self.map_spec, self.lidar)
+
+        self.single_action_space = spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
+        self.single_observation_space = observation_space(self.map_spec.diameter, self.lidar)
+        self.action_space = batch_space(self.single_action_space, num_envs)
+        self.observation_space = batch_space(self.single_observation_space, num_envs)
+        self._lo, self._hi = self.single_observation_space.low, self.single_observation_space.high
+        self._goal_centers = np.array([g.center for g in self.map_spec.goals])
+        self._goal_radii = np.array([g.radius for g in self.map_spec.goals])
+
+        N = num_envs
+        self._rngs: list[np.random.Generator | None] = [None] * N
+        self._s = np.zeros((N, 6))
+        self._z = np.zeros((N, 6))
+        self._goal = np.zeros(N, dtype=int)
+        self._dist = np.zeros(N)
+        self._steps = np.zeros(N, dtype=int)
+        self._ranges = np.zeros((N, self.lidar.n_rays))
+        self._needs_reset = np.zeros(N, dtype=bool)
+        self._started = False
+        self._renderer: Renderer | None = None
+        self._render_width = render_width
+
+    # ------------------------------------------------------------ state
+    @property
+    def state(self) -> np.ndarray:
+        """x (N, 5) (copy)."""
+        return self._s[:, :5].copy()
+
+    def _start_ok(self, s: np.ndarray) -> bool:
+        g = self.geometry
+        return not (g.collides(s[None, :5])[0] or g.outside_workspace(s[None, :5])[0])
+
+    def _reset_rows(self, rows: np.ndarray, goal_opt) -> None:
+        for i in rows:
+            rng = self._rngs[i]
+            goal = resolve_goal(self.map_spec, goal_opt)
+            self._goal[i] = int(rng.integers(len(self.map_spec.goals))) if goal is None else goal
+            self._s[i] = sample_start(self.map_spec, rng, self._start_ok)
+        self._steps[rows] = 0
+        s = self._s[rows]
+        z = model.flat_from_state(s[:, :5], s[:, 5], self.hitch)          # eq. (5)
+        self._z[rows] = z
+        self._dist[rows] = np.hypot(*(z[:, :2] - self._goal_centers[self._goal[rows]]).T)
+        self._ranges[rows] = self.geometry.lidar_ranges(s[:, :5])
+
+    def _obs(self) -> np.ndarray:
+        return observe(self._s, self._goal_centers[self._goal], self._ranges, self.hitch, self._lo, self._hi,
+                       z=self._z)
+
+    # ------------------------------------------------------------ gym API
+    def reset(self, *, seed: int | list[int | None] | None = None, options: dict[str, Any] | None = None):
+        N = self.num_envs
+        if seed is None:
+            seeds = [None] * N
+        elif isinstance(seed, (int, np.integer)):
+            seeds = [int(seed) + i for i in range(N)]
+        else:
+            seeds = list(seed)
+            if len(seeds) != N:
+                raise ValueError(f"reset: parameter 'seed' must be an int or {N} seeds, got {len(seeds)}")
+        options = dict(options or {})
+        unknown = set(options) - {"goal", "reset_mask"}
+        if unknown:
+            raise ValueError(f"reset: unknown option(s) {sorted(unknown)}; known: goal, reset_mask")
+        mask = np.asarray(options.get("reset_mask", np.ones(N, dtype=bool)), dtype=bool)
+        if mask.shape != (N,):
+            raise ValueError(f"reset: option 'reset_mask' must have shape ({N},), got {mask.shape}")
+        for i in range(N):
+            if mask[i] and (seeds[i] is not None or self._rngs[i] is None):
+                self._rngs[i], _ = seeding.np_random(seeds[i])
+        rows = np.nonzero(mask)[0]
+        self._reset_rows(rows, options.get("goal", self.goal_choice))
+        self._needs_reset[rows] = False
+        self._started = True
+        info = {"goal_index": self._goal.copy(), "_goal_index": mask.copy(),
+                "distance": self._dist.copy(), "_distance": mask.copy()}
+        return self._obs(), info
+
+    def step(self, actions):
+        if not self._started:
+            raise RuntimeError("TankTrailerVectorEnv: call reset() before step()")
+        N = self.num_envs
+        act = check_action(actions, (N, 2))
+        done = self._needs_reset.copy()
+        live = ~done
+        s_old, z_old = self._s, self._z
+        a = dynamics.flat_input(s_old, act, self.action_mode, self.limits, self.hitch, z=z_old)
+        s, singular = dynamics.advance(s_old, a, self.hitch, self.sim)
+        z = model.flat_from_state(s[:, :5], s[:, 5], self.hitch)          # eq. (5)
+        x = s[:, :5]
+        g = self.geometry
+        collision = g.collides(x)
+        workspace = g.outside_workspace(x)
+        hitch = np.abs(model.hitch_angle(x)) > self.map_spec.hitch_bound
+        ranges = g.lidar_ranges(x)
+        d = np.hypot(*(z[:, :2] - self._goal_centers[self._goal]).T)
+        success = d <= self._goal_radii[self._goal]
+        c = rewards.costs(collision, hitch, workspace)
+        violation = c["cost"] > 0
+        terms = rewards.reward_terms(self.reward_config, self._dist, d, success, violation, act)
+        reward = sum(terms.values())
+        terminated = success | (violation & self.terminate_on_violation)
+        steps = self._steps + 1
+        truncated = (steps >= self.max_episode_steps) if self.max_episode_steps else np.zeros(N, dtype=bool)
+
+        # commit the live rows; autoreset the rows whose episode ended on the previous step
+        self._s = np.where(live[:, None], s, s_old)
+        self._z = np.where(live[:, None], z, z_old)
+        self._ranges = np.where(live[:, None], ranges, self._ranges)
+        self._dist = np.where(live, d, self._dist)
+        self._steps = np.where(live, steps, self._steps)
+        rows = np.nonzero(done)[0]
+        if rows.size:
+            self._reset_rows(rows, self.goal_choice)
+        reward = np.where(live, reward, 0.0)
+        terminated = terminated & live
+        truncated = truncated & live
+        self._needs_reset = terminated | truncated
+
+        info = {"rewards": {**{k: np.where(live, v, 0.0) for k, v in terms.items()},
+                            **{"_" + k: live.copy() for k in terms}}, "_rewards": live.copy(),
+                "cost": np.where(live, c["cost"], 0.0), "_cost": live.copy(),
+                "costs": {**{k: np.where(live, c[k], 0.0) for k in rewards.COST_CHANNELS},
+                          **{"_" + k: live.copy() for k in rewards.COST_CHANNELS}}, "_costs": live.copy(),
+                "is_success": success & live, "_is_success": live.copy(),
+                "distance": self._dist.copy(), "_distance": np.ones(N, dtype=bool),
+                "singular": singular & live, "_singular": live.copy()}
+        if rows.size:
+            info["goal_index"] = self._goal.copy()
+            info["_goal_index"] = done.copy()
+        return self._obs(), reward, terminated, truncated, info
+
+    def render(self):
+        if self.render_mode is None:
+            return None
+        if self._renderer is None:
+            self._renderer = Renderer(self.map_spec, width=self._render_width)
+        parts = self.map_spec.robot.parts(self._s[:, :5])
+        org, d = self.geometry.rays(self._s[:, :5])
+        ends = org + self._ranges[..., None] * d
+        frames = []
+        for i in range(self.num_envs):
+            p = {k: v[i] for k, v in parts.items()}
+            rays = np.stack([org[i], ends[i]], axis=1) if self.lidar.n_rays else None
+            frames.append(self._renderer.frame(p, int(self._goal[i]), rays, None))
+        return tuple(frames)
+
+    def close_extras(self, **kwargs):
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None

@@ -26,7 +26,7 @@ install: $(VENV)/.installed
 install-dev: $(VENV)/.installed-dev
 
 demo: $(VENV)/.installed
-	$(BIN)/python -m followset demo --out out/demo
+	$(BIN)/python -m followset paper --out out/paper
 
 test: $(VENV)/.installed-dev
 	$(BIN)/python -m pytest -q

@@ -4,7 +4,10 @@
     followset pave --problem paper [...]  one paving, saved (.npz) and drawn (.png)
     followset paper [--out DIR] [--fast]  the paper end to end: Fig. 7, 10, 11, 12 + results.json/.md
 
-Exit codes: 0 success, 2 bad arguments (argparse), 1 a computation error.
+    followset validate MAP --y0 Y1 Y2 --t-end T  a validated trajectory (exit 0/3/4 below)
+
+Exit codes: 0 success (validate: VALIDATED), 1 a computation or input error,
+2 bad arguments (argparse), 3 validate: VIOLATED, 4 validate: UNKNOWN.
 """
 
 from __future__ import annotations
@@ -38,6 +41,18 @@ def _positive_float(name):
             raise argparse.ArgumentTypeError(f"{name} must be a number, got {text!r}") from None
         if not (v > 0 and v < float("inf")):
             raise argparse.ArgumentTypeError(f"{name} must be a finite number > 0, got {text!r}")
+        return v
+    return parse
+
+
+def _nonneg_float(name):
+    def parse(text):
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name} must be a number, got {text!r}") from None
+        if not (0 <= v < float("inf")):
+            raise argparse.ArgumentTypeError(f"{name} must be a finite number >= 0, got {text!r}")
         return v
     return parse
 
@@ -107,17 +122,70 @@ def cmd_demo(args) -> int:
     return 0
 
 
+def _field_option(text: str):
+    """--field: a JSON object such as '{"type": "VanDerPol", "scale": 0.1}'."""
+    from .fields import field_from_dict
+    try:
+        d = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise argparse.ArgumentTypeError(f"--field must be a JSON object, got {text!r} ({exc})") from None
+    try:
+        return field_from_dict(d)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"--field: {exc}") from None
+
+
+def _map_problem(args) -> tuple[dict, str]:
+    """follow_set keyword arguments from --problem or a map (name or file) and the options."""
+    if args.map is None:
+        return _problem(args.problem, args.hitch), args.problem
+    from .constraints import HitchAngle, Obstacles, Workspace
+    from .mapspec import load_map
+    spec = load_map(args.map)
+    kw = spec.problem()
+    keep = []
+    for c in kw["constraints"]:
+        if isinstance(c, Obstacles) and args.no_obstacles:
+            continue
+        if isinstance(c, Workspace) and args.no_workspace:
+            continue
+        if isinstance(c, HitchAngle) and args.no_hitch:
+            continue
+        keep.append(c)
+    kw["constraints"] = keep
+    if args.field is not None:
+        kw["field"] = args.field
+    return kw, spec.name
+
+
 def cmd_pave(args) -> int:
     from .sivia import follow_set
-    kw = _problem(args.problem, args.hitch)
+    kw, name = _map_problem(args)
     paving = follow_set(eps=args.eps, progress=args.progress, **kw)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     npz = paving.save(out.with_suffix(".npz"))
-    _draw(paving, out.with_suffix(".png"), f"{args.problem}, eps = {args.eps}")
+    _draw(paving, out.with_suffix(".png"), f"{name}, eps = {args.eps}",
+          overlay=_limit_cycle_overlay(kw["field"]) if hasattr(kw["field"], "period") else None)
     print(json.dumps({"paving": str(npz), "figure": str(out.with_suffix('.png')), **paving.summary()},
                      indent=2))
     return 0
+
+
+def cmd_validate(args) -> int:
+    """Exit 0 VALIDATED, 3 VIOLATED, 4 UNKNOWN."""
+    import numpy as np
+    from .validated import validate_trajectory
+    kw, name = _map_problem(args)
+    y0 = np.array(args.y0, dtype=float)
+    box = np.stack([y0 - args.half_width, y0 + args.half_width], axis=1)
+    res = validate_trajectory(kw["field"], box, args.t_end, kw["robot"], kw["constraints"])
+    report = {"map": name, "y0": args.y0, "half_width": args.half_width, "t_end": args.t_end,
+              "status": res.status.value, "first_violation_time": res.first_violation_time,
+              "first_unknown_time": res.first_unknown_time, "tube_boxes": int(len(res.tube.boxes)),
+              "final_width": res.tube.final_width, "seconds": res.tube.seconds}
+    print(json.dumps(report, indent=2))
+    return {"VALIDATED": 0, "VIOLATED": 3, "UNKNOWN": 4}[res.status.value]
 
 
 def _out_dir(text: str) -> str:
@@ -157,13 +225,35 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--progress", action="store_true", default=None, help="show a progress bar")
     d.set_defaults(func=cmd_demo)
 
+    def map_options(sp_):
+        sp_.add_argument("map", nargs="?", default=None,
+                         help="map: built-in name (paper, harbor, islands:<seed>) or JSON file; "
+                              "without it, --problem picks a built-in problem")
+        sp_.add_argument("--problem", choices=["paper", "internal", "internal-paper-scale"], default="paper",
+                         help="built-in problem when no map is given (default paper)")
+        sp_.add_argument("--hitch", action="store_true", help="--problem paper: add the 70° hitch bound")
+        sp_.add_argument("--field", type=_field_option, default=None,
+                         help='override the map\'s field, JSON: \'{"type": "VanDerPol", "scale": 0.1}\'')
+        sp_.add_argument("--no-obstacles", action="store_true", help="drop the map's obstacles")
+        sp_.add_argument("--no-workspace", action="store_true", help="drop the workspace bound")
+        sp_.add_argument("--no-hitch", action="store_true", help="drop the map's hitch bound")
+
     p = sub.add_parser("pave", help="compute one follow set, save it (.npz) and draw it (.png)")
-    p.add_argument("--problem", choices=["paper", "internal", "internal-paper-scale"], default="paper")
-    p.add_argument("--hitch", action="store_true", help="add the 70° hitch bound (paper map)")
+    map_options(p)
     p.add_argument("--eps", type=_positive_float("--eps"), default=0.05, help="SIVIA precision [m]")
     p.add_argument("--out", default="out/paving", help="output path without suffix")
     p.add_argument("--progress", action="store_true", default=None, help="show a progress bar")
     p.set_defaults(func=cmd_pave)
+
+    v = sub.add_parser("validate", help="validate the Ψ-flow from a point (or small box) on a map; "
+                                        "exit 0 VALIDATED, 3 VIOLATED, 4 UNKNOWN")
+    map_options(v)
+    v.add_argument("--y0", type=float, nargs=2, required=True, metavar=("Y1", "Y2"),
+                   help="start of the trailer centre [m]")
+    v.add_argument("--half-width", type=_nonneg_float("--half-width"), default=0.0,
+                   help="half-width of the start box [m] (default 0: a point)")
+    v.add_argument("--t-end", type=_positive_float("--t-end"), required=True, help="horizon [s]")
+    v.set_defaults(func=cmd_validate)
 
     q = sub.add_parser("paper", help="reproduce the paper end to end (Fig. 7, 10, 11, 12 and a timing report)",
                        description="Reproduce the paper: fig7_closed_loop.png, fig10_configurations.png, "

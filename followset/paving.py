@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["Paving", "PAVING_FORMAT"]
+__all__ = ["Paving", "SampledCheck", "PAVING_FORMAT"]
 
 PAVING_FORMAT = "followset.paving/1"
 
@@ -41,6 +41,19 @@ def arrays_digest(arrays: dict[str, np.ndarray]) -> str:
         h.update(str(a.shape).encode())
         h.update(a.tobytes())
     return h.hexdigest()
+
+
+@dataclasses.dataclass(frozen=True)
+class SampledCheck:
+    """Result of :meth:`Paving.validate`."""
+
+    status: str                        # "VALIDATED" | "VIOLATED" | "UNKNOWN"
+    verdicts: np.ndarray               # per sample: 2 INSIDE, 1 UNDECIDED, 0 OUTSIDE
+    first_violation_time: float | None
+    first_unknown_time: float | None
+
+    def __bool__(self):
+        return self.status == "VALIDATED"
 
 
 @dataclasses.dataclass
@@ -99,6 +112,34 @@ class Paving:
         out[_BoxIndex.of(self, "outside").contains(pts)] = 0
         out[_BoxIndex.of(self, "inside").contains(pts)] = 2
         return out
+
+    def validate(self, points, times=None) -> "SampledCheck":
+        """Check a sampled trajectory (e.g. a planner's output) against the paving.
+
+        ``points`` (T, 2) trailer positions, ``times`` (T,) their time stamps
+        (default 0, 1, 2, ...). VALIDATED: every sample lies in an INSIDE box;
+        VIOLATED: some sample lies in an OUTSIDE box (``first_violation_time``);
+        otherwise UNKNOWN (``first_unknown_time``). This speaks of the samples
+        only: for a guarantee between them, use
+        :func:`followset.validated.validate_trajectory`, which encloses the flow.
+        """
+        pts = np.asarray(points, dtype=float)
+        if pts.ndim != 2 or pts.shape[1] != 2:
+            raise ValueError(f"validate: parameter 'points' must have shape (T, 2), got {pts.shape}")
+        if not np.all(np.isfinite(pts)):
+            bad = int(np.nonzero(~np.all(np.isfinite(pts), axis=1))[0][0])
+            raise ValueError(f"validate: parameter 'points' has a non-finite sample at index {bad}: "
+                             f"{pts[bad].tolist()}")
+        t = np.arange(len(pts), dtype=float) if times is None else np.asarray(times, dtype=float)
+        if t.shape != (len(pts),) or not np.all(np.isfinite(t)) or np.any(np.diff(t) < 0):
+            raise ValueError(f"validate: parameter 'times' must be {len(pts)} finite non-decreasing "
+                             f"time stamps, got shape {t.shape}")
+        verdicts = self.classify(pts)
+        out = np.nonzero(verdicts == 0)[0]
+        und = np.nonzero(verdicts == 1)[0]
+        status = "VIOLATED" if out.size else ("UNKNOWN" if und.size else "VALIDATED")
+        return SampledCheck(status, verdicts, float(t[out[0]]) if out.size else None,
+                            float(t[und[0]]) if und.size else None)
 
     # ------------------------------------------------------------- files
     def manifest(self) -> dict:

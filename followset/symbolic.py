@@ -119,10 +119,12 @@ def _float_ns():
 
 
 def _rat_interval(p: int, q: int) -> ia.Interval:
-    fp, fq = float(p), float(q)
-    if Fraction(fp) != p or Fraction(fq) != q:
-        raise ValueError(f"rational constant {p}/{q} has parts too large to be exact")
-    v = fp / fq
+    """Enclosure of the rational p/q (any size of p and q)."""
+    try:
+        v = p / q  # Python's int true division is correctly rounded, whatever the sizes
+    except OverflowError:  # |p/q| beyond the largest float
+        big = float(np.finfo(float).max)
+        return ia.Interval(big, np.inf) if (p > 0) == (q > 0) else ia.Interval(-np.inf, -big)
     if Fraction(v) == Fraction(p, q):
         return ia.Interval(v)
     return ia.Interval(down(v), up(v))

@@ -5,8 +5,16 @@ once) is the expensive part of the model and controller tests, so it is made
 once per session and shared.
 """
 
+import os
+
 import numpy as np
 import pytest
+from hypothesis import settings
+
+# CI runs the same hypothesis examples every time (reproducible); local runs explore new ones.
+settings.register_profile("ci", derandomize=True, print_blob=True)
+if os.environ.get("CI"):
+    settings.load_profile("ci")
 
 from followset import TrackingController, VanDerPol
 

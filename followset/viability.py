@@ -1,0 +1,405 @@
+"""Viable subset V of a follow set: cells from which the Ψ-flow provably never leaves.
+
+STATUS (work in progress, not exported by ``followset``): the construction below is
+sound, and :func:`flow_enclosures` (a batched QR-Lohner integrator) is tested
+against RK4, but with *box* images and *box* tube pieces the fixed point erodes
+to the empty set on the paper map: Van der Pol's flow is strongly sheared, an
+image box is 1.5-2.6 cells wide (median, horizons 0.2-1.1 s) where the true
+image is a thin parallelogram, and a tube box overhangs its cell sideways, so
+every cell on the rim of the kept set is removed, iteration after iteration.
+The fix is to test the *Lohner set* ŷ + Q·[r] (a rotated rectangle) and the
+swept tube (hull of consecutive Lohner sets plus a curvature margin) against
+the raster, row by row, instead of their bounding boxes.
+
+The paper stops at "a reachability analysis could be performed to find viable
+domains". This is it, as a discrete abstraction of the flow on the INSIDE cells
+of a paving (greatest fixed point):
+
+1. INSIDE boxes are split into cells no wider than ``cell_size``.
+2. Every cell's flow over a horizon τ is enclosed rigorously, all cells at once:
+   an interval Taylor method (order K, from the symbolic Lie derivatives) with a
+   verified a-priori enclosure per step and QR-Lohner wrapping control, batched
+   over the cells with the numpy interval engine. This gives the *tube* (boxes
+   holding y(t), t ∈ [0, τ]) and the *image* box (holding y(τ)).
+3. Fixed point: remove every cell whose tube or image is not covered by the
+   cells still kept; repeat until nothing changes.
+
+Why the result is viable: from any y in a kept cell the trajectory stays in
+kept cells over [0, τ] and is, at τ, in some kept cell — and so on, for all
+time. Kept cells are INSIDE the follow set: the robot following Ψ from V
+satisfies every constraint forever.
+
+Why the horizon is long (a fraction of the field's period, not one cell's
+crossing time): the image box overlaps about one cell more than the true image,
+so the abstraction spreads by ~one cell per step; only the flow's contraction
+towards its attractor over a step can absorb that. With short steps (image one
+or two cells away) the fixed point erodes to the empty set even around an
+attracting limit cycle; with steps of ~1/6 period it keeps the cycle's basin.
+
+Coverage "box ⊆ ∪ kept cells" is tested on a raster of the search box with a
+summed-area table: exact for cells (they sit on the raster), conservative for
+query boxes (their index range is rounded outward).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import logging
+import math
+import time
+
+import numpy as np
+import sympy as sp
+
+from . import interval as ia
+from .fields import VectorField, Y1, Y2
+from .interval.rounding import down, up
+from .paving import Paving, _BoxIndex
+from .symbolic import compile_interval
+
+__all__ = ["viable_set", "ViableSet", "split_cells", "flow_enclosures"]
+
+log = logging.getLogger(__name__)
+
+MAX_RASTER = 2048
+
+
+def split_cells(boxes: np.ndarray, cell_size: float) -> np.ndarray:
+    """Bisect boxes (K, 2, 2) until no side exceeds ``cell_size``."""
+    out = []
+    todo = np.asarray(boxes, dtype=float)
+    while len(todo):
+        w = todo[:, :, 1] - todo[:, :, 0]
+        big = w.max(axis=1) > cell_size
+        out.append(todo[~big])
+        todo = todo[big]
+        if len(todo):
+            axis = np.argmax(todo[:, :, 1] - todo[:, :, 0], axis=1)
+            rows = np.arange(len(todo))
+            mid = 0.5 * (todo[rows, axis, 0] + todo[rows, axis, 1])
+            left, right = todo.copy(), todo.copy()
+            left[rows, axis, 1] = mid
+            right[rows, axis, 0] = mid
+            todo = np.concatenate([left, right])
+    return np.concatenate(out) if out else np.zeros((0, 2, 2))
+
+
+# ------------------------------------------------------------------ raster
+class _Raster:
+    """'Not kept' raster over the search box, with O(1) box-coverage queries."""
+
+    def __init__(self, root: np.ndarray, g: np.ndarray):
+        self.root = root
+        self.g = g
+        self.n = np.round((root[:, 1] - root[:, 0]) / g).astype(int)
+
+    def cell_ranges(self, cells: np.ndarray) -> np.ndarray:
+        """Raster index ranges [i0, i1) of dyadic cells, (K, 2, 2) ints (exact: cells sit on it)."""
+        rel = (cells - self.root[None, :, :1]) / self.g[None, :, None]
+        return np.round(rel).astype(np.int64)
+
+    def build(self, ranges: np.ndarray, keep: np.ndarray):
+        diff = np.zeros((self.n[0] + 1, self.n[1] + 1), dtype=np.int64)
+        r = ranges[keep]
+        np.add.at(diff, (r[:, 0, 0], r[:, 1, 0]), 1)
+        np.add.at(diff, (r[:, 0, 1], r[:, 1, 0]), -1)
+        np.add.at(diff, (r[:, 0, 0], r[:, 1, 1]), -1)
+        np.add.at(diff, (r[:, 0, 1], r[:, 1, 1]), 1)
+        cover = diff.cumsum(0).cumsum(1)[:-1, :-1]
+        self.bad = (cover <= 0).astype(np.int64)
+        self._refresh()
+
+    def _refresh(self):
+        sat = np.zeros((self.n[0] + 1, self.n[1] + 1), dtype=np.int64)
+        sat[1:, 1:] = self.bad.cumsum(0).cumsum(1)
+        self.sat = sat
+
+    def remove(self, ranges: np.ndarray):
+        for (i0, i1), (j0, j1) in ranges:
+            self.bad[i0:i1, j0:j1] = 1
+        self._refresh()
+
+    def covered(self, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+        """True where the closed box [lo, hi] (N, 2) lies in the kept cells (conservative)."""
+        ok = np.all(np.isfinite(lo), axis=1) & np.all(np.isfinite(hi), axis=1)
+        lo = np.where(ok[:, None], lo, self.root[:, 0])
+        hi = np.where(ok[:, None], hi, self.root[:, 0])
+        inside_root = np.all((lo >= self.root[:, 0]) & (hi <= self.root[:, 1]), axis=1)
+        a = (lo - self.root[:, 0]) / self.g
+        b = (hi - self.root[:, 0]) / self.g
+        # outward: every raster cell the closed box may touch (1e-9 absorbs the division's rounding)
+        i0 = np.clip(np.floor(a - 1e-9).astype(np.int64), 0, self.n)
+        i1 = np.clip(np.floor(b + 1e-9).astype(np.int64) + 1, 0, self.n)
+        s = self.sat
+        total = s[i1[:, 0], i1[:, 1]] - s[i0[:, 0], i1[:, 1]] - s[i1[:, 0], i0[:, 1]] + s[i0[:, 0], i0[:, 1]]
+        return ok & inside_root & (total == 0)
+
+
+# ------------------------------------------------------------------ batched Lohner
+@functools.lru_cache(maxsize=16)
+def _taylor_interval_functions(field_key, order: int, field: VectorField):
+    """f^[1..K] = L^k_Ψ y / k!, their Jacobians and f^[K+1], compiled for batched intervals."""
+    psi = sp.Matrix(field.expressions["psi"])
+    y = sp.Matrix([Y1, Y2])
+    lie = [y, psi]
+    for _ in range(2, order + 2):
+        lie.append(lie[-1].jacobian(y) * psi)
+    co = [lie[k] / sp.factorial(k) for k in range(order + 2)]
+    coeffs = [e for c in co[1:order + 1] for e in c]
+    jac = [sp.diff(co[k][i], v) for k in range(1, order + 1) for i in range(2) for v in (Y1, Y2)]
+    return (compile_interval(coeffs, field.symbols), compile_interval(jac, field.symbols),
+            compile_interval(list(co[order + 1]), field.symbols))
+
+
+def _clip_iv(x: ia.Interval, bound: float = 1e150) -> ia.Interval:
+    """Keep blown-up enclosures finite-but-huge (such cells fail their checks anyway)."""
+    return ia.Interval(np.clip(np.nan_to_num(x.lo, nan=-np.inf), -np.inf, bound),
+                       np.clip(np.nan_to_num(x.hi, nan=np.inf), -bound, np.inf))
+
+
+def flow_enclosures(field: VectorField, cells: np.ndarray, horizon: float, dt: float,
+                    order: int = 4, n_sub: int = 2):
+    """Tube and image of the flow from each cell over [0, horizon], all cells at once.
+
+    Returns ``(tube_lo, tube_hi, img_lo, img_hi, ok)``: tube boxes (N, S, 2) with
+    S = steps·n_sub, image boxes (N, 2) at ``horizon``, and the mask of cells for
+    which every step's a-priori enclosure was verified.
+    """
+    coef_fn, jac_fn, top_fn = _taylor_interval_functions(field._key, order, field)
+    pv = field._param_values
+    K = order
+    N = len(cells)
+    n_steps = max(1, int(math.ceil(horizon / dt - 1e-9)))
+    h = horizon / n_steps
+    y1 = ia.Interval(cells[:, 0, 0].copy(), cells[:, 0, 1].copy())
+    y2 = ia.Interval(cells[:, 1, 0].copy(), cells[:, 1, 1].copy())
+    yh = np.stack([y1.mid, y2.mid], axis=1)                       # ŷ
+    A = np.broadcast_to(np.eye(2), (N, 2, 2)).copy()              # basis
+    r1, r2 = y1 - yh[:, 0], y2 - yh[:, 1]                          # y − ŷ ∈ A·r
+    ok = np.ones(N, dtype=bool)
+    T = ia.Interval(0.0, h)
+    Tk = [None] + [ia.power(T, k) for k in range(1, K + 2)]
+    H = ia.Interval(h)
+    Hk = [None] + [ia.power(H, k) for k in range(1, K + 2)]
+    subs = [ia.Interval(max(float(down(h * i / n_sub)), 0.0), float(up(h * (i + 1) / n_sub)))
+            for i in range(n_sub)]
+    Sk = [[None] + [ia.power(s, k) for k in range(1, K + 2)] for s in subs]
+    tube_lo = np.empty((N, n_steps * n_sub, 2))
+    tube_hi = np.empty_like(tube_lo)
+    with np.errstate(all="ignore"):
+        for j in range(n_steps):
+            fc = coef_fn(y1, y2, *pv)
+            P1, P2 = y1, y2
+            for k in range(1, K + 1):
+                P1 = P1 + Tk[k] * fc[2 * k - 2]
+                P2 = P2 + Tk[k] * fc[2 * k - 1]
+            t1, t2 = top_fn(P1, P2, *pv)
+            c1, c2 = P1 + Tk[K + 1] * t1, P2 + Tk[K + 1] * t2
+            pad = 0.5 * np.maximum(c1.hi - c1.lo, c2.hi - c2.lo) + 1e-9
+            B1 = ia.Interval(c1.lo - pad, c1.hi + pad)
+            B2 = ia.Interval(c2.lo - pad, c2.hi + pad)
+            verified = np.zeros(N, dtype=bool)
+            for _ in range(4):
+                t1, t2 = top_fn(B1, B2, *pv)
+                c1, c2 = P1 + Tk[K + 1] * t1, P2 + Tk[K + 1] * t2
+                verified |= (c1.lo > B1.lo) & (c1.hi < B1.hi) & (c2.lo > B2.lo) & (c2.hi < B2.hi)
+                if verified[ok].all():
+                    break
+                g = 0.5 * np.maximum(c1.hi - c1.lo, c2.hi - c2.lo) + 1e-9
+                B1 = ia.Interval(np.where(verified, B1.lo, np.minimum(B1.lo, c1.lo) - g),
+                                 np.where(verified, B1.hi, np.maximum(B1.hi, c1.hi) + g))
+                B2 = ia.Interval(np.where(verified, B2.lo, np.minimum(B2.lo, c2.lo) - g),
+                                 np.where(verified, B2.hi, np.maximum(B2.hi, c2.hi) + g))
+            ok &= verified
+            rem1, rem2 = top_fn(B1, B2, *pv)               # f^[K+1](B)
+            # tube on sub-intervals of the step, ∩ B
+            for i, sk in enumerate(Sk):
+                Q1, Q2 = y1, y2
+                for k in range(1, K + 1):
+                    Q1 = Q1 + sk[k] * fc[2 * k - 2]
+                    Q2 = Q2 + sk[k] * fc[2 * k - 1]
+                Q1, Q2 = Q1 + sk[K + 1] * rem1, Q2 + sk[K + 1] * rem2
+                col = j * n_sub + i
+                tube_lo[:, col, 0] = np.maximum(Q1.lo, B1.lo)
+                tube_lo[:, col, 1] = np.maximum(Q2.lo, B2.lo)
+                tube_hi[:, col, 0] = np.minimum(Q1.hi, B1.hi)
+                tube_hi[:, col, 1] = np.minimum(Q2.hi, B2.hi)
+            # point Taylor polynomial at ŷ + remainder: v ∋ T(ŷ) + h^{K+1} f^[K+1](B)
+            m1, m2 = ia.Interval(yh[:, 0]), ia.Interval(yh[:, 1])
+            fm = coef_fn(m1, m2, *pv)
+            v1, v2 = m1, m2
+            D1, D2 = y1, y2
+            for k in range(1, K + 1):
+                v1 = v1 + Hk[k] * fm[2 * k - 2]
+                v2 = v2 + Hk[k] * fm[2 * k - 1]
+                D1 = D1 + Hk[k] * fc[2 * k - 2]
+                D2 = D2 + Hk[k] * fc[2 * k - 1]
+            v1, v2 = v1 + Hk[K + 1] * rem1, v2 + Hk[K + 1] * rem2
+            D1, D2 = D1 + Hk[K + 1] * rem1, D2 + Hk[K + 1] * rem2
+            # S = I + Σ h^k ∂f^[k]/∂y over [y];  M = S·A
+            J = jac_fn(y1, y2, *pv)
+            S = [ia.Interval(1.0), ia.Interval(0.0), ia.Interval(0.0), ia.Interval(1.0)]
+            for k in range(1, K + 1):
+                for e in range(4):
+                    S[e] = S[e] + Hk[k] * J[4 * (k - 1) + e]
+            M = [S[0] * A[:, 0, 0] + S[1] * A[:, 1, 0], S[0] * A[:, 0, 1] + S[1] * A[:, 1, 1],
+                 S[2] * A[:, 0, 0] + S[3] * A[:, 1, 0], S[2] * A[:, 0, 1] + S[3] * A[:, 1, 1]]
+            # new orthonormal basis from mid(M): longest (column · r width) first (QR-Lohner)
+            Mm = np.stack([np.stack([M[0].mid, M[1].mid], 1), np.stack([M[2].mid, M[3].mid], 1)], 1)
+            Mm = np.nan_to_num(Mm, nan=0.0, posinf=0.0, neginf=0.0)
+            rw = np.stack([r1.hi - r1.lo, r2.hi - r2.lo], 1)
+            score = np.linalg.norm(Mm, axis=1) * np.nan_to_num(rw, nan=0.0, posinf=1e300)
+            first = np.where(score[:, 0] >= score[:, 1], 0, 1)
+            col = Mm[np.arange(N), :, first]
+            nrm = np.linalg.norm(col, axis=1)
+            good = nrm > 0
+            q1 = np.where(good[:, None], col / np.where(good, nrm, 1.0)[:, None], np.array([1.0, 0.0]))
+            Q = np.stack([np.stack([q1[:, 0], -q1[:, 1]], 1), np.stack([q1[:, 1], q1[:, 0]], 1)], 1)
+            # rigorous inverse of the float matrix Q: adj(Q) / det(Q) in intervals
+            a, b, c, d = (ia.Interval(Q[:, i, k]) for i, k in ((0, 0), (0, 1), (1, 0), (1, 1)))
+            det = a * d - b * c
+            Qi = [d / det, -b / det, -c / det, a / det]
+            yh_new = np.stack([v1.mid, v2.mid], 1)
+            dv1, dv2 = v1 - yh_new[:, 0], v2 - yh_new[:, 1]
+            QiM = [Qi[0] * M[0] + Qi[1] * M[2], Qi[0] * M[1] + Qi[1] * M[3],
+                   Qi[2] * M[0] + Qi[3] * M[2], Qi[2] * M[1] + Qi[3] * M[3]]
+            r1n = QiM[0] * r1 + QiM[1] * r2 + Qi[0] * dv1 + Qi[1] * dv2
+            r2n = QiM[2] * r1 + QiM[3] * r2 + Qi[2] * dv1 + Qi[3] * dv2
+            Y1n = yh_new[:, 0] + (r1n * Q[:, 0, 0] + r2n * Q[:, 0, 1])
+            Y2n = yh_new[:, 1] + (r1n * Q[:, 1, 0] + r2n * Q[:, 1, 1])
+            y1 = _clip_iv(ia.Interval(np.maximum(Y1n.lo, D1.lo), np.minimum(Y1n.hi, D1.hi)))
+            y2 = _clip_iv(ia.Interval(np.maximum(Y2n.lo, D2.lo), np.minimum(Y2n.hi, D2.hi)))
+            ok &= (y1.lo <= y1.hi) & (y2.lo <= y2.hi)
+            yh, A, r1, r2 = np.nan_to_num(yh_new), Q, _clip_iv(r1n), _clip_iv(r2n)
+    img_lo = np.stack([y1.lo, y2.lo], 1)
+    img_hi = np.stack([y1.hi, y2.hi], 1)
+    ok &= np.all(np.isfinite(img_lo) & np.isfinite(img_hi), axis=1)
+    ok &= np.all(np.isfinite(tube_lo) & np.isfinite(tube_hi), axis=(1, 2))
+    return tube_lo, tube_hi, img_lo, img_hi, ok
+
+
+# ------------------------------------------------------------------ result
+@dataclasses.dataclass
+class ViableSet:
+    """Cells (K, 2, 2) of a follow set from which the Ψ-flow provably stays in the cells."""
+
+    cells: np.ndarray
+    box: np.ndarray
+    field: VectorField
+    horizon: float
+    stats: dict
+
+    @property
+    def area(self) -> float:
+        c = self.cells
+        return float(np.prod(c[:, :, 1] - c[:, :, 0], axis=1).sum()) if len(c) else 0.0
+
+    def contains(self, points) -> np.ndarray:
+        """True where a point lies in a kept (closed) cell."""
+        return _BoxIndex.of(self, "cells").contains(points)
+
+    def plot(self, ax=None, color="#1f4fff", label="viable set V", alpha=0.45):
+        import matplotlib.pyplot as plt
+        from matplotlib.collections import PolyCollection
+        if ax is None:
+            _, ax = plt.subplots(figsize=(7, 7))
+        c = self.cells
+        if len(c):
+            verts = np.stack([np.stack([c[:, 0, 0], c[:, 1, 0]], 1), np.stack([c[:, 0, 1], c[:, 1, 0]], 1),
+                              np.stack([c[:, 0, 1], c[:, 1, 1]], 1), np.stack([c[:, 0, 0], c[:, 1, 1]], 1)], 1)
+            ax.add_collection(PolyCollection(verts, facecolors=color, edgecolors="none", alpha=alpha,
+                                             label=label))
+        ax.set_xlim(self.box[0])
+        ax.set_ylim(self.box[1])
+        ax.set_aspect("equal")
+        return ax
+
+
+def viable_set(paving: Paving, field: VectorField | None = None, cell_size: float | None = None,
+               horizon: float | None = None, dt: float | None = None, order: int = 4, n_sub: int = 2,
+               progress: bool | None = None, max_iter: int = 100_000) -> ViableSet:
+    """Largest union of INSIDE cells (at this resolution) from which the Ψ-flow provably stays in it.
+
+    Parameters
+    ----------
+    paving : Paving
+        A follow set (its INSIDE boxes are the candidates).
+    field : VectorField
+        Ψ (default: the paving's field).
+    cell_size : float
+        Cells are INSIDE boxes split to at most this side [m] (default 0.5 m, ≥ 4·eps).
+    horizon : float
+        Flow time per abstraction step [s] (default: 1/6 of the field's period).
+    dt : float
+        Taylor step [s] (default: 1/120 of the field's period).
+    order : int
+        Taylor order K of the enclosures.
+    """
+    field = paving.field if field is None else field
+    if field is None:
+        raise ValueError("viable_set: parameter 'field' is required (the paving has none)")
+    period = float(getattr(field, "period", 2 * math.pi))
+    cell_size = max(0.5, 4 * float(paving.eps)) if cell_size is None else float(cell_size)
+    horizon = period / 6 if horizon is None else float(horizon)
+    dt = period / 120 if dt is None else float(dt)
+    for name, v in (("cell_size", cell_size), ("horizon", horizon), ("dt", dt)):
+        if not (math.isfinite(v) and v > 0):
+            raise ValueError(f"viable_set: parameter {name!r} must be a finite number > 0, got {v!r}")
+    t0 = time.perf_counter()
+    root = np.asarray(paving.box, dtype=float)
+    cells = split_cells(paving.inside, cell_size)
+    # the raster resolves cells down to side/MAX_RASTER; finer cells are dropped (sound: V shrinks)
+    side = root[:, 1] - root[:, 0]
+    if len(cells):
+        wmin = (cells[:, :, 1] - cells[:, :, 0]).min(axis=0)
+        g = np.maximum(wmin, side / MAX_RASTER)
+    else:
+        g = side / 16
+    g = side / np.round(side / g)
+    raster = _Raster(root, g)
+    ranges = raster.cell_ranges(cells) if len(cells) else np.zeros((0, 2, 2), np.int64)
+    on_raster = np.all(ranges[:, :, 1] > ranges[:, :, 0], axis=1)
+    on_raster &= np.all(np.abs(cells - (root[None, :, :1] + ranges * g[None, :, None])) <= 1e-9 * side.max(),
+                        axis=(1, 2))
+    cells, ranges = cells[on_raster], ranges[on_raster]
+    if len(cells) == 0:
+        return ViableSet(cells, root, field, horizon, {"iterations": 0, "candidate_cells": 0,
+                                                       "kept_cells": 0, "seconds": 0.0})
+    bar = None
+    if progress or (progress is None and len(cells) > 20_000):
+        from tqdm.auto import tqdm
+        bar = tqdm(total=2, desc="viable set (flow enclosures, fixed point)", leave=False)
+    tube_lo, tube_hi, img_lo, img_hi, ok = flow_enclosures(field, cells, horizon, dt, order, n_sub)
+    if bar is not None:
+        bar.update(1)
+    n = len(cells)
+    S = tube_lo.shape[1]
+    q_lo = np.concatenate([tube_lo.reshape(-1, 2), img_lo])
+    q_hi = np.concatenate([tube_hi.reshape(-1, 2), img_hi])
+    owner = np.concatenate([np.repeat(np.arange(n), S), np.arange(n)])
+    keep = ok.copy()
+    raster.build(ranges, keep)
+    it = 0
+    while it < max_iter:
+        it += 1
+        idx = np.nonzero(keep[owner])[0]
+        bad = ~raster.covered(q_lo[idx], q_hi[idx])
+        drop = np.unique(owner[idx[bad]])
+        log.debug("viable_set iteration %d: removing %d of %d cells", it, drop.size, int(keep.sum()))
+        if drop.size == 0:
+            break
+        keep[drop] = False
+        raster.remove(ranges[drop])
+    else:
+        raise RuntimeError(f"viable_set: no fixed point after max_iter={max_iter} iterations")
+    if bar is not None:
+        bar.update(1)
+        bar.close()
+    stats = {"iterations": it, "candidate_cells": int(n), "kept_cells": int(keep.sum()),
+             "enclosure_failures": int((~ok).sum()), "cell_size": cell_size, "horizon": horizon,
+             "dt": dt, "order": order, "raster": [int(v) for v in raster.n],
+             "seconds": time.perf_counter() - t0}
+    log.info("viable_set: %d of %d cells kept after %d iterations (%.2f s)",
+             stats["kept_cells"], n, it, stats["seconds"])
+    return ViableSet(cells[keep], root, field, horizon, stats)

@@ -1,15 +1,24 @@
 """Viable subset V of a follow set: cells from which the Ψ-flow provably never leaves.
 
 STATUS (work in progress, not exported by ``followset``): the construction below is
-sound, and :func:`flow_enclosures` (a batched QR-Lohner integrator) is tested
-against RK4, but with *box* images and *box* tube pieces the fixed point erodes
-to the empty set on the paper map: Van der Pol's flow is strongly sheared, an
-image box is 1.5-2.6 cells wide (median, horizons 0.2-1.1 s) where the true
-image is a thin parallelogram, and a tube box overhangs its cell sideways, so
-every cell on the rim of the kept set is removed, iteration after iteration.
-The fix is to test the *Lohner set* ŷ + Q·[r] (a rotated rectangle) and the
-swept tube (hull of consecutive Lohner sets plus a curvature margin) against
-the raster, row by row, instead of their bounding boxes.
+sound — :func:`flow_enclosures` (a batched QR-Lohner integrator) is tested against
+RK4 — but on the paper map the fixed point still erodes to the empty set:
+
+* with *box* images and tube boxes (first attempt), the image box of a cell is
+  1.5-2.6 cells wide (Van der Pol's flow is strongly sheared; the true image is a
+  thin rotated rectangle) and tube boxes overhang their cell sideways;
+* with the Lohner *rectangles* and per-step sweeps (now: conv of two congruent
+  rectangles + the chord bound h²/8·max|ÿ|, tested row by row on the raster by
+  :func:`_covered_sweeps`), the first sweep is inflated beyond the cell itself —
+  by the frame change to common extents and by the chord margin — so it pokes
+  into the *upstream* neighbour; removal then propagates upstream as well as
+  downstream and eats everything (18 831 cells of 0.5 m, horizon T/6: empty
+  after 8 iterations; 0.25 m cells: empty after 12).
+
+Next steps: hull of the two *non-congruent* Lohner sets (24 candidate edges)
+with the chord margin applied in the raster query, and a face-flux test at
+t = 0 (Ψ·n < 0 on a face: no trajectory leaves the cell through it), so the
+cell's own upstream faces never count against it.
 
 The paper stops at "a reachability analysis could be performed to find viable
 domains". This is it, as a discrete abstraction of the flow on the INSIDE cells
@@ -49,6 +58,7 @@ import logging
 import math
 import time
 
+import numba
 import numpy as np
 import sympy as sp
 
@@ -58,7 +68,7 @@ from .interval.rounding import down, up
 from .paving import Paving, _BoxIndex
 from .symbolic import compile_interval
 
-__all__ = ["viable_set", "ViableSet", "split_cells", "flow_enclosures"]
+__all__ = ["viable_set", "ViableSet", "split_cells", "flow_enclosures", "FlowEnclosures"]
 
 log = logging.getLogger(__name__)
 
@@ -111,9 +121,17 @@ class _Raster:
         self._refresh()
 
     def _refresh(self):
+        cx = np.zeros((self.n[0] + 1, self.n[1]), dtype=np.int64)
+        cx[1:] = self.bad.cumsum(0)
+        self.cumx = cx                      # per row j: Σ bad[i' < i, j]
         sat = np.zeros((self.n[0] + 1, self.n[1] + 1), dtype=np.int64)
-        sat[1:, 1:] = self.bad.cumsum(0).cumsum(1)
+        sat[1:, 1:] = cx[1:].cumsum(1)
         self.sat = sat
+
+    def covered_sweeps(self, c0, c1, Q, e) -> np.ndarray:
+        return _covered_sweeps(np.ascontiguousarray(c0), np.ascontiguousarray(c1),
+                               np.ascontiguousarray(Q), np.ascontiguousarray(e), self.cumx,
+                               self.root, self.g.astype(float), self.n.astype(np.int64))
 
     def remove(self, ranges: np.ndarray):
         for (i0, i1), (j0, j1) in ranges:
@@ -187,6 +205,16 @@ def flow_enclosures(field: VectorField, cells: np.ndarray, horizon: float, dt: f
     Sk = [[None] + [ia.power(s, k) for k in range(1, K + 2)] for s in subs]
     tube_lo = np.empty((N, n_steps * n_sub, 2))
     tube_hi = np.empty_like(tube_lo)
+    # Lohner sets ŷ + Q·[r] at the step ends, as rotated rectangles c + Q·[−e, e]
+    rect_c = np.empty((N, n_steps + 1, 2))
+    rect_Q = np.empty((N, n_steps + 1, 2, 2))
+    rect_e = np.empty((N, n_steps + 1, 2))
+    chord = np.empty((N, n_steps, 2))   # h²/8 · max|ÿ| over the step (interpolation error bound)
+    rect_c[:, 0] = np.stack([0.5 * (cells[:, 0, 0] + cells[:, 0, 1]), 0.5 * (cells[:, 1, 0] + cells[:, 1, 1])], 1)
+    rect_Q[:, 0] = np.eye(2)
+    rect_e[:, 0] = np.stack([up(0.5 * (cells[:, 0, 1] - cells[:, 0, 0])),
+                             up(0.5 * (cells[:, 1, 1] - cells[:, 1, 0]))], 1)
+    H8 = ia.sqr(ia.Interval(h)) / 8.0
     with np.errstate(all="ignore"):
         for j in range(n_steps):
             fc = coef_fn(y1, y2, *pv)
@@ -213,6 +241,10 @@ def flow_enclosures(field: VectorField, cells: np.ndarray, horizon: float, dt: f
                                  np.where(verified, B2.hi, np.maximum(B2.hi, c2.hi) + g))
             ok &= verified
             rem1, rem2 = top_fn(B1, B2, *pv)               # f^[K+1](B)
+            # ÿ = 2·f^[2] along the flow: |ÿ| over B bounds the chord deviation on the step
+            ydd1, ydd2 = coef_fn(B1, B2, *pv)[2:4]
+            chord[:, j, 0] = (H8 * (2.0 * ia.absolute(ydd1))).hi
+            chord[:, j, 1] = (H8 * (2.0 * ia.absolute(ydd2))).hi
             # tube on sub-intervals of the step, ∩ B
             for i, sk in enumerate(Sk):
                 Q1, Q2 = y1, y2
@@ -272,11 +304,142 @@ def flow_enclosures(field: VectorField, cells: np.ndarray, horizon: float, dt: f
             y2 = _clip_iv(ia.Interval(np.maximum(Y2n.lo, D2.lo), np.minimum(Y2n.hi, D2.hi)))
             ok &= (y1.lo <= y1.hi) & (y2.lo <= y2.hi)
             yh, A, r1, r2 = np.nan_to_num(yh_new), Q, _clip_iv(r1n), _clip_iv(r2n)
+            # rectangle: centre ŷ + Q·mid(r), half-extents rad(r) (rounded up)
+            mr = np.stack([r1.mid, r2.mid], 1)
+            rect_c[:, j + 1] = yh + np.einsum("nij,nj->ni", Q, mr)
+            rect_Q[:, j + 1] = Q
+            rect_e[:, j + 1] = np.stack([up(np.maximum(r1.hi - mr[:, 0], mr[:, 0] - r1.lo)),
+                                         up(np.maximum(r2.hi - mr[:, 1], mr[:, 1] - r2.lo))], 1)
     img_lo = np.stack([y1.lo, y2.lo], 1)
     img_hi = np.stack([y1.hi, y2.hi], 1)
     ok &= np.all(np.isfinite(img_lo) & np.isfinite(img_hi), axis=1)
     ok &= np.all(np.isfinite(tube_lo) & np.isfinite(tube_hi), axis=(1, 2))
-    return tube_lo, tube_hi, img_lo, img_hi, ok
+    ok &= np.all(np.isfinite(rect_c), axis=(1, 2)) & np.all(np.isfinite(rect_e), axis=(1, 2))
+    ok &= np.all(np.isfinite(chord), axis=(1, 2))
+    return FlowEnclosures(tube_lo, tube_hi, img_lo, img_hi, ok, rect_c, rect_Q, rect_e, chord)
+
+
+@dataclasses.dataclass
+class FlowEnclosures:
+    """Rigorous enclosures of the flow from N cells (see :func:`flow_enclosures`)."""
+
+    tube_lo: np.ndarray   # (N, S, 2) tube boxes: y(t) for t in the s-th sub-interval
+    tube_hi: np.ndarray
+    img_lo: np.ndarray    # (N, 2) box holding y(horizon)
+    img_hi: np.ndarray
+    ok: np.ndarray        # (N,) every a-priori enclosure verified, all finite
+    rect_c: np.ndarray    # (N, J+1, 2) Lohner set at step end j: c + Q·[−e, e]
+    rect_Q: np.ndarray    # (N, J+1, 2, 2)
+    rect_e: np.ndarray    # (N, J+1, 2)
+    chord: np.ndarray     # (N, J, 2) |y(t) − chord| bound on step j (h²/8·max|ÿ|)
+
+    def sweep_queries(self):
+        """Per cell, J sweep polygons (step j: conv of two congruent rectangles) + the image.
+
+        Returns (owner, c0, c1, Q, e): the set swept on step j lies in
+        conv((c0 + Q·[−e, e]) ∪ (c1 + Q·[−e, e])) — the Lohner sets at both ends
+        written in the frame of the first, grown to common extents and by the
+        chord bound (linear interpolation error of each trajectory); the last row
+        of each cell is its image rectangle at the horizon (c0 = c1).
+        """
+        N, J1 = self.rect_c.shape[:2]
+        J = J1 - 1
+        Q0 = self.rect_Q[:, :-1]                                   # (N, J, 2, 2)
+        Q1 = self.rect_Q[:, 1:]
+        R = np.abs(np.einsum("njki,njkl->njil", Q0, Q1))          # |Q0ᵀ Q1|
+        e1 = np.einsum("njil,njl->nji", R, self.rect_e[:, 1:])
+        m = np.einsum("njki,njk->nji", np.abs(Q0), self.chord)     # |Q0ᵀ|·chord
+        e = np.maximum(self.rect_e[:, :-1], e1) + m
+        e = e * (1 + 1e-9) + 1e-9                                   # float slack of the frame change
+        c0, c1 = self.rect_c[:, :-1], self.rect_c[:, 1:]
+        owner = np.repeat(np.arange(N), J + 1)
+        C0 = np.concatenate([c0, self.rect_c[:, -1:]], axis=1).reshape(-1, 2)
+        C1 = np.concatenate([c1, self.rect_c[:, -1:]], axis=1).reshape(-1, 2)
+        QQ = np.concatenate([Q0, self.rect_Q[:, -1:]], axis=1).reshape(-1, 2, 2)
+        EE = np.concatenate([e, self.rect_e[:, -1:] * (1 + 1e-9) + 1e-9], axis=1).reshape(-1, 2)
+        return owner, C0, C1, QQ, EE
+
+
+@numba.njit(cache=True)
+def _covered_sweeps(c0, c1, Q, e, cumx, root, g, n):
+    """For each query: is conv((c0 + Q[−e,e]) ∪ (c1 + Q[−e,e])) inside the kept raster cells?
+
+    Row by row (raster strips in y), the polygon's x-range in the strip is the
+    union of the x-ranges of its 12 candidate edges (both rectangles' edges and
+    the 4 corner-to-corner segments, which include every hull edge); the strip
+    and the x-range are widened by a relative 1e-9 so float rounding can only
+    make the answer False more often.
+    """
+    M = c0.shape[0]
+    out = np.zeros(M, dtype=np.bool_)
+    sx = ((1.0, 1.0), (-1.0, 1.0), (-1.0, -1.0), (1.0, -1.0))
+    P = np.empty((8, 2))
+    for q in range(M):
+        for k in range(4):
+            ox = Q[q, 0, 0] * sx[k][0] * e[q, 0] + Q[q, 0, 1] * sx[k][1] * e[q, 1]
+            oy = Q[q, 1, 0] * sx[k][0] * e[q, 0] + Q[q, 1, 1] * sx[k][1] * e[q, 1]
+            P[k, 0] = c0[q, 0] + ox
+            P[k, 1] = c0[q, 1] + oy
+            P[4 + k, 0] = c1[q, 0] + ox
+            P[4 + k, 1] = c1[q, 1] + oy
+        ymin = P[0, 1]
+        ymax = P[0, 1]
+        finite = True
+        for k in range(8):
+            if not (np.isfinite(P[k, 0]) and np.isfinite(P[k, 1])):
+                finite = False
+            ymin = min(ymin, P[k, 1])
+            ymax = max(ymax, P[k, 1])
+        if not finite:
+            continue
+        scale = 1.0 + abs(ymin) + abs(ymax) + abs(P[0, 0])
+        delta = 1e-9 * scale
+        ja = int(np.floor((ymin - delta - root[1, 0]) / g[1] - 1e-9))
+        jb = int(np.floor((ymax + delta - root[1, 0]) / g[1] + 1e-9))
+        if ja < 0 or jb >= n[1]:
+            continue
+        good = True
+        for j in range(ja, jb + 1):
+            ya = root[1, 0] + j * g[1] - delta
+            yb = root[1, 0] + (j + 1) * g[1] + delta
+            xmin = np.inf
+            xmax = -np.inf
+            for s in range(12):
+                if s < 4:
+                    a, b = s, (s + 1) % 4
+                elif s < 8:
+                    a, b = 4 + (s - 4), 4 + (s - 3) % 4
+                else:
+                    a, b = s - 8, s - 4
+                px, py = P[a, 0], P[a, 1]
+                dx, dy = P[b, 0] - px, P[b, 1] - py
+                if abs(dy) <= 1e-300:
+                    if ya <= py <= yb:
+                        xmin = min(xmin, px, px + dx)
+                        xmax = max(xmax, px, px + dx)
+                    continue
+                ta = (ya - py) / dy
+                tb = (yb - py) / dy
+                t0 = max(0.0, min(ta, tb))
+                t1 = min(1.0, max(ta, tb))
+                if t0 > t1:
+                    continue
+                x0 = px + t0 * dx
+                x1 = px + t1 * dx
+                xmin = min(xmin, x0, x1)
+                xmax = max(xmax, x0, x1)
+            if xmin > xmax:
+                continue
+            ia_ = int(np.floor((xmin - delta - root[0, 0]) / g[0] - 1e-9))
+            ib_ = int(np.floor((xmax + delta - root[0, 0]) / g[0] + 1e-9)) + 1
+            if ia_ < 0 or ib_ > n[0]:
+                good = False
+                break
+            if cumx[ib_, j] - cumx[ia_, j] > 0:
+                good = False
+                break
+        out[q] = good
+    return out
 
 
 # ------------------------------------------------------------------ result
@@ -370,21 +533,18 @@ def viable_set(paving: Paving, field: VectorField | None = None, cell_size: floa
     if progress or (progress is None and len(cells) > 20_000):
         from tqdm.auto import tqdm
         bar = tqdm(total=2, desc="viable set (flow enclosures, fixed point)", leave=False)
-    tube_lo, tube_hi, img_lo, img_hi, ok = flow_enclosures(field, cells, horizon, dt, order, n_sub)
+    fe = flow_enclosures(field, cells, horizon, dt, order, n_sub)
     if bar is not None:
         bar.update(1)
     n = len(cells)
-    S = tube_lo.shape[1]
-    q_lo = np.concatenate([tube_lo.reshape(-1, 2), img_lo])
-    q_hi = np.concatenate([tube_hi.reshape(-1, 2), img_hi])
-    owner = np.concatenate([np.repeat(np.arange(n), S), np.arange(n)])
-    keep = ok.copy()
+    owner, C0, C1, QQ, EE = fe.sweep_queries()
+    keep = fe.ok.copy()
     raster.build(ranges, keep)
     it = 0
     while it < max_iter:
         it += 1
         idx = np.nonzero(keep[owner])[0]
-        bad = ~raster.covered(q_lo[idx], q_hi[idx])
+        bad = ~raster.covered_sweeps(C0[idx], C1[idx], QQ[idx], EE[idx])
         drop = np.unique(owner[idx[bad]])
         log.debug("viable_set iteration %d: removing %d of %d cells", it, drop.size, int(keep.sum()))
         if drop.size == 0:
@@ -397,7 +557,7 @@ def viable_set(paving: Paving, field: VectorField | None = None, cell_size: floa
         bar.update(1)
         bar.close()
     stats = {"iterations": it, "candidate_cells": int(n), "kept_cells": int(keep.sum()),
-             "enclosure_failures": int((~ok).sum()), "cell_size": cell_size, "horizon": horizon,
+             "enclosure_failures": int((~fe.ok).sum()), "cell_size": cell_size, "horizon": horizon,
              "dt": dt, "order": order, "raster": [int(v) for v in raster.n],
              "seconds": time.perf_counter() - t0}
     log.info("viable_set: %d of %d cells kept after %d iterations (%.2f s)",

@@ -13,7 +13,8 @@ def test_batched_tubes_and_images_enclose_rk4():
     lo = rng.uniform(-25, 20, size=(40, 2))
     cells = np.stack([lo, lo + 0.5], axis=2)                     # (N, 2, 2) boxes of 0.5 m
     horizon, dt, n_sub = 0.6, 0.05, 2
-    tube_lo, tube_hi, img_lo, img_hi, ok = flow_enclosures(field, cells, horizon, dt, order=4, n_sub=n_sub)
+    fe = flow_enclosures(field, cells, horizon, dt, order=4, n_sub=n_sub)
+    tube_lo, tube_hi, img_lo, img_hi, ok = fe.tube_lo, fe.tube_hi, fe.img_lo, fe.img_hi, fe.ok
     assert ok.mean() > 0.9
     h = horizon / int(np.ceil(horizon / dt - 1e-9))
     fine = 1e-3

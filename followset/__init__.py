@@ -22,8 +22,11 @@ from .model import SingularFeedbackError
 from .paving import Paving
 from .robot import TankTrailer
 from .sivia import classify_boxes, follow_set
+from .validated import TrajectoryStatus, validate_trajectory
+from .viability import ViableSet, viable_set
 
 __all__ = ["follow_set", "classify_boxes", "Paving", "Verdict", "VanDerPol", "Loiter", "SympyField",
            "VectorField", "TankTrailer", "HitchAngle", "Obstacles", "Workspace", "Constraint",
            "TrackingController", "gamma", "phi", "SingularFeedbackError", "paper_problem",
-           "internal_problem", "__version__"]
+           "internal_problem", "validate_trajectory", "TrajectoryStatus", "viable_set", "ViableSet",
+           "__version__"]

@@ -1,25 +1,5 @@
 """Viable subset V of a follow set: cells from which the Ψ-flow provably never leaves.
 
-STATUS (work in progress, not exported by ``followset``): the construction below is
-sound — :func:`flow_enclosures` (a batched QR-Lohner integrator) is tested against
-RK4 — but on the paper map the fixed point still erodes to the empty set:
-
-* with *box* images and tube boxes (first attempt), the image box of a cell is
-  1.5-2.6 cells wide (Van der Pol's flow is strongly sheared; the true image is a
-  thin rotated rectangle) and tube boxes overhang their cell sideways;
-* with the Lohner *rectangles* and per-step sweeps (now: conv of two congruent
-  rectangles + the chord bound h²/8·max|ÿ|, tested row by row on the raster by
-  :func:`_covered_sweeps`), the first sweep is inflated beyond the cell itself —
-  by the frame change to common extents and by the chord margin — so it pokes
-  into the *upstream* neighbour; removal then propagates upstream as well as
-  downstream and eats everything (18 831 cells of 0.5 m, horizon T/6: empty
-  after 8 iterations; 0.25 m cells: empty after 12).
-
-Next steps: hull of the two *non-congruent* Lohner sets (24 candidate edges)
-with the chord margin applied in the raster query, and a face-flux test at
-t = 0 (Ψ·n < 0 on a face: no trajectory leaves the cell through it), so the
-cell's own upstream faces never count against it.
-
 The paper stops at "a reachability analysis could be performed to find viable
 domains". This is it, as a discrete abstraction of the flow on the INSIDE cells
 of a paving (greatest fixed point):
@@ -28,26 +8,32 @@ of a paving (greatest fixed point):
 2. Every cell's flow over a horizon τ is enclosed rigorously, all cells at once:
    an interval Taylor method (order K, from the symbolic Lie derivatives) with a
    verified a-priori enclosure per step and QR-Lohner wrapping control, batched
-   over the cells with the numpy interval engine. This gives the *tube* (boxes
-   holding y(t), t ∈ [0, τ]) and the *image* box (holding y(τ)).
-3. Fixed point: remove every cell whose tube or image is not covered by the
-   cells still kept; repeat until nothing changes.
+   over the cells with the numpy interval engine. The set at each step end is a
+   rotated rectangle ŷ + Q·[r] (the Lohner set); what is swept in between lies in
+   the convex hull of two consecutive ones grown by the chord bound h²/8·max|ÿ|.
+3. Tube: every cell whose swept sets are not all inside the follow set's INSIDE
+   cells is dropped (a static test).
+4. Fixed point: remove every cell whose image at τ (a rotated rectangle) is not
+   covered by the cells still kept; repeat until nothing changes.
 
-Why the result is viable: from any y in a kept cell the trajectory stays in
-kept cells over [0, τ] and is, at τ, in some kept cell — and so on, for all
-time. Kept cells are INSIDE the follow set: the robot following Ψ from V
-satisfies every constraint forever.
+Why the result is viable: from any y in a kept cell the trajectory stays in the
+INSIDE paving over [0, τ] (3.) and is, at τ, in some kept cell (4.) — and so on,
+for all time: the robot following Ψ from V satisfies every constraint forever.
+(Between the multiples of τ the trajectory may pass through INSIDE cells that are
+not in V; it is safe there and back in V at the next multiple.)
 
-Why the horizon is long (a fraction of the field's period, not one cell's
-crossing time): the image box overlaps about one cell more than the true image,
-so the abstraction spreads by ~one cell per step; only the flow's contraction
-towards its attractor over a step can absorb that. With short steps (image one
-or two cells away) the fixed point erodes to the empty set even around an
-attracting limit cycle; with steps of ~1/6 period it keeps the cycle's basin.
+Two choices make the fixed point keep a useful set rather than erode to nothing:
+the tube is tested against the *static* INSIDE set (a tube overhanging into a
+removed neighbour would otherwise remove every cell on the rim, iteration after
+iteration), and images are tested as the Lohner *rectangles*, not their bounding
+boxes (Van der Pol's flow is strongly sheared: the image box of a cell is 1.5-2.6
+cells wide where the true image is a thin rotated rectangle). The horizon is a
+fraction of the field's period so that the flow's contraction towards its
+attractor absorbs the one-cell granularity of the abstraction.
 
-Coverage "box ⊆ ∪ kept cells" is tested on a raster of the search box with a
-summed-area table: exact for cells (they sit on the raster), conservative for
-query boxes (their index range is rounded outward).
+Coverage "polygon ⊆ ∪ cells" is tested on a raster of the search box, row by row
+(:func:`_covered_sweeps`, numba): exact for cells (they sit on the raster),
+conservative for the polygons (their row ranges are rounded outward).
 """
 
 from __future__ import annotations
@@ -538,12 +524,21 @@ def viable_set(paving: Paving, field: VectorField | None = None, cell_size: floa
         bar.update(1)
     n = len(cells)
     owner, C0, C1, QQ, EE = fe.sweep_queries()
+    J1 = C0.shape[0] // n                      # J sweeps + 1 image per cell
+    is_image = (np.arange(len(owner)) % J1) == J1 - 1
+    # (a) the tube must stay in the follow set's INSIDE cells (static: all candidate cells)
+    raster.build(ranges, np.ones(n, dtype=bool))
+    tube_q = np.nonzero(~is_image & fe.ok[owner])[0]
+    tube_bad = ~raster.covered_sweeps(C0[tube_q], C1[tube_q], QQ[tube_q], EE[tube_q])
     keep = fe.ok.copy()
+    keep[np.unique(owner[tube_q[tube_bad]])] = False
+    # (b) the image at the horizon must land in kept cells: greatest fixed point
+    img_q = np.nonzero(is_image)[0]
     raster.build(ranges, keep)
     it = 0
     while it < max_iter:
         it += 1
-        idx = np.nonzero(keep[owner])[0]
+        idx = img_q[keep[owner[img_q]]]
         bad = ~raster.covered_sweeps(C0[idx], C1[idx], QQ[idx], EE[idx])
         drop = np.unique(owner[idx[bad]])
         log.debug("viable_set iteration %d: removing %d of %d cells", it, drop.size, int(keep.sum()))

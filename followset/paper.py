@@ -42,7 +42,7 @@ PAPER_CLAIMS = {"fig11_external": "< 90 s (1.7 GHz laptop)", "fig12_internal_pap
                 "fig12_internal_scale1": "2 min"}
 
 FIGURE_FILES = ("fig7_closed_loop.png", "fig10_configurations.png", "fig11_external.png",
-                "fig12_internal_paper_scale.png", "fig12_internal_scale1.png")
+                "fig12_internal_paper_scale.png", "fig12_internal_scale1.png", "viable_set.png")
 
 #: Fig. 7 start s = (x1, x2, x3, x4, x5, v1): inside the cycle, trailer misaligned
 #: with the field (x4 = -0.3 rad while Ψ points along +y2), tank at 1 m/s
@@ -66,6 +66,8 @@ class PaperSettings:
     chunk: float = 5.0                # [s] chunk length if a long tube blows up
     config_grid: int = 241            # grid points per side searched for Fig. 10
     validate_scale1: bool = True      # validate the scale-1 limit cycle (compiles a 2nd Taylor model)
+    eps_viable: float = 0.1           # [m] follow set (all paper-map constraints) under the viable set
+    viable_cell: float = 0.5          # [m] cell size of the viable-set abstraction
 
     def __post_init__(self):
         for f in dataclasses.fields(self):
@@ -85,7 +87,7 @@ class PaperSettings:
         """Coarse settings for tests and quick looks (a few seconds plus compilation)."""
         base = dict(eps_external=0.2, eps_internal_paper=0.05, eps_internal_scale1=0.04, sim_t_end=20.0,
                     sim_dt=0.05, snapshot_every=2.0, spiral_t_end=10.0, config_grid=121,
-                    validate_scale1=False)
+                    validate_scale1=False, eps_viable=0.2, viable_cell=1.0)
         base.update(overrides)
         return cls(**base)
 
@@ -488,6 +490,44 @@ def fig11_external(path: Path, settings: PaperSettings, progress) -> tuple[dict,
     return entry, paving
 
 
+# ------------------------------------------------------------------ viable set
+def fig_viable_set(path: Path, settings: PaperSettings, progress) -> dict:
+    """Beyond the paper: the viable subset V of the paper map's follow set (all constraints)."""
+    from matplotlib.patches import Patch
+    from .maps import paper_problem
+    from .viability import viable_set
+
+    plt = _pyplot()
+    prob = paper_problem(hitch_bound=True)
+    paving, setup, secs = _pave(prob, settings.eps_viable, progress, "follow set under the viable set")
+    t0 = time.perf_counter()
+    V = viable_set(paving, cell_size=settings.viable_cell, progress=progress)
+    v_secs = time.perf_counter() - t0
+    cyc = limit_cycle(prob["field"])
+    entry = _paving_entry(paving, secs, "viable_set")
+    entry["compile_seconds"] = setup
+    entry["viable"] = {"area": V.area, "cells": int(len(V.cells)), "seconds": v_secs,
+                       "cycle_in_V": bool(V.contains(cyc).all()),
+                       **{k: V.stats[k] for k in ("candidate_cells", "iterations", "horizon", "dt",
+                                                  "cell_size", "enclosure_failures")}}
+    fig, ax = plt.subplots(figsize=(8.2, 8.8))
+    paving.plot(ax=ax, legend=False)
+    V.plot(ax, alpha=0.55)
+    ax.plot(cyc[:, 0], cyc[:, 1], color="black", lw=1.0, label="limit cycle of Ψ")
+    ax.set_title(f"Viable set V ⊂ follow set (obstacle, workspace, hitch ≤ 70°), paper map\n"
+                 f"V = {V.area:.0f} m² of {paving.inside_area:.0f} m² INSIDE, {v_secs:.1f} s; "
+                 f"limit cycle in V: {entry['viable']['cycle_in_V']}", fontsize=10)
+    handles = _paving_legend_handles(paving, extra=[
+        Patch(color="#1f4fff", alpha=0.55, label="viable set V (flow provably stays in INSIDE)")])
+    handles += [h for h in ax.get_lines() if not h.get_label().startswith("_")]
+    ax.legend(handles=handles, loc="upper center", fontsize=8, framealpha=0.92,
+              bbox_to_anchor=(0.5, -0.07), ncol=2)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100, bbox_inches="tight")
+    plt.close(fig)
+    return entry
+
+
 # ------------------------------------------------------------------ Fig. 12
 def fig12_internal(path: Path, scale: float, half_width: float, eps: float, progress, key: str,
                    settings: PaperSettings, validate: bool = True,
@@ -732,6 +772,15 @@ def write_markdown(results: dict, path: Path) -> None:
         contact = ", ".join(n for n, v in c["float_contact"].items() if v) or "none"
         lines.append(f"| {k} | ({c['y'][0]:.2f}, {c['y'][1]:.2f}) | {c['hitch_deg']:.1f} | "
                      f"{c['external_verdict']} | {c['internal_verdict']} | {contact} |")
+    v = f.get("viable_set")
+    if v is not None:
+        vv = v["viable"]
+        lines += ["", "## Viable set (beyond the paper)", "",
+                  f"Follow set of the paper map with all constraints (obstacle, workspace, hitch ≤ 70°) "
+                  f"at eps {v['eps']:g} m: INSIDE {_fmt_area(v['area']['inside'])} m² ({v['seconds']:.2f} s). "
+                  f"Viable set V: {vv['cells']} of {vv['candidate_cells']} cells of {vv['cell_size']:g} m, "
+                  f"{_fmt_area(vv['area'])} m², horizon {vv['horizon']:.2f} s, {vv['iterations']} iterations, "
+                  f"{vv['seconds']:.1f} s; limit cycle in V: {vv['cycle_in_V']}."]
     lines.append("")
     path.write_text("\n".join(lines), encoding="utf-8")
 
@@ -764,6 +813,8 @@ def make_paper(out, settings: PaperSettings | None = None, progress: bool | None
     stage("Fig. 10: configurations")
     figures["fig10_configurations"] = fig10_configurations(out / "fig10_configurations.png", settings,
                                                            ext, int_paper)
+    stage("viable set")
+    figures["viable_set"] = fig_viable_set(out / "viable_set.png", settings, progress)
     stage("Fig. 7: closed-loop simulation")
     figures["fig7_closed_loop"] = fig7_closed_loop(out / "fig7_closed_loop.png", settings)
     from . import __version__

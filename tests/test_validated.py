@@ -120,3 +120,25 @@ def test_paving_validate_sampled_trajectories():
         paving.validate(np.array([[0.0, np.nan]]))
     with pytest.raises(ValueError, match="times"):
         paving.validate(cycle[:3], [0.0, 2.0, 1.0])
+
+
+def test_spirals_from_near_the_equilibrium():
+    """From (−1, 0) the spiral to the cycle validates. From (1, 0) — the start the issue names —
+    the tank grazes the obstacle's corner near (14, −4.3) at t ≈ 6.64 s: the tube proves the
+    violation, and an independent float check (RK4 + γ + shapely) finds the same contact."""
+    import shapely
+
+    from followset.flatness import gamma
+    prob = paper_problem()
+    f, robot, cons = prob["field"], prob["robot"], prob["constraints"]
+    ok = validate_trajectory(f, np.array([-1.0, 0.0]), 15.0, robot, cons)
+    assert ok.status is TrajectoryStatus.VALIDATED
+    bad = validate_trajectory(f, np.array([1.0, 0.0]), 15.0, robot, cons)
+    assert bad.status is TrajectoryStatus.VIOLATED
+    poly = shapely.Polygon([(7, -3), (13, -6), (14, 2), (10, 6), (6, 2)])
+    path = _rk4_path(f, np.array([1.0, 0.0]), 7.0, 1e-3)
+    x = gamma(f, path)
+    parts = robot.parts(x)
+    hit = shapely.intersects(shapely.polygons(parts["tank"]), poly)
+    t_float = np.argmax(hit) * 1e-3
+    assert hit.any() and abs(t_float - bad.first_violation_time) < 0.1

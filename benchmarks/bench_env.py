@@ -22,7 +22,7 @@ import numpy as np
 
 import trailer_env  # noqa: F401
 from followset import model
-from trailer_env import dynamics
+from trailer_env import dynamics, kernels
 from trailer_env.vector import TankTrailerVectorEnv
 
 
@@ -72,6 +72,10 @@ def breakdown() -> dict:
     s, z = u._s[None], u._z
     act = np.array([[0.3, 0.2]])
     a = dynamics.flat_input(s, act, "flat", u.limits, 1.0, z=z)
+    w = u._world
+    s1, z1, act1, obs7 = u._s.copy(), u._z1.copy(), act[0].copy(), u._obs7.copy()
+    obs = np.empty(u._obs_lo.shape, dtype=np.float32)
+    ranges = np.empty(u.lidar.n_rays)
     return {
         "whole step (gym.make wrappers)": _us(lambda: env.step(act[0]), 1000),
         "flat_input (velocity: TrackingController β)": _us(lambda: dynamics.flat_input(s, act, "velocity", u.limits, 1.0, z=z)),
@@ -82,7 +86,16 @@ def breakdown() -> dict:
         "pymunk set_state": _us(lambda: u._world.set_state(u._s, z[0, :2])),
         "pymunk collisions (3 shape_query)": _us(u._world.collides),
         "pymunk lidar (16 segment_query_first)": _us(u._world.lidar_ranges),
-        "observation": _us(u._observe),
+        "observation (numpy API)": _us(u._observe),
+        "step path: kernels.single_step (clip, envelope, RK4, eq. (5), obs 0-6, rays)": _us(
+            lambda: kernels.single_step(s1, z1, act1, u._zero2, True, u._params, u.sim.substeps, u._goal_c,
+                                        w.ray_dirs, w.n_tank_rays, w.points, obs7)),
+        "step path: pymunk place (2 bodies + reindex)": _us(lambda: w.place(s1[2], s1[3])),
+        "step path: pymunk collides + outside_workspace": _us(lambda: (w.collides(), w.outside_workspace())),
+        "step path: pymunk cast_rays (16 cpSpaceSegmentQueryFirst)": _us(w.cast_rays),
+        "step path: kernels.finish_observation": _us(
+            lambda: kernels.finish_observation(obs7, w.query_info, w.alpha_col, 15.0, u._obs_lo, u._obs_hi,
+                                               ranges, obs)),
     }
 
 
@@ -145,7 +158,7 @@ def main() -> None:
     print(f"  native / sync       = {native / sync:7.1f}")
     print("single-env step breakdown (µs per call):")
     for k, v in breakdown().items():
-        print(f"  {k:46s} {v:8.1f}")
+        print(f"  {k:78s} {v:8.1f}")
     if not args.no_proxy:
         proxy()
 

@@ -121,9 +121,7 @@ class TrackingController:
         ts, ss, aa = [0.0], [s.copy()], []
         for k in range(n):
             a = self.action(s)
-            rhs = lambda q, a=a: model.closed_loop_dynamics(q, a, self.hitch, on_singular="flag")
-            for _ in range(substeps):
-                s = model.rk4_step(rhs, s, h)
+            s, _ = model.advance(s, a, self.hitch, h, substeps, wrap=False)   # RK4 of closed_loop_dynamics
             aa.append(a)
             ts.append((k + 1) * dt)
             ss.append(s.copy())

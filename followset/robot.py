@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import math
 
+import numba
 import numpy as np
 
 __all__ = ["TankTrailer", "rectangle_corners"]
@@ -67,13 +68,37 @@ class TankTrailer:
         return cls(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items()})
 
 
+@numba.njit(cache=True, nogil=True)
+def corners_row(cx, cy, heading, length, width, out, j):
+    """out[j:j+4] = corners (counter-clockwise) of one rectangle centred on (cx, cy) along ``heading``.
+
+    The one implementation of the box corners (:func:`rectangle_corners` and the
+    compiled collision / workspace checks of ``trailer_env.geometry`` call it).
+    """
+    d0 = math.cos(heading)
+    d1 = math.sin(heading)
+    n0, n1 = -d1, d0
+    hl, hw = 0.5 * length, 0.5 * width
+    for k in range(4):
+        s0 = 1.0 if k < 2 else -1.0                       # signs (1,-1), (1,1), (-1,1), (-1,-1)
+        s1 = 1.0 if (k == 1 or k == 2) else -1.0
+        out[j + k, 0] = cx + s0 * hl * d0 + s1 * hw * n0
+        out[j + k, 1] = cy + s0 * hl * d1 + s1 * hw * n1
+
+
+@numba.njit("void(float64[:, ::1], float64[::1], float64, float64, float64[:, :, ::1])", cache=True, nogil=True)
+def _corners_kernel(center, heading, length, width, out):
+    for i in range(center.shape[0]):
+        corners_row(center[i, 0], center[i, 1], heading[i], length, width, out[i], 0)
+
+
 def rectangle_corners(center, heading, length: float, width: float) -> np.ndarray:
     """Corners (..., 4, 2), counter-clockwise, of rectangles centred on ``center`` along ``heading``."""
     center = np.asarray(center, dtype=float)
     heading = np.asarray(heading, dtype=float)
-    d = np.stack([np.cos(heading), np.sin(heading)], axis=-1)
-    n = np.stack([-d[..., 1], d[..., 0]], axis=-1)
-    hl, hw = 0.5 * length, 0.5 * width
-    signs = np.array([[1, -1], [1, 1], [-1, 1], [-1, -1]], dtype=float)
-    return (center[..., None, :] + signs[:, 0, None] * hl * d[..., None, :]
-            + signs[:, 1, None] * hw * n[..., None, :])
+    lead = np.broadcast_shapes(center.shape[:-1], heading.shape)
+    c = np.ascontiguousarray(np.broadcast_to(center, lead + (2,)).reshape(-1, 2)).copy()
+    h = np.ascontiguousarray(np.broadcast_to(heading, lead).reshape(-1)).copy()
+    out = np.empty((c.shape[0], 4, 2))
+    _corners_kernel(c, h, float(length), float(width), out)
+    return out.reshape(lead + (4, 2))

@@ -236,12 +236,23 @@ def test_overlay_hook():
     assert not np.array_equal(plain, env.render())
 
 
-def test_env_integrates_followsets_eq2(monkeypatch):
-    """One implementation of the dynamics: every RK4 stage of a step goes through followset.model.dynamics."""
-    calls = []
-    orig = model.dynamics
-    monkeypatch.setattr(model, "dynamics", lambda *a, **k: calls.append(1) or orig(*a, **k))
+def test_env_integrates_followsets_eq2():
+    """One implementation of the dynamics: a step of the env is followset.model.advance (the compiled
+    RK4 kernel of eq. (2) under feedback (4)) bit for bit, and that kernel is rk4_step of
+    model.closed_loop_dynamics, whose ẋ is model.dynamics (test_model)."""
+    from trailer_env import dynamics
     env = TankTrailerEnv(sim={"substeps": 3})
     env.reset(seed=0)
-    env.step(np.zeros(2))
-    assert len(calls) == 4 * 3
+    s0 = env.full_state
+    act = np.array([0.3, -0.2])
+    a = dynamics.flat_input(s0[None], act[None], "flat", env.limits, env.hitch)[0]
+    env.step(act)
+    sim = env.sim
+    expect, _ = model.advance(s0, a, env.hitch, sim.dt, 3, sim.min_speed, sim.stall_accel)
+    np.testing.assert_array_equal(env.full_state, expect)
+    rhs = lambda q: model.closed_loop_dynamics(q, a, env.hitch, sim.min_speed)  # noqa: E731
+    q = s0
+    for _ in range(3):
+        q = model.rk4_step(rhs, q, sim.dt)
+    q[2:4] = model.wrap_angle(q[2:4])
+    np.testing.assert_allclose(env.full_state, q, rtol=0, atol=1e-12)

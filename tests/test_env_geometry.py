@@ -127,3 +127,37 @@ def test_numpy_geometry_matches_pymunk(name):
             np.testing.assert_allclose(w.lidar_ranges(), ranges[i], atol=1e-7)
     assert 10 < n_hit < n - 10       # both verdicts exercised
     assert 0 < outside.sum() < n
+
+
+@pytest.mark.parametrize("name", ["harbor", "islands:4"])
+def test_world_fast_path_equals_public_pymunk_api(name):
+    """World's direct Chipmunk calls give exactly what pymunk's public API gives (rays, overlaps, BBs)."""
+    import pymunk
+    from trailer_env.world import _LIDAR_FILTER
+    spec = load_map(name)
+    lid = LidarConfig(tank_rays=5, trailer_rays=7, max_range=12.0)
+    w = World(spec, lid)
+    assert w.fast
+    rng = np.random.default_rng(3)
+    (x0, x1), (y0, y1) = spec.workspace
+    n_hit = n_ray_hit = 0
+    for _ in range(300):
+        x = np.array([rng.uniform(x0, x1), rng.uniform(y0, y1), rng.uniform(-4, 4), rng.uniform(-4, 4), 1.0])
+        w.set_state(x)
+        assert tuple(w.tank_body.position) == (x[0], x[1]) and w.tank_body.angle == x[2]
+        ranges = w.lidar_ranges()
+        P = w.points
+        for k in range(lid.n_rays):
+            start = tuple(P[0] if k < lid.tank_rays else P[1])
+            hit = w.space.segment_query_first(start, tuple(P[2 + k]), 0.0, _LIDAR_FILTER)
+            expect = lid.max_range if hit is None else hit.alpha * lid.max_range
+            assert ranges[k] == expect
+            n_ray_hit += hit is not None
+        public = any(w.space.shape_query(s) for s in w.robot_shapes)
+        assert w.collides() == public
+        n_hit += public
+        bb_out = any(s.bb.left < x0 or s.bb.right > x1 or s.bb.bottom < y0 or s.bb.top > y1
+                     for s in (w.tank_shape, w.trailer_shape))
+        assert w.outside_workspace() == bb_out
+        assert isinstance(w.space, pymunk.Space)
+    assert 0 < n_hit < 300 and n_ray_hit > 0

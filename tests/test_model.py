@@ -298,3 +298,34 @@ def test_gamma_along_converged_closed_loop(fig7_run):
 def test_wrong_shapes_raise(call):
     with pytest.raises(ValueError, match="shape"):
         call()
+
+
+# ------------------------------------------------------------------ compiled integrator
+@pytest.mark.parametrize("hitch", HITCHES)
+def test_advance_is_rk4_of_closed_loop_dynamics(hitch):
+    """model.advance (one compiled call) = rk4_step substeps of closed_loop_dynamics, a held, then wrap."""
+    rng = np.random.default_rng(21)
+    x = random_states(rng, 40, speed=(0.2, 3.0))
+    s = np.concatenate([x, rng.normal(size=(40, 1))], axis=1)
+    a = rng.normal(size=(40, 2))
+    out, sing = model.advance(s, a, hitch, 0.05, substeps=3)
+    q = s
+    for _ in range(3):
+        q = model.rk4_step(lambda p: model.closed_loop_dynamics(p, a, hitch), q, 0.05)
+    q[:, 2:4] = model.wrap_angle(q[:, 2:4])
+    np.testing.assert_allclose(out, q, rtol=0, atol=1e-12)
+    assert not sing.any()
+    unwrapped, _ = model.advance(s, a, hitch, 0.05, substeps=3, wrap=False)
+    assert ang_diff(unwrapped[:, 2:4], out[:, 2:4]).max() < 1e-12
+    assert out.shape == s.shape and model.advance(s[0], a[0], hitch, 0.05)[0].shape == (6,)
+
+
+def test_advance_singular_rows_stall_and_stay_finite():
+    s = np.array([[0.0, 0.0, 0.3, 0.1, 0.0, 0.2], [0.0, 0.0, 0.3, 0.1, 1.0, 0.2]])
+    a = np.array([[0.5, -0.5], [0.5, -0.5]])
+    out, sing = model.advance(s, a, 1.0, 0.1, min_speed=1e-3, stall_accel=1.0)
+    np.testing.assert_array_equal(sing, [True, False])
+    assert np.all(np.isfinite(out)) and out[0, 4] > 0
+    # the regular row is not affected by its singular neighbour
+    np.testing.assert_array_equal(out[1], model.advance(s[1:], a[1:], 1.0, 0.1, min_speed=1e-3,
+                                                        stall_accel=1.0)[0][0])

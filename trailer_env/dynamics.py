@@ -25,6 +25,7 @@ import numpy as np
 from followset import model
 from followset.controller import TrackingController
 
+from . import kernels
 from .config import ActionLimits, SimConfig
 
 __all__ = ["ConstantField", "flat_input", "advance", "initial_state", "rollout_field", "closed_loop_rhs"]
@@ -68,15 +69,11 @@ def _envelope(z: np.ndarray, a: np.ndarray, limits: ActionLimits) -> np.ndarray:
     band [acc_lo(z3), acc_hi(z3)], which shrinks to a restoring acceleration
     k·(limit − z3) outside the speed band (k = g/2, g = envelope_gain).
     """
-    g = limits.envelope_gain
-    k = 0.5 * g
-    z3, z4, z6 = z[..., 2], z[..., 3], z[..., 5]
-    acc_hi = np.minimum(limits.max_accel, k * (limits.max_speed - z3))
-    acc_lo = np.maximum(-limits.max_accel, k * (limits.min_speed - z3))
-    acc_hi = np.maximum(acc_hi, acc_lo)
-    a1 = np.clip(a[..., 0], g * (acc_lo - z4), g * (acc_hi - z4))
-    a2 = np.clip(a[..., 1], g * (-limits.max_turn_rate - z6), g * (limits.max_turn_rate - z6))
-    return np.stack([a1, a2], axis=-1)
+    lead, (zr, ar) = model._rows([(np.asarray(z, dtype=float), 6), (np.asarray(a, dtype=float), 2)])
+    out = np.empty((zr.shape[0], 2))
+    kernels.envelope_kernel(zr, ar, float(limits.min_speed), float(limits.max_speed), float(limits.max_accel),
+                            float(limits.max_turn_rate), float(limits.envelope_gain), out)          # kernels.envelope_row per robot
+    return out.reshape(lead + (2,))
 
 
 def flat_input(s: np.ndarray, action: np.ndarray, mode: str, limits: ActionLimits,
@@ -109,34 +106,28 @@ def closed_loop_rhs(s: np.ndarray, a: np.ndarray, hitch: float, sim: SimConfig, 
     Where the feedback is singular (|x5| < sim.min_speed, det A = −x5/ℓ) the tank
     instead accelerates straight ahead at ``sim.stall_accel`` (u = (0, stall_accel)),
     so the state never becomes NaN and leaves the singular set.
+    (:func:`followset.model.closed_loop_kernel`, the kernel :func:`advance` integrates.)
     """
-    x, v1 = s[..., :5], s[..., 5]
-    u, singular = model.flattened_feedback(x, v1, a, hitch, sim.min_speed, on_singular="flag")
-    if np.any(singular):
-        u = np.where(singular[..., None], np.array([0.0, sim.stall_accel]), u)
-        if flags is not None:
-            flags.append(singular)
-    return np.concatenate([model.dynamics(x, u, hitch), a[..., :1]], axis=-1)   # eq. (2), v̇1 = a1
+    s = np.asarray(s, dtype=float)
+    a = np.asarray(a, dtype=float)
+    lead, (sr, ar) = model._rows([(s, 6), (a, 2)])
+    out = np.empty_like(sr)
+    singular = np.empty(sr.shape[0], dtype=bool)
+    model.closed_loop_kernel(sr, ar, float(hitch), float(sim.min_speed), float(sim.stall_accel), out, singular)
+    if flags is not None and singular.any():
+        flags.append(singular.reshape(lead))
+    return out.reshape(lead + (6,))
 
 
 def advance(s: np.ndarray, a: np.ndarray, hitch: float, sim: SimConfig):
     """One control period: RK4 substeps of the closed loop with a held. Returns (s_new, singular).
 
     ``singular`` (batch-shaped bool) marks robots that touched the singular set
-    during the period. Headings x3, x4 are wrapped to [−π, π).
+    during the period (u = (0, ``sim.stall_accel``) there, see :func:`closed_loop_rhs`).
+    Headings x3, x4 are wrapped to [−π, π). One call of the compiled
+    :func:`followset.model.advance_kernel`.
     """
-    s = np.asarray(s, dtype=float)
-    a = np.asarray(a, dtype=float)
-    flags: list = []
-    rhs = lambda q: closed_loop_rhs(q, a, hitch, sim, flags)  # noqa: E731
-    h = sim.dt
-    for _ in range(sim.substeps):
-        s = model.rk4_step(rhs, s, h)
-    s[..., 2:4] = model.wrap_angle(s[..., 2:4])
-    singular = np.zeros(s.shape[:-1], dtype=bool)
-    for f in flags:
-        singular |= f
-    return s, singular
+    return model.advance(s, a, hitch, sim.dt, sim.substeps, sim.min_speed, sim.stall_accel, wrap=True)
 
 
 def initial_state(y, heading, speed, hitch: float) -> np.ndarray:

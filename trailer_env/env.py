@@ -149,9 +149,10 @@ from gymnasium import spaces
 from followset import model
 from followset.mapspec import MapSpec, load_map
 
-from . import dynamics, rewards
+from . import dynamics, kernels, rewards
+from .rewards import reward_weights
 from .config import ACTION_MODES, ActionLimits, LidarConfig, RewardConfig, SimConfig, coerce
-from .observation import observation_space, observation_table, observe
+from .observation import OBS_STATE, observation_space, observation_table, observe
 from .render import Renderer
 from .world import World
 
@@ -237,6 +238,15 @@ class TankTrailerEnv(gym.Env[np.ndarray, np.ndarray]):
         self._trace = collections.deque(maxlen=int(trace_length))
         self._renderer: Renderer | None = None
         self._render_width = int(render_width)
+        lim, sim = self.limits, self.sim
+        self._params = np.array([lim.max_jerk, lim.max_turn_accel, lim.min_speed, lim.max_speed, lim.max_accel,
+                                 lim.max_turn_rate, lim.envelope_gain, self.hitch, sim.dt, sim.min_speed,
+                                 sim.stall_accel, self.lidar.max_range], dtype=float)   # kernels.STEP_PARAMS
+        self._flat_mode = action_mode == "flat"
+        self._obs7 = np.zeros(len(OBS_STATE))
+        self._zero2 = np.zeros(2)
+        self._hitch_bound = float(self.map_spec.hitch_bound)
+        self._rw = reward_weights(self.reward_config)
 
     # ------------------------------------------------------------ public state
     @property
@@ -282,14 +292,17 @@ class TankTrailerEnv(gym.Env[np.ndarray, np.ndarray]):
                 raise ValueError(f"reset: option 'state' must be a finite (5,) x or (6,) (x, v1), got {s!r}")
         else:
             s = sample_start(self.map_spec, self.np_random, self._start_ok)
-        self._s = s
-        self._z = model.flat_from_state(s[None, :5], s[None, 5], self.hitch)     # eq. (5)
+        self._s = s = np.array(s, dtype=float)            # owned: step() updates it in place
+        self._z = model.flat_from_state(s[None, :5], s[None, 5], self.hitch)     # eq. (5), (1, 6)
+        self._z1 = self._z[0]
+        self._goal_c = np.array(self._goal_centers[self._goal], dtype=float)
+        self._goal_r = float(self.map_spec.goals[self._goal].radius)
         y = self._z[0, :2]
         self._world.set_state(s, y)
         logger.debug("reset: map %s, goal %d, start x = %s", self.map_spec.name, self._goal, s[:5])
         self._dist = float(self.map_spec.goals[self._goal].distance(y))
         self._trace.clear()
-        self._trace.append(y)
+        self._trace.append((float(y[0]), float(y[1])))
         self._ranges = self._world.lidar_ranges()
         info = {"goal_index": self._goal, "goal_name": self.map_spec.goals[self._goal].name,
                 "distance": self._dist}
@@ -306,37 +319,52 @@ class TankTrailerEnv(gym.Env[np.ndarray, np.ndarray]):
                        self._obs_lo, self._obs_hi, z=self._z)[0]
 
     def step(self, action):
-        if self._s is None:
+        s = self._s
+        if s is None:
             raise gym.error.ResetNeeded("call reset() before step()")
-        act = check_action(action, (2,))
-        a = dynamics.flat_input(self._s[None], act[None], self.action_mode, self.limits, self.hitch, z=self._z)
-        s, singular = dynamics.advance(self._s[None], a, self.hitch, self.sim)
-        self._s = s = s[0]
-        self._z = model.flat_from_state(s[None, :5], s[None, 5], self.hitch)     # eq. (5)
-        y = self._z[0, :2]
+        if self._flat_mode:
+            try:
+                act = np.array(action, dtype=float)          # copy: single_step clips it in place
+            except (TypeError, ValueError):
+                act = None
+            if act is None or act.shape != (2,):
+                check_action(action, (2,))                   # raises the documented ValueError
+            a_in = self._zero2
+        else:
+            act = check_action(action, (2,))
+            a_in = dynamics.flat_input(s[None], act[None], self.action_mode, self.limits, self.hitch,
+                                       z=self._z)[0]
         world = self._world
-        world.set_state(s, y)
+        # action clip, flat input, RK4 (followset.model._advance_row), eq. (5), observation 0-6, rays
+        ok, singular, d, hitch_angle, act_sq = kernels.single_step(
+            s, self._z1, act, a_in, self._flat_mode, self._params, self.sim.substeps, self._goal_c,
+            world.ray_dirs, world.n_tank_rays, world.points, self._obs7)
+        if not ok:
+            check_action(action, (2,))                       # non-finite: raises, the state is unchanged
+        world.place(s[2], s[3])
         collision = world.collides()
-        workspace = self._world.outside_workspace()
-        hitch = abs(float(model.hitch_angle(s[:5]))) > self.map_spec.hitch_bound
-        self._ranges = world.lidar_ranges()
-        self._trace.append(y)
-        goal = self.map_spec.goals[self._goal]
-        d = float(goal.distance(y))
-        success = d <= goal.radius
-        c = rewards.costs(np.bool_(collision), np.bool_(hitch), np.bool_(workspace))
+        workspace = world.outside_workspace()
+        hitch = abs(hitch_angle) > self._hitch_bound
+        world.cast_rays()
+        obs = np.empty(self._obs_lo.shape, dtype=np.float32)
+        kernels.finish_observation(self._obs7, world.query_info, world.alpha_col, self._params[11],
+                                   self._obs_lo, self._obs_hi, self._ranges, obs)
+        z = self._z1
+        self._trace.append((z[0], z[1]))
+        success = d <= self._goal_r
+        c = rewards.costs(collision, hitch, workspace)
         violation = c["cost"] > 0
-        terms = rewards.reward_terms(self.reward_config, self._dist, d, np.bool_(success), violation, act)
+        terms = dict(zip(rewards.REWARD_TERMS, rewards.reward_row(self._rw, self._dist, d, success, violation,
+                                                                  act_sq)))
         self._dist = d
-        terms = {k: float(v) for k, v in terms.items()}
         reward = sum(terms.values())
         terminated = bool(success or (violation and self.terminate_on_violation))
-        info = {"rewards": terms, "cost": float(c["cost"]),
-                "costs": {k: float(c[k]) for k in rewards.COST_CHANNELS},
-                "is_success": bool(success), "distance": d, "singular": bool(singular[0])}
+        c_total = c.pop("cost")
+        info = {"rewards": terms, "cost": c_total, "costs": c,
+                "is_success": success, "distance": d, "singular": singular}
         if self.render_mode == "human":
             self.render()
-        return self._observe(), reward, terminated, False, info
+        return obs, reward, terminated, False, info
 
     # ------------------------------------------------------------ rendering
     def render(self):

@@ -25,6 +25,7 @@ from gymnasium import spaces
 from followset import model
 
 from .config import LidarConfig
+from .kernels import observe_kernel
 
 __all__ = ["OBS_STATE", "observation_space", "observe", "observation_table"]
 
@@ -73,12 +74,10 @@ def observe(s: np.ndarray, goal: np.ndarray, ranges: np.ndarray, hitch: float,
 
     ``z`` (N, 6): the flat state φ(s), eq. (5), if already computed.
     """
-    x = s[:, :5]
+    s = np.ascontiguousarray(s, dtype=float)
     if z is None:
-        z = model.flat_from_state(x, s[:, 5], hitch)       # eq. (5)
-    d = goal - z[:, 0:2]
-    c, sn = np.cos(x[:, 3]), np.sin(x[:, 3])
-    obs = np.concatenate([z[:, 2:3], z[:, 3:4], z[:, 5:6], x[:, 4:5], model.hitch_angle(x)[:, None],
-                          (c * d[:, 0] + sn * d[:, 1])[:, None], (-sn * d[:, 0] + c * d[:, 1])[:, None],
-                          ranges], axis=1)
-    return np.clip(obs, low, high).astype(np.float32)
+        z = model.flat_from_state(s[:, :5], s[:, 5], hitch)       # eq. (5)
+    out = np.empty((s.shape[0], len(OBS_STATE) + np.shape(ranges)[1]), dtype=np.float32)
+    observe_kernel(s, np.ascontiguousarray(z, dtype=float), np.ascontiguousarray(goal, dtype=float),
+                   np.ascontiguousarray(ranges, dtype=float), low, high, out)     # kernels.obs_row per robot
+    return out

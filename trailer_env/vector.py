@@ -1,9 +1,11 @@
 """Native batched TankTrailer-v0: numpy over all sub-envs at once (``gym.make_vec`` default).
 
-Same dynamics functions as the single env (:mod:`trailer_env.dynamics`, over
-an (N, 6) state array); collisions, workspace and lidar come from the
-pure-numpy :class:`~trailer_env.geometry.MapGeometry` (kept consistent with
-pymunk by the tests) instead of one pymunk space per sub-env.
+The step is one compiled call, :func:`trailer_env.kernels.vector_step`, over an
+(N, 6) state array: the same per-robot kernels as the single env (flat-mode
+envelope, :func:`followset.model._advance_row` RK4, eq. (5), observation,
+:func:`trailer_env.rewards.reward_row`); collisions, workspace and lidar come from
+the compiled rows of :class:`~trailer_env.geometry.MapGeometry` (kept consistent
+with pymunk by the tests) instead of one pymunk space per sub-env.
 
 Sub-env i is seeded with ``seed + i`` and draws its goal and start exactly as
 ``TankTrailerEnv`` does, so this env reproduces ``vectorization_mode="sync"``
@@ -28,11 +30,12 @@ from gymnasium.vector.utils import batch_space
 from followset import model
 from followset.mapspec import MapSpec, load_map
 
-from . import dynamics, rewards
+from . import dynamics, kernels, rewards
+from .rewards import reward_weights
 from .config import ACTION_MODES, ActionLimits, LidarConfig, RewardConfig, SimConfig, coerce
 from .env import check_action, resolve_goal, sample_start
 from .geometry import MapGeometry
-from .observation import observation_space, observe
+from .observation import observation_space
 from .render import Renderer
 
 __all__ = ["TankTrailerVectorEnv"]
@@ -93,6 +96,12 @@ class TankTrailerVectorEnv(VectorEnv):
         self._started = False
         self._renderer: Renderer | None = None
         self._render_width = render_width
+        lim, sim = self.limits, self.sim
+        self._params = np.array([lim.max_jerk, lim.max_turn_accel, lim.min_speed, lim.max_speed, lim.max_accel,
+                                 lim.max_turn_rate, lim.envelope_gain, self.hitch, sim.dt, sim.min_speed,
+                                 sim.stall_accel, self.lidar.max_range], dtype=float)   # kernels.STEP_PARAMS
+        self._rw = reward_weights(self.reward_config)
+        self._zero_a = np.zeros((N, 2))
 
     # ------------------------------------------------------------ state
     @property
@@ -111,6 +120,8 @@ class TankTrailerVectorEnv(VectorEnv):
             self._goal[i] = int(rng.integers(len(self.map_spec.goals))) if goal is None else goal
             self._s[i] = sample_start(self.map_spec, rng, self._start_ok)
         self._steps[rows] = 0
+        self._gc = np.ascontiguousarray(self._goal_centers[self._goal])    # (N, 2) goal centres
+        self._gr = np.ascontiguousarray(self._goal_radii[self._goal], dtype=float)
         s = self._s[rows]
         z = model.flat_from_state(s[:, :5], s[:, 5], self.hitch)          # eq. (5)
         self._z[rows] = z
@@ -118,8 +129,9 @@ class TankTrailerVectorEnv(VectorEnv):
         self._ranges[rows] = self.geometry.lidar_ranges(s[:, :5])
 
     def _obs(self) -> np.ndarray:
-        return observe(self._s, self._goal_centers[self._goal], self._ranges, self.hitch, self._lo, self._hi,
-                       z=self._z)
+        out = np.empty((self.num_envs, self._lo.shape[0]), dtype=np.float32)
+        kernels.observe_kernel(self._s, self._z, self._gc, self._ranges, self._lo, self._hi, out)   # = observe()
+        return out
 
     # ------------------------------------------------------------ gym API
     def reset(self, *, seed: int | list[int | None] | None = None, options: dict[str, Any] | None = None):
@@ -154,51 +166,52 @@ class TankTrailerVectorEnv(VectorEnv):
         if not self._started:
             raise RuntimeError("TankTrailerVectorEnv: call reset() before step()")
         N = self.num_envs
-        act = check_action(actions, (N, 2))
+        try:
+            act = np.array(actions, dtype=float)
+        except (TypeError, ValueError):
+            act = None
+        if act is None or act.shape != (N, 2):
+            check_action(actions, (N, 2))                 # raises the documented ValueError
         done = self._needs_reset.copy()
         live = ~done
-        s_old, z_old = self._s, self._z
-        a = dynamics.flat_input(s_old, act, self.action_mode, self.limits, self.hitch, z=z_old)
-        s, singular = dynamics.advance(s_old, a, self.hitch, self.sim)
-        z = model.flat_from_state(s[:, :5], s[:, 5], self.hitch)          # eq. (5)
-        x = s[:, :5]
+        if self.action_mode == "flat":
+            a_in = self._zero_a
+        else:
+            a_in = dynamics.flat_input(self._s, np.clip(act, -1.0, 1.0), self.action_mode, self.limits, self.hitch,
+                                       z=self._z)
         g = self.geometry
-        collision = g.collides(x)
-        workspace = g.outside_workspace(x)
-        hitch = np.abs(model.hitch_angle(x)) > self.map_spec.hitch_bound
-        ranges = g.lidar_ranges(x)
-        d = np.hypot(*(z[:, :2] - self._goal_centers[self._goal]).T)
-        success = d <= self._goal_radii[self._goal]
-        c = rewards.costs(collision, hitch, workspace)
-        violation = c["cost"] > 0
-        terms = rewards.reward_terms(self.reward_config, self._dist, d, success, violation, act)
-        reward = sum(terms.values())
-        terminated = success | (violation & self.terminate_on_violation)
+        pts, nrm, start, noff = g._flat_pieces
+        terms, costs = np.empty((4, N)), np.empty((4, N))       # fresh: their rows go into info
+        flags = np.empty((4, N), dtype=bool)
+        # commits the live rows of s, z, ranges, dist in place (kernels.vector_step: the single env's
+        # arithmetic per robot, with the numpy geometry's compiled rows instead of pymunk)
+        ok, reward = kernels.vector_step(
+            self._s, self._z, act, a_in, self.action_mode == "flat", self._params, self.sim.substeps,
+            self._gc, self._gr, live, self._dist, self._ranges, self._rw,
+            self.terminate_on_violation, float(self.map_spec.hitch_bound), g._robot, g._reach, pts, nrm, start,
+            g._piece_bbox, g._ws, g._segs, g._seg_len, noff, g._dirs, self.lidar.tank_rays, terms, costs, flags)
+        if not ok:
+            check_action(actions, (N, 2))                 # non-finite: raises, nothing was changed
         steps = self._steps + 1
-        truncated = (steps >= self.max_episode_steps) if self.max_episode_steps else np.zeros(N, dtype=bool)
-
-        # commit the live rows; autoreset the rows whose episode ended on the previous step
-        self._s = np.where(live[:, None], s, s_old)
-        self._z = np.where(live[:, None], z, z_old)
-        self._ranges = np.where(live[:, None], ranges, self._ranges)
-        self._dist = np.where(live, d, self._dist)
+        truncated = ((steps >= self.max_episode_steps) & live) if self.max_episode_steps else np.zeros(N, dtype=bool)
         self._steps = np.where(live, steps, self._steps)
+        terminated = flags[2]
         rows = np.nonzero(done)[0]
         if rows.size:
             self._reset_rows(rows, self.goal_choice)
-        reward = np.where(live, reward, 0.0)
-        terminated = terminated & live
-        truncated = truncated & live
         self._needs_reset = terminated | truncated
 
-        info = {"rewards": {**{k: np.where(live, v, 0.0) for k, v in terms.items()},
-                            **{"_" + k: live.copy() for k in terms}}, "_rewards": live.copy(),
-                "cost": np.where(live, c["cost"], 0.0), "_cost": live.copy(),
-                "costs": {**{k: np.where(live, c[k], 0.0) for k in rewards.COST_CHANNELS},
-                          **{"_" + k: live.copy() for k in rewards.COST_CHANNELS}}, "_costs": live.copy(),
-                "is_success": success & live, "_is_success": live.copy(),
-                "distance": self._dist.copy(), "_distance": np.ones(N, dtype=bool),
-                "singular": singular & live, "_singular": live.copy()}
+        m = np.empty((13, N), dtype=bool)                        # the "_key" masks (one allocation)
+        m[:12] = live
+        m[12] = True
+        info = {"rewards": {**{k: terms[j] for j, k in enumerate(rewards.REWARD_TERMS)},
+                            **{"_" + k: m[j] for j, k in enumerate(rewards.REWARD_TERMS)}}, "_rewards": m[4],
+                "cost": costs[3], "_cost": m[5],
+                "costs": {**{k: costs[j] for j, k in enumerate(rewards.COST_CHANNELS)},
+                          **{"_" + k: m[6 + j] for j, k in enumerate(rewards.COST_CHANNELS)}}, "_costs": m[9],
+                "is_success": flags[0], "_is_success": m[10],
+                "distance": self._dist.copy(), "_distance": m[12],
+                "singular": flags[1], "_singular": m[11]}
         if rows.size:
             info["goal_index"] = self._goal.copy()
             info["_goal_index"] = done.copy()

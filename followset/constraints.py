@@ -18,7 +18,7 @@ import dataclasses
 import math
 from enum import IntEnum
 from fractions import Fraction
-from typing import Iterable, Sequence
+from typing import Iterable
 
 import mpmath
 import numpy as np

@@ -92,6 +92,16 @@ def _tpow(t, k: int):
     return (max(lo, 0.0), hi)
 
 
+def _taylor_sum(y, coeffs, t, K: int):
+    """y + Σ_{k=1..K} t^k · coeffs[k] for an interval 2-vector y and time interval t ≥ 0."""
+    out = [y[0], y[1]]
+    for k in range(1, K + 1):
+        tk = _tpow(t, k)
+        out[0] = _add(out[0], _mul(tk, coeffs[k][0]))
+        out[1] = _add(out[1], _mul(tk, coeffs[k][1]))
+    return out
+
+
 def _mat_vec(M, v):
     """Interval 2×2 matrix (tuple of 4 intervals, row major) times interval 2-vector."""
     return (_add(_mul(M[0], v[0]), _mul(M[1], v[1])), _add(_mul(M[2], v[0]), _mul(M[3], v[1])))
@@ -216,12 +226,7 @@ class TaylorIntegrator:
         coef_fn, top_fn, _ = self._fns
         K = self.order
         th = (0.0, h)
-        # P = Σ_{k=0..K} [0,h]^k f^[k]([y])
-        P = [yb[0], yb[1]]
-        for k in range(1, K + 1):
-            tk = _tpow(th, k)
-            P[0] = _add(P[0], _mul(tk, coeffs[k][0]))
-            P[1] = _add(P[1], _mul(tk, coeffs[k][1]))
+        P = _taylor_sum(yb, coeffs, th, K)  # Σ_{k=0..K} [0,h]^k f^[k]([y])
         tK = _tpow(th, K + 1)
         top = coeffs[K + 1]
         B = [_inflate(_add(P[0], _mul(tK, top[0])), 0.5), _inflate(_add(P[1], _mul(tK, top[1])), 0.5)]
@@ -274,11 +279,7 @@ class TaylorIntegrator:
             cp = _pairs(coef_fn(yhat[0], yhat[0], yhat[1], yhat[1]))
             cp = [(cp[2 * k], cp[2 * k + 1]) for k in range(K + 2)]
             hh = (h, h)
-            v = [cp[0][0], cp[0][1]]
-            for k in range(1, K + 1):
-                hk = _tpow(hh, k)
-                v[0] = _add(v[0], _mul(hk, cp[k][0]))
-                v[1] = _add(v[1], _mul(hk, cp[k][1]))
+            v = _taylor_sum(cp[0], cp, hh, K)
             hK = _tpow(hh, K + 1)
             v[0] = _add(v[0], _mul(hK, top_B[0]))
             v[1] = _add(v[1], _mul(hK, top_B[1]))
@@ -306,11 +307,7 @@ class TaylorIntegrator:
             ar = _mat_vec(Qp, r_new)
             yb_new = [_add(_point(yhat_new[0]), ar[0]), _add(_point(yhat_new[1]), ar[1])]
             # intersect with the direct (mean-value-free) Taylor enclosure of the set
-            direct = [yb[0], yb[1]]
-            for k in range(1, K + 1):
-                hk = _tpow(hh, k)
-                direct[0] = _add(direct[0], _mul(hk, coeffs[k][0]))
-                direct[1] = _add(direct[1], _mul(hk, coeffs[k][1]))
+            direct = _taylor_sum(yb, coeffs, hh, K)
             direct = [_add(direct[0], _mul(hK, top_B[0])), _add(direct[1], _mul(hK, top_B[1]))]
             yb_new = [(max(yb_new[i][0], direct[i][0]), min(yb_new[i][1], direct[i][1])) for i in range(2)]
             # tube refinement on sub-intervals of [0, h]
@@ -319,11 +316,7 @@ class TaylorIntegrator:
             for i in range(n_sub):
                 s0, s1 = h * i / n_sub, h * (i + 1) / n_sub
                 ts = (_NX(s0, _NINF) if s0 > 0 else 0.0, _NX(s1, _PINF))
-                box = [yb[0], yb[1]]
-                for k in range(1, K + 1):
-                    tk = _tpow(ts, k)
-                    box[0] = _add(box[0], _mul(tk, coeffs[k][0]))
-                    box[1] = _add(box[1], _mul(tk, coeffs[k][1]))
+                box = _taylor_sum(yb, coeffs, ts, K)
                 tK = _tpow(ts, K + 1)
                 box = [_add(box[0], _mul(tK, top_B[0])), _add(box[1], _mul(tK, top_B[1]))]
                 box = [(max(box[j][0], Btube[j][0]), min(box[j][1], Btube[j][1])) for j in range(2)]

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from followset import Obstacles, TankTrailer, VanDerPol, Workspace, paper_problem
+from followset import Obstacles, TankTrailer, VanDerPol, paper_problem
 from followset.model import rk4_step
 from followset.validated import TaylorIntegrator, TrajectoryStatus, validate_trajectory
 

@@ -201,6 +201,22 @@ def sample_start(spec: MapSpec, rng: np.random.Generator, ok) -> np.ndarray:
                        f"from start region {spec.start}")
 
 
+def configure(env, map, action_mode, sim, limits, rewards, lidar, goal, terminate_on_violation) -> None:
+    """Parse and store the arguments shared by the single and the vector env (errors name them)."""
+    if action_mode not in ACTION_MODES:
+        raise ValueError(f"parameter 'action_mode' must be one of {ACTION_MODES}, got {action_mode!r}")
+    env.map_spec = load_map(map)
+    env.action_mode = action_mode
+    env.sim = coerce(SimConfig, sim, "sim")
+    env.limits = coerce(ActionLimits, limits, "limits")
+    env.reward_config = coerce(RewardConfig, rewards, "rewards")
+    env.lidar = coerce(LidarConfig, lidar, "lidar")
+    env.goal_choice = resolve_goal(env.map_spec, goal)
+    env.terminate_on_violation = bool(terminate_on_violation)
+    env.hitch = env.map_spec.hitch
+    env.metadata = {**type(env).metadata, "render_fps": env.sim.render_fps}
+
+
 class TankTrailerEnv(gym.Env[np.ndarray, np.ndarray]):
     __doc__ = __doc__
 
@@ -211,22 +227,11 @@ class TankTrailerEnv(gym.Env[np.ndarray, np.ndarray]):
                  limits: ActionLimits | dict | None = None, rewards: RewardConfig | dict | None = None,
                  lidar: LidarConfig | dict | None = None, goal: int | str | None = None,
                  terminate_on_violation: bool = True, trace_length: int = 3000, render_width: int = 600):
-        if action_mode not in ACTION_MODES:
-            raise ValueError(f"parameter 'action_mode' must be one of {ACTION_MODES}, got {action_mode!r}")
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"parameter 'render_mode' must be None or one of "
                              f"{self.metadata['render_modes']}, got {render_mode!r}")
-        self.map_spec: MapSpec = load_map(map)
-        self.action_mode = action_mode
+        configure(self, map, action_mode, sim, limits, rewards, lidar, goal, terminate_on_violation)
         self.render_mode = render_mode
-        self.sim = coerce(SimConfig, sim, "sim")
-        self.limits = coerce(ActionLimits, limits, "limits")
-        self.reward_config = coerce(RewardConfig, rewards, "rewards")
-        self.lidar = coerce(LidarConfig, lidar, "lidar")
-        self.goal_choice = resolve_goal(self.map_spec, goal)
-        self.terminate_on_violation = bool(terminate_on_violation)
-        self.hitch = self.map_spec.hitch
-        self.metadata = {**type(self).metadata, "render_fps": self.sim.render_fps}
 
         self.action_space = spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
         self.observation_space = observation_space(self.map_spec.diameter, self.lidar)

@@ -28,12 +28,12 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from followset import model
-from followset.mapspec import MapSpec, load_map
+from followset.mapspec import MapSpec
 
 from . import dynamics, kernels, rewards
 from .rewards import reward_weights
-from .config import ACTION_MODES, ActionLimits, LidarConfig, RewardConfig, SimConfig, coerce
-from .env import check_action, resolve_goal, sample_start
+from .config import ActionLimits, LidarConfig, RewardConfig, SimConfig
+from .env import check_action, configure, resolve_goal, sample_start
 from .geometry import MapGeometry
 from .observation import observation_space
 from .render import Renderer
@@ -55,25 +55,14 @@ class TankTrailerVectorEnv(VectorEnv):
                  render_width: int = 400):
         if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
             raise ValueError(f"parameter 'num_envs' must be an int >= 1, got {num_envs!r}")
-        if action_mode not in ACTION_MODES:
-            raise ValueError(f"parameter 'action_mode' must be one of {ACTION_MODES}, got {action_mode!r}")
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"parameter 'render_mode' must be None or 'rgb_array', got {render_mode!r}")
         if max_episode_steps is not None and not (isinstance(max_episode_steps, int) and max_episode_steps > 0):
             raise ValueError(f"parameter 'max_episode_steps' must be an int > 0 or None, got {max_episode_steps!r}")
         self.num_envs = num_envs
-        self.map_spec = load_map(map)
-        self.action_mode = action_mode
+        configure(self, map, action_mode, sim, limits, rewards, lidar, goal, terminate_on_violation)
         self.render_mode = render_mode
-        self.sim = coerce(SimConfig, sim, "sim")
-        self.limits = coerce(ActionLimits, limits, "limits")
-        self.reward_config = coerce(RewardConfig, rewards, "rewards")
-        self.lidar = coerce(LidarConfig, lidar, "lidar")
-        self.goal_choice = resolve_goal(self.map_spec, goal)
-        self.terminate_on_violation = bool(terminate_on_violation)
         self.max_episode_steps = max_episode_steps
-        self.hitch = self.map_spec.hitch
-        self.metadata = {**type(self).metadata, "render_fps": self.sim.render_fps}
         self.geometry = MapGeometry(self.map_spec, self.lidar)
 
         self.single_action_space = spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)

@@ -5,6 +5,9 @@
     followset paper [--out DIR] [--fast]  the paper end to end: Fig. 7, 10, 11, 12 + results.json/.md
 
     followset validate MAP --y0 Y1 Y2 --t-end T  a validated trajectory (exit 0/3/4 below)
+    followset certify MAP -o MAP.cert       a map's safety certificate
+    followset verify MAP.cert --map MAP     re-check it (exit 0 valid, 3 not this map,
+                                            4 file altered, 5 re-evaluation failed)
 
 Exit codes: 0 success (validate: VALIDATED), 1 a computation or input error,
 2 bad arguments (argparse), 3 validate: VIOLATED, 4 validate: UNKNOWN.
@@ -210,6 +213,32 @@ def cmd_paper(args) -> int:
     return 0
 
 
+def cmd_certify(args) -> int:
+    from .certificate import certify
+    from .mapspec import load_map
+    spec = load_map(args.map)
+    cert = certify(spec, eps=args.eps, cell_size=args.cell_size, progress=args.progress)
+    out = cert.save(args.output)
+    m = cert.manifest
+    print(json.dumps({"certificate": str(out), "map": spec.name, "map_sha256": m["map_sha256"],
+                      "inside_area": cert.paving.inside_area, "viable_area": m["viable"]["area"],
+                      "cycle_inside_V": m["cycle"].get("inside_V"), "seconds": m["seconds"]}, indent=2))
+    return 0
+
+
+def cmd_verify(args) -> int:
+    from .certificate import CertificateError, verify
+    from .mapspec import load_map
+    spec = load_map(args.map)
+    try:
+        report = verify(args.certificate, spec)
+    except CertificateError as exc:
+        print(f"followset verify: REJECTED: {exc}", file=sys.stderr)
+        return exc.code
+    print(json.dumps(report, indent=2))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="followset", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -255,6 +284,22 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--t-end", type=_positive_float("--t-end"), required=True, help="horizon [s]")
     v.set_defaults(func=cmd_validate)
 
+    c = sub.add_parser("certify", help="build a map's safety certificate (follow set, viable set, "
+                                       "validated limit cycle)")
+    c.add_argument("map", help="map: built-in name or JSON file")
+    c.add_argument("-o", "--output", required=True, help="certificate file to write (.cert)")
+    c.add_argument("--eps", type=_positive_float("--eps"), default=0.1, help="SIVIA precision [m] (0.1)")
+    c.add_argument("--cell-size", type=_positive_float("--cell-size"), default=0.5,
+                   help="viable-set cell size [m] (0.5)")
+    c.add_argument("--progress", action="store_true", default=None, help="show progress bars")
+    c.set_defaults(func=cmd_certify)
+
+    w = sub.add_parser("verify", help="re-check a certificate from scratch against its map; exit 0 valid, "
+                                      "3 not this map, 4 file altered, 5 re-evaluation failed")
+    w.add_argument("certificate", help="certificate file")
+    w.add_argument("--map", required=True, help="the map it must certify (name or JSON file)")
+    w.set_defaults(func=cmd_verify)
+
     q = sub.add_parser("paper", help="reproduce the paper end to end (Fig. 7, 10, 11, 12 and a timing report)",
                        description="Reproduce the paper: fig7_closed_loop.png, fig10_configurations.png, "
                                    "fig11_external.png, fig12_internal_paper_scale.png, "
@@ -278,8 +323,12 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(levelname)s %(name)s: %(message)s")
+    from .certificate import CertificateError
     try:
         return args.func(args)
+    except CertificateError as exc:
+        print(f"followset: error: {exc}", file=sys.stderr)
+        return exc.code
     except ValueError as exc:
         print(f"followset: error: {exc}", file=sys.stderr)
         return 1

@@ -124,6 +124,17 @@ class _Raster:
             self.bad[i0:i1, j0:j1] = 1
         self._refresh()
 
+    def covered_cells(self, cells: np.ndarray) -> np.ndarray:
+        """True where a dyadic cell that sits on the raster lies in the kept cells (exact)."""
+        r = self.cell_ranges(cells)
+        on = np.all(np.abs(cells - (self.root[None, :, :1] + r * self.g[None, :, None]))
+                    <= 1e-9 * float(np.max(self.root[:, 1] - self.root[:, 0])), axis=(1, 2))
+        r = np.clip(r, 0, self.n[None, :, None])
+        s = self.sat
+        i0, i1, j0, j1 = r[:, 0, 0], r[:, 0, 1], r[:, 1, 0], r[:, 1, 1]
+        total = s[i1, j1] - s[i0, j1] - s[i1, j0] + s[i0, j0]
+        return on & (i1 > i0) & (j1 > j0) & (total == 0)
+
     def covered(self, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
         """True where the closed box [lo, hi] (N, 2) lies in the kept cells (conservative)."""
         ok = np.all(np.isfinite(lo), axis=1) & np.all(np.isfinite(hi), axis=1)

@@ -38,7 +38,8 @@ import numpy as np
 from .constraints import Verdict
 from .paving import Paving, arrays_digest
 
-__all__ = ["Certificate", "CertificateError", "certify", "verify", "CERT_FORMAT"]
+__all__ = ["Certificate", "CertificateError", "certify", "verify", "cached_certificate", "default_cache_dir",
+           "CERT_FORMAT"]
 
 log = logging.getLogger(__name__)
 
@@ -283,3 +284,43 @@ def _raster_of(boxes: np.ndarray, root: np.ndarray, n, cell_size: float):
                    axis=(1, 2)) & np.all(ranges[:, :, 1] > ranges[:, :, 0], axis=1)
     r.build(ranges[exact], np.ones(int(exact.sum()), bool))
     return r
+
+
+def default_cache_dir() -> Path:
+    """``$FOLLOWSET_CACHE`` if set, else ``~/.cache/followset``."""
+    import os
+    env = os.environ.get("FOLLOWSET_CACHE")
+    return Path(env) if env else Path.home() / ".cache" / "followset"
+
+
+def cached_certificate(map_spec, cache_dir=None, eps: float = 0.1, cell_size: float = 0.5,
+                       progress: bool | None = True) -> Certificate:
+    """The map's certificate from the cache, built (with a progress bar) when missing.
+
+    The file name holds the map's content hash, eps, cell size and the followset
+    version; a cached file is used only after :meth:`Certificate.load` has checked
+    its hashes and that it is for this very map — a stale, altered or foreign file
+    is logged and rebuilt, never used.
+    """
+    import os
+
+    from . import __version__
+    cache = Path(cache_dir) if cache_dir is not None else default_cache_dir()
+    key = f"{map_spec.name}-{map_spec.content_hash()[:16]}-eps{eps:g}-cell{cell_size:g}-v{__version__}.cert"
+    path = cache / key
+    if path.exists():
+        try:
+            cert = Certificate.load(path, map_spec)
+            if cert.manifest["eps"] == float(eps) and cert.manifest["viable"]["cell_size"] == float(cell_size):
+                log.info("certificate for %r from cache %s", map_spec.name, path)
+                return cert
+            log.warning("cached certificate %s has other parameters; rebuilding", path)
+        except CertificateError as exc:
+            log.warning("cached certificate rejected (%s); rebuilding", exc)
+    log.info("building the certificate of map %r (cached at %s)", map_spec.name, path)
+    cert = certify(map_spec, eps=eps, cell_size=cell_size, progress=progress)
+    cache.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(f".tmp{os.getpid()}")
+    cert.save(tmp)
+    tmp.replace(path)  # atomic: a reader never sees a half-written file
+    return cert

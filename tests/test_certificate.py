@@ -129,3 +129,32 @@ def test_cli_certify_and_verify_exit_codes(paper_cert, tmp_path, capsys):
     code = main(["certify", "paper", "-o", str(tmp_path / "coarse.cert"), "--eps", "0.2", "--cell-size", "1.0"])
     assert code == 5
     assert "limit cycle is not inside the viable set" in capsys.readouterr().err
+
+
+def test_cache_builds_once_and_never_uses_a_stale_file(tmp_path, monkeypatch):
+    import followset.certificate as fc
+    calls = []
+    real = fc.certify
+
+    def counting(*a, **k):
+        calls.append(a[0].name)
+        return real(*a, **k)
+    monkeypatch.setattr(fc, "certify", counting)
+    spec = load_map("paper")
+    c1 = fc.cached_certificate(spec, tmp_path, progress=False)
+    c2 = fc.cached_certificate(spec, tmp_path, progress=False)
+    assert calls == ["paper"] and np.array_equal(c1.viable_cells, c2.viable_cells)
+    (path,) = list(tmp_path.glob("*.cert"))
+    assert spec.content_hash()[:16] in path.name
+    # an altered cache file is rejected and rebuilt, not used
+    _rewrite(path, path, lambda d, man: d["inside"].__setitem__((0, 0, 1), d["inside"][0, 0, 1] + 1),
+             rehash=False)
+    c3 = fc.cached_certificate(spec, tmp_path, progress=False)
+    assert calls == ["paper", "paper"]
+    assert Certificate.load(path, spec).manifest["arrays_sha256"] == c3.manifest["arrays_sha256"]
+    # another map (different content) gets another key
+    d = spec.to_dict()
+    d["obstacles"] = d["obstacles"][:0]
+    from followset.mapspec import MapSpec
+    other = MapSpec.from_dict(d)
+    assert other.content_hash() != spec.content_hash()

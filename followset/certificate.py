@@ -83,14 +83,11 @@ def check_cycle_in_viable(field, viable, robot=None, constraints=()) -> dict:
         return {"checked": False, "reason": f"no known limit cycle for field type {type(field).__name__}"}
     tube = TaylorIntegrator(field, order=8, dt=field.period / 130, tube_width=0.2).integrate(y0, field.period)
     cells = viable.cells
-    root = np.asarray(viable.box, float)
-    side = root[:, 1] - root[:, 0]
     if len(cells) == 0:
         return {"checked": True, "inside_V": False, "first_bad_time": 0.0, "reason": "V is empty"}
-    g = np.maximum((cells[:, :, 1] - cells[:, :, 0]).min(axis=0), side / 2048)
-    g = side / np.round(side / g)
-    raster = _Raster(root, g)
-    raster.build(raster.cell_ranges(cells), np.ones(len(cells), bool))
+    raster = _Raster.fitting(np.asarray(viable.box, float), cells)
+    ranges, on = raster.placed(cells)
+    raster.build(ranges[on], np.ones(int(on.sum()), bool))
     ok = raster.covered(tube.boxes[:, :, 0], tube.boxes[:, :, 1])
     out = {"checked": True, "inside_V": bool(ok.all()), "cycle_point": y0.tolist(), "period": field.period,
            "tube_boxes": int(len(tube.boxes)), "final_width": tube.final_width}
@@ -276,13 +273,9 @@ def _raster_of(boxes: np.ndarray, root: np.ndarray, n, cell_size: float):
     """Raster (n cells per axis) of a union of dyadic boxes, split as the builder split them;
     boxes that do not sit on the raster are left out (coverage only gets more conservative)."""
     from .viability import _Raster, split_cells
-    side = root[:, 1] - root[:, 0]
-    r = _Raster(root, side / np.asarray(n, float))
-    pieces = split_cells(boxes, cell_size)
-    ranges = r.cell_ranges(pieces)
-    exact = np.all(np.abs(pieces - (root[None, :, :1] + ranges * r.g[None, :, None])) <= 1e-9 * side.max(),
-                   axis=(1, 2)) & np.all(ranges[:, :, 1] > ranges[:, :, 0], axis=1)
-    r.build(ranges[exact], np.ones(int(exact.sum()), bool))
+    r = _Raster.fitting(root, boxes, n=n)
+    ranges, on = r.placed(split_cells(boxes, cell_size))
+    r.build(ranges[on], np.ones(int(on.sum()), bool))
     return r
 
 

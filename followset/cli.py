@@ -36,28 +36,27 @@ def _problem(name: str, hitch: bool):
     raise ValueError(f"--problem: unknown problem {name!r}")
 
 
-def _positive_float(name):
+def _float_arg(name: str, allow_zero: bool = False):
+    """argparse type: a finite float > 0 (>= 0 with ``allow_zero``); errors name the option."""
+    bound = ">= 0" if allow_zero else "> 0"
+
     def parse(text):
         try:
             v = float(text)
         except ValueError:
             raise argparse.ArgumentTypeError(f"{name} must be a number, got {text!r}") from None
-        if not (v > 0 and v < float("inf")):
-            raise argparse.ArgumentTypeError(f"{name} must be a finite number > 0, got {text!r}")
+        if not ((v >= 0 if allow_zero else v > 0) and v < float("inf")):
+            raise argparse.ArgumentTypeError(f"{name} must be a finite number {bound}, got {text!r}")
         return v
     return parse
+
+
+def _positive_float(name):
+    return _float_arg(name)
 
 
 def _nonneg_float(name):
-    def parse(text):
-        try:
-            v = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{name} must be a number, got {text!r}") from None
-        if not (0 <= v < float("inf")):
-            raise argparse.ArgumentTypeError(f"{name} must be a finite number >= 0, got {text!r}")
-        return v
-    return parse
+    return _float_arg(name, allow_zero=True)
 
 
 def _draw(paving, path: Path, title: str, overlay=None):

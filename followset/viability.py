@@ -52,6 +52,7 @@ from . import interval as ia
 from .fields import VectorField, Y1, Y2
 from .interval.rounding import down, up
 from .paving import Paving, _BoxIndex
+from .sivia import _bisect
 from .symbolic import compile_interval
 
 __all__ = ["viable_set", "ViableSet", "split_cells", "flow_enclosures", "FlowEnclosures"]
@@ -62,22 +63,13 @@ MAX_RASTER = 2048
 
 
 def split_cells(boxes: np.ndarray, cell_size: float) -> np.ndarray:
-    """Bisect boxes (K, 2, 2) until no side exceeds ``cell_size``."""
+    """Bisect boxes (K, 2, 2) (SIVIA's rule: widest side first) until no side exceeds ``cell_size``."""
     out = []
     todo = np.asarray(boxes, dtype=float)
     while len(todo):
-        w = todo[:, :, 1] - todo[:, :, 0]
-        big = w.max(axis=1) > cell_size
+        big = (todo[:, :, 1] - todo[:, :, 0]).max(axis=1) > cell_size
         out.append(todo[~big])
-        todo = todo[big]
-        if len(todo):
-            axis = np.argmax(todo[:, :, 1] - todo[:, :, 0], axis=1)
-            rows = np.arange(len(todo))
-            mid = 0.5 * (todo[rows, axis, 0] + todo[rows, axis, 1])
-            left, right = todo.copy(), todo.copy()
-            left[rows, axis, 1] = mid
-            right[rows, axis, 0] = mid
-            todo = np.concatenate([left, right])
+        todo = _bisect(todo[big])
     return np.concatenate(out) if out else np.zeros((0, 2, 2))
 
 
@@ -90,10 +82,27 @@ class _Raster:
         self.g = g
         self.n = np.round((root[:, 1] - root[:, 0]) / g).astype(int)
 
+    @classmethod
+    def fitting(cls, root: np.ndarray, cells: np.ndarray, n=None) -> "_Raster":
+        """``n`` cells per axis, or (default) the finest cell side, capped at MAX_RASTER per axis."""
+        side = root[:, 1] - root[:, 0]
+        if n is not None:
+            return cls(root, side / np.asarray(n, float))
+        g = np.maximum((cells[:, :, 1] - cells[:, :, 0]).min(axis=0), side / MAX_RASTER) if len(cells) \
+            else side / 16
+        return cls(root, side / np.round(side / g))
+
     def cell_ranges(self, cells: np.ndarray) -> np.ndarray:
         """Raster index ranges [i0, i1) of dyadic cells, (K, 2, 2) ints (exact: cells sit on it)."""
         rel = (cells - self.root[None, :, :1]) / self.g[None, :, None]
         return np.round(rel).astype(np.int64)
+
+    def placed(self, cells: np.ndarray):
+        """(ranges, on): index ranges of the cells and which of them sit exactly on the raster."""
+        r = self.cell_ranges(cells) if len(cells) else np.zeros((0, 2, 2), np.int64)
+        tol = 1e-9 * float(np.max(self.root[:, 1] - self.root[:, 0]))
+        on = np.all(np.abs(cells - (self.root[None, :, :1] + r * self.g[None, :, None])) <= tol, axis=(1, 2))
+        return r, on & np.all(r[:, :, 1] > r[:, :, 0], axis=1)
 
     def build(self, ranges: np.ndarray, keep: np.ndarray):
         diff = np.zeros((self.n[0] + 1, self.n[1] + 1), dtype=np.int64)
@@ -126,14 +135,12 @@ class _Raster:
 
     def covered_cells(self, cells: np.ndarray) -> np.ndarray:
         """True where a dyadic cell that sits on the raster lies in the kept cells (exact)."""
-        r = self.cell_ranges(cells)
-        on = np.all(np.abs(cells - (self.root[None, :, :1] + r * self.g[None, :, None]))
-                    <= 1e-9 * float(np.max(self.root[:, 1] - self.root[:, 0])), axis=(1, 2))
+        r, on = self.placed(cells)
         r = np.clip(r, 0, self.n[None, :, None])
         s = self.sat
         i0, i1, j0, j1 = r[:, 0, 0], r[:, 0, 1], r[:, 1, 0], r[:, 1, 1]
         total = s[i1, j1] - s[i0, j1] - s[i1, j0] + s[i0, j0]
-        return on & (i1 > i0) & (j1 > j0) & (total == 0)
+        return on & (total == 0)
 
     def covered(self, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
         """True where the closed box [lo, hi] (N, 2) lies in the kept cells (conservative)."""
@@ -510,18 +517,8 @@ def viable_set(paving: Paving, field: VectorField | None = None, cell_size: floa
     root = np.asarray(paving.box, dtype=float)
     cells = split_cells(paving.inside, cell_size)
     # the raster resolves cells down to side/MAX_RASTER; finer cells are dropped (sound: V shrinks)
-    side = root[:, 1] - root[:, 0]
-    if len(cells):
-        wmin = (cells[:, :, 1] - cells[:, :, 0]).min(axis=0)
-        g = np.maximum(wmin, side / MAX_RASTER)
-    else:
-        g = side / 16
-    g = side / np.round(side / g)
-    raster = _Raster(root, g)
-    ranges = raster.cell_ranges(cells) if len(cells) else np.zeros((0, 2, 2), np.int64)
-    on_raster = np.all(ranges[:, :, 1] > ranges[:, :, 0], axis=1)
-    on_raster &= np.all(np.abs(cells - (root[None, :, :1] + ranges * g[None, :, None])) <= 1e-9 * side.max(),
-                        axis=(1, 2))
+    raster = _Raster.fitting(root, cells)
+    ranges, on_raster = raster.placed(cells)
     cells, ranges = cells[on_raster], ranges[on_raster]
     if len(cells) == 0:
         return ViableSet(cells, root, field, horizon, {"iterations": 0, "candidate_cells": 0,

@@ -31,6 +31,8 @@ import hashlib
 import json
 import logging
 import time
+import zipfile
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -149,7 +151,7 @@ class Certificate:
                 arrays = {k: data[k] for k in ("inside", "undecided", "outside", "viable")}
         except CertificateError:
             raise
-        except (OSError, ValueError, UnicodeDecodeError, KeyError) as exc:
+        except (OSError, ValueError, UnicodeDecodeError, KeyError, EOFError, zlib.error, zipfile.BadZipFile) as exc:
             raise CertificateError(f"{path}: unreadable certificate ({exc})", 4) from exc
         if man.get("format") != CERT_FORMAT:
             raise CertificateError(f"{path}: format {man.get('format')!r}, expected {CERT_FORMAT!r}", 4)

@@ -18,14 +18,59 @@ is singular only at trailer speed z3 = 0.
 from __future__ import annotations
 
 import dataclasses
+import math
 
+import numba
 import numpy as np
 
 from . import model
 from .fields import VectorField
 from .flatness import gamma
 
-__all__ = ["TrackingController", "ClosedLoopResult"]
+__all__ = ["TrackingController", "ClosedLoopResult", "beta_row", "beta_kernel", "field_values"]
+
+
+@numba.njit(cache=True, nogil=True)
+def beta_row(z, f, k1, k0, min_z3, out):
+    """a = β(z) for one robot, the formula of the module docstring (the only place it is written).
+
+    z (6,) flat state; f (14,) = Ψ(y) (2), JΨ(y) (4, row-major), HΨ(y) (8, [i, j, k] at i·4 + j·2 + k)
+    (:meth:`followset.fields.VectorField.tape`). out (6,) = (a1, a2, e1, e2, ė1, ė2).
+    Returns True (and a = 0) where |z3| < min_z3 (β singular).
+    """
+    c, s = math.cos(z[4]), math.sin(z[4])
+    z3, z4, z6 = z[2], z[3], z[5]
+    yd0, yd1 = z3 * c, z3 * s                                    # ẏ = z3·w
+    ydd0, ydd1 = z4 * c - z3 * z6 * s, z4 * s + z3 * z6 * c      # ÿ = z4·w + z3 z6·w⊥
+    e0, e1 = yd0 - f[0], yd1 - f[1]
+    ed0 = ydd0 - (f[2] * yd0 + f[3] * yd1)
+    ed1 = ydd1 - (f[4] * yd0 + f[5] * yd1)
+    h0 = f[6] * yd0 * yd0 + f[7] * yd0 * yd1 + f[8] * yd1 * yd0 + f[9] * yd1 * yd1
+    h1 = f[10] * yd0 * yd0 + f[11] * yd0 * yd1 + f[12] * yd1 * yd0 + f[13] * yd1 * yd1
+    t0 = h0 + (f[2] * ydd0 + f[3] * ydd1) - k1 * ed0 - k0 * e0   # y⃛*
+    t1 = h1 + (f[4] * ydd0 + f[5] * ydd1) - k1 * ed1 - k0 * e1
+    out[2], out[3], out[4], out[5] = e0, e1, ed0, ed1
+    if abs(z3) < min_z3:
+        out[0], out[1] = 0.0, 0.0
+        return True
+    out[0] = c * t0 + s * t1 + z3 * z6 * z6
+    out[1] = (-s * t0 + c * t1 - 2.0 * z4 * z6) / z3
+    return False
+
+
+@numba.njit("void(float64[:, ::1], float64[:, ::1], float64, float64, float64, float64[:, ::1], boolean[::1])",
+            cache=True, nogil=True)
+def beta_kernel(z, f, k1, k0, min_z3, out, singular):
+    """out[i], singular[i] = :func:`beta_row` (z[i], f[i]); z (N, 6), f (N, 14), out (N, 6)."""
+    for i in range(z.shape[0]):
+        singular[i] = beta_row(z[i], f[i], k1, k0, min_z3, out[i])
+
+
+def field_values(field, y) -> np.ndarray:
+    """(..., 14) = Ψ, JΨ, HΨ at y (..., 2), the layout :func:`beta_row` reads."""
+    lead = np.shape(y)[:-1]
+    return np.concatenate([np.reshape(field(y), lead + (2,)), np.reshape(field.jacobian(y), lead + (4,)),
+                           np.reshape(field.hessian(y), lead + (8,))], axis=-1)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -58,42 +103,32 @@ class TrackingController:
         if not (np.isfinite(self.k1) and np.isfinite(self.k0) and self.k1 > 0 and self.k0 > 0):
             raise ValueError(f"TrackingController: gains must be finite and > 0 (Hurwitz), got k1={self.k1}, k0={self.k0}")
 
-    def errors(self, z):
-        """(e, ė) for flat states z (..., 6)."""
+    def _beta(self, z):
         z = np.asarray(z, dtype=float)
-        y = z[..., :2]
-        w = np.stack([np.cos(z[..., 4]), np.sin(z[..., 4])], axis=-1)
-        wp = np.stack([-w[..., 1], w[..., 0]], axis=-1)
-        yd = z[..., 2:3] * w
-        ydd = z[..., 3:4] * w + (z[..., 2] * z[..., 5])[..., None] * wp
-        J = self.field.jacobian(y)
-        e = yd - self.field(y)
-        ed = ydd - np.einsum("...ij,...j->...i", J, yd)
-        return e, ed
+        lead = z.shape[:-1]
+        zr = np.ascontiguousarray(z.reshape(-1, 6))
+        f = np.ascontiguousarray(field_values(self.field, zr[:, :2]).reshape(-1, 14), dtype=float)
+        out = np.empty((zr.shape[0], 6))
+        singular = np.empty(zr.shape[0], dtype=bool)
+        beta_kernel(zr, f, float(self.k1), float(self.k0), float(self.min_trailer_speed), out, singular)
+        return out.reshape(lead + (6,)), singular.reshape(lead)
+
+    def errors(self, z):
+        """(e, ė) for flat states z (..., 6): e = ẏ − Ψ(y), ė = ÿ − JΨ·ẏ."""
+        out, _ = self._beta(z)
+        return out[..., 2:4], out[..., 4:6]
 
     def __call__(self, z, on_singular: str = "flag"):
-        """a = β(z), (..., 2). ``on_singular``: 'flag' returns (a, singular), a = 0 there; 'raise'."""
-        z = np.asarray(z, dtype=float)
-        y = z[..., :2]
-        z3, z4, z6 = z[..., 2], z[..., 3], z[..., 5]
-        w = np.stack([np.cos(z[..., 4]), np.sin(z[..., 4])], axis=-1)
-        wp = np.stack([-w[..., 1], w[..., 0]], axis=-1)
-        yd = z3[..., None] * w
-        ydd = z4[..., None] * w + (z3 * z6)[..., None] * wp
-        J = self.field.jacobian(y)
-        H = self.field.hessian(y)
-        e = yd - self.field(y)
-        ed = ydd - np.einsum("...ij,...j->...i", J, yd)
-        ydddd = (np.einsum("...ijk,...j,...k->...i", H, yd, yd)
-                 + np.einsum("...ij,...j->...i", J, ydd) - self.k1 * ed - self.k0 * e)
-        singular = np.abs(z3) < self.min_trailer_speed
+        """a = β(z), (..., 2) (:func:`beta_row`). ``on_singular``: 'flag' returns (a, singular), a = 0 there; 'raise'."""
+        if on_singular not in ("flag", "raise"):
+            raise ValueError(f"TrackingController: parameter 'on_singular' must be 'flag' or 'raise', "
+                             f"got {on_singular!r}")
+        out, singular = self._beta(z)
         if on_singular == "raise" and np.any(singular):
+            z3 = np.asarray(z, dtype=float)[..., 2]
             raise model.SingularFeedbackError(
                 f"tracking controller undefined at trailer speed z3 = {z3[singular].ravel()[0]!r}")
-        safe_z3 = np.where(singular, 1.0, z3)
-        a1 = np.sum(w * ydddd, axis=-1) + z3 * z6**2
-        a2 = (np.sum(wp * ydddd, axis=-1) - 2 * z4 * z6) / safe_z3
-        a = np.where(singular[..., None], 0.0, np.stack([a1, a2], axis=-1))
+        a = out[..., :2]
         return (a, singular) if on_singular == "flag" else a
 
     def action(self, s):

@@ -121,6 +121,22 @@ class VectorField:
         with np.errstate(divide="ignore", invalid="ignore"):
             return det / n2**1.5
 
+    def tape(self, names: tuple[str, ...] = ("psi", "jacobian", "hessian")):
+        """The named quantities as one :class:`followset.tape.Tape` (parameters bound), for numba kernels.
+
+        Default: Ψ (2), JΨ (4, row-major) and HΨ (8, index i·4 + j·2 + k): the 14
+        values the tracking controller β needs (:func:`followset.controller.beta_row`).
+        """
+        from .tape import compile_tape
+        key = (self._key, tuple(names), "tape", self._param_values)
+        t = _COMPILED.get(key)
+        if t is None:
+            d = _derive(self)
+            exprs = [e for n in names for e in d[n]]
+            consts = dict(zip(_param_symbols(self._param_names), self._param_values))
+            t = _COMPILED[key] = compile_tape(exprs, (Y1, Y2), consts)
+        return t
+
     # -- interval evaluation --------------------------------------------------
     def interval(self, name: str, y1: ia.Interval, y2: ia.Interval, *extra) -> tuple[ia.Interval, ...]:
         """Natural interval extension of the named quantity over boxes (y1, y2)."""

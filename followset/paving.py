@@ -13,6 +13,8 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import zipfile
+import zlib
 from pathlib import Path
 from typing import Any
 
@@ -176,15 +178,18 @@ class Paving:
         from .fields import field_from_dict
         from .robot import TankTrailer
         path = Path(path)
-        with np.load(path, allow_pickle=False) as data:
-            missing = {"manifest", "inside", "undecided", "outside"} - set(data.files)
-            if missing:
-                raise ValueError(f"{path}: not a paving file, missing {sorted(missing)}")
-            try:
-                man = json.loads(bytes(data["manifest"]).decode())
-            except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-                raise ValueError(f"{path}: manifest is not valid JSON ({exc})") from exc
-            arrays = {k: data[k] for k in ("inside", "undecided", "outside")}
+        try:
+            with np.load(path, allow_pickle=False) as data:
+                missing = {"manifest", "inside", "undecided", "outside"} - set(data.files)
+                if missing:
+                    raise ValueError(f"{path}: not a paving file, missing {sorted(missing)}")
+                try:
+                    man = json.loads(bytes(data["manifest"]).decode())
+                except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+                    raise ValueError(f"{path}: manifest is not valid JSON ({exc})") from exc
+                arrays = {k: data[k] for k in ("inside", "undecided", "outside")}
+        except (EOFError, zlib.error, zipfile.BadZipFile) as exc:        # a corrupt file: never a traceback
+            raise ValueError(f"{path}: unreadable paving file ({type(exc).__name__}: {exc})") from exc
         if man.get("format") != PAVING_FORMAT:
             raise ValueError(f"{path}: format {man.get('format')!r}, expected {PAVING_FORMAT!r}")
         for k, a in arrays.items():

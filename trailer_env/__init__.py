@@ -7,22 +7,23 @@ Importing the package registers ``TankTrailer-v0``:
 
 ``gym.make_vec("TankTrailer-v0", num_envs=N)`` uses the native batched
 :class:`~trailer_env.vector.TankTrailerVectorEnv`; ``vectorization_mode="sync"``
-the standard ``SyncVectorEnv``.
+the standard ``SyncVectorEnv``. ``gym.make("TankTrailer-v0", shield=True)`` wraps the env in
+:class:`~trailer_env.shield.FollowSetShield` (the map's certificate comes from the cache).
 """
 
 from gymnasium.envs.registration import register, registry
 
-from .config import ActionLimits, LidarConfig, RewardConfig, SimConfig
+from .config import ActionLimits, LidarConfig, RewardConfig, ShieldConfig, SimConfig
 from .env import TankTrailerEnv
 
-__all__ = ["TankTrailerEnv", "TankTrailerVectorEnv", "SimConfig", "ActionLimits", "RewardConfig",
-           "LidarConfig", "MAX_EPISODE_STEPS"]
+__all__ = ["TankTrailerEnv", "TankTrailerVectorEnv", "FollowSetShield", "SimConfig", "ActionLimits",
+           "RewardConfig", "LidarConfig", "ShieldConfig", "MAX_EPISODE_STEPS"]
 
 #: 60 s at the default 10 Hz control rate
 MAX_EPISODE_STEPS = 600
 
 if "TankTrailer-v0" not in registry:
-    register(id="TankTrailer-v0", entry_point="trailer_env.env:TankTrailerEnv",
+    register(id="TankTrailer-v0", entry_point="trailer_env.shield:make_env",
              vector_entry_point="trailer_env.vector:TankTrailerVectorEnv",
              max_episode_steps=MAX_EPISODE_STEPS)
 
@@ -31,4 +32,7 @@ def __getattr__(name):
     if name == "TankTrailerVectorEnv":
         from .vector import TankTrailerVectorEnv
         return TankTrailerVectorEnv
+    if name == "FollowSetShield":
+        from .shield import FollowSetShield
+        return FollowSetShield
     raise AttributeError(name)

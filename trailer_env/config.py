@@ -10,7 +10,7 @@ import dataclasses
 import math
 from typing import Any, Mapping, TypeVar
 
-__all__ = ["SimConfig", "ActionLimits", "RewardConfig", "LidarConfig", "coerce", "ACTION_MODES"]
+__all__ = ["SimConfig", "ActionLimits", "RewardConfig", "LidarConfig", "ShieldConfig", "coerce", "ACTION_MODES"]
 
 #: the two action interfaces (see :mod:`trailer_env.env`)
 ACTION_MODES = ("flat", "velocity")
@@ -138,6 +138,53 @@ class LidarConfig:
     @property
     def n_rays(self) -> int:
         return self.tank_rays + self.trailer_rays
+
+
+@dataclasses.dataclass(frozen=True)
+class ShieldConfig:
+    """The follow-set shield (:class:`trailer_env.shield.FollowSetShield`): rollout, margins, reward weights.
+
+    A proposed action is accepted when, after it, the backup (the paper's tracking
+    controller following the map's field Ψ) provably-in-the-model stays clear of
+    every constraint by these margins at every RK4 substep, and within ``horizon``
+    reaches a state with tracking error |e| ≤ ``tracking_tolerance``,
+    |ė| ≤ ``tracking_rate_tolerance`` and the trailer centre at least
+    ``viable_margin`` inside the certified viable set V.
+    """
+
+    horizon: float = 10.0                   # [s] longest backup rollout (error ~ (1 + t)·e^(−t) at k1=2, k0=1)
+    min_horizon: float = 1.0                # [s] shortest backup rollout, even from a converged state
+    tracking_tolerance: float = 0.05        # [m/s]  |e| = |ẏ − Ψ(y)| at the end of the rollout
+    tracking_rate_tolerance: float = 0.05   # [m/s²] |ė| at the end of the rollout
+    viable_margin: float = 0.2              # [m] the end point's distance inside V (absorbs the residual error)
+    collision_margin: float = 0.05          # [m] clearance kept from every obstacle during rollouts
+    workspace_margin: float = 0.05          # [m] clearance kept from the workspace walls
+    hitch_margin_deg: float = 1.0           # [deg] the rollout's hitch limit is the map's bound minus this
+    intervention_penalty: float = 0.1       # [-] reward term ``intervention`` = −this on a step the shield overrides
+    follow_set_penalty: float = 0.05        # [-] reward term ``follow_set`` = −this while y is outside the INSIDE paving
+    max_start_tries: int = 200              # [-] reset draws until the backup is verified from the start state
+    eps: float = 0.1                        # [m] SIVIA precision of the certificate built when none is given
+    cell_size: float = 0.5                  # [m] viable-set cell size of that certificate
+
+    def __post_init__(self):
+        _positive("ShieldConfig", horizon=self.horizon, tracking_tolerance=self.tracking_tolerance,
+                  tracking_rate_tolerance=self.tracking_rate_tolerance, eps=self.eps, cell_size=self.cell_size)
+        _nonneg("ShieldConfig", min_horizon=self.min_horizon, viable_margin=self.viable_margin,
+                collision_margin=self.collision_margin, workspace_margin=self.workspace_margin,
+                hitch_margin_deg=self.hitch_margin_deg, intervention_penalty=self.intervention_penalty,
+                follow_set_penalty=self.follow_set_penalty)
+        if self.min_horizon > self.horizon:
+            raise ValueError(f"ShieldConfig: parameter 'min_horizon' ({self.min_horizon}) must be <= "
+                             f"'horizon' ({self.horizon})")
+        if isinstance(self.max_start_tries, bool) or not isinstance(self.max_start_tries, int) \
+                or self.max_start_tries < 1:
+            raise ValueError(f"ShieldConfig: parameter 'max_start_tries' must be an int >= 1, "
+                             f"got {self.max_start_tries!r}")
+
+    @property
+    def hitch_margin(self) -> float:
+        """[rad]"""
+        return math.radians(self.hitch_margin_deg)
 
 
 T = TypeVar("T")

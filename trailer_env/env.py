@@ -252,6 +252,10 @@ class TankTrailerEnv(gym.Env[np.ndarray, np.ndarray]):
         self._zero2 = np.zeros(2)
         self._hitch_bound = float(self.map_spec.hitch_bound)
         self._rw = reward_weights(self.reward_config)
+        self._override: np.ndarray | None = None
+        self._overlays: list[tuple[np.ndarray, tuple]] = []
+        self.render_marks: list[tuple[float, float]] = []   # trailer positions marked on frames (interventions)
+        self.render_alert = False                          # frame drawn with a red border (an intervention)
 
     # ------------------------------------------------------------ public state
     @property
@@ -275,6 +279,24 @@ class TankTrailerEnv(gym.Env[np.ndarray, np.ndarray]):
         """y (2,) [m], eq. (3)."""
         return model.output(self._s[:5], self.hitch)
 
+    def set_flat_override(self, a) -> None:
+        """Apply the flat input ``a`` = (a1, a2) of eq. (6) on the next ``step`` instead of the action's.
+
+        The hook of :class:`trailer_env.shield.FollowSetShield`: its backup input
+        bypasses the action scaling and the envelope. The step's action is still
+        checked, and counts in the ``effort`` term. Used once, then cleared.
+        """
+        a = np.asarray(a, dtype=float)
+        if a.shape != (2,) or not np.all(np.isfinite(a)):
+            raise ValueError(f"set_flat_override: parameter 'a' must be a finite (2,) flat input, got {a!r}")
+        self._override = a.copy()
+
+    def add_render_overlay(self, boxes, rgba=(0, 200, 0, 80)) -> None:
+        """Boxes (K, 2, 2) drawn translucent under the robot on every frame (e.g. a follow set)."""
+        self._overlays.append((np.asarray(boxes, dtype=float).reshape(-1, 2, 2), tuple(rgba)))
+        if self._renderer is not None:
+            self._renderer.add_overlay(*self._overlays[-1])
+
     def observation_table(self):
         """(index, name, meaning, unit, low, high) rows of the observation."""
         return observation_table(self.map_spec.diameter, self.lidar)
@@ -287,6 +309,9 @@ class TankTrailerEnv(gym.Env[np.ndarray, np.ndarray]):
         if unknown:
             raise ValueError(f"reset: unknown option(s) {sorted(unknown)}; known: goal, state")
         self._world = World(self.map_spec, self.lidar)       # fresh Space: no cached contacts
+        self._override = None
+        self.render_marks.clear()
+        self.render_alert = False
         goal = resolve_goal(self.map_spec, options.get("goal", self.goal_choice))
         self._goal = int(self.np_random.integers(len(self.map_spec.goals))) if goal is None else goal
         if "state" in options:
@@ -327,7 +352,12 @@ class TankTrailerEnv(gym.Env[np.ndarray, np.ndarray]):
         s = self._s
         if s is None:
             raise gym.error.ResetNeeded("call reset() before step()")
-        if self._flat_mode:
+        flat_mode = self._flat_mode
+        override, self._override = self._override, None
+        if override is not None:                             # the shield's backup input (set_flat_override)
+            act = check_action(action, (2,))
+            a_in, flat_mode = override, False
+        elif flat_mode:
             try:
                 act = np.array(action, dtype=float)          # copy: single_step clips it in place
             except (TypeError, ValueError):
@@ -342,7 +372,7 @@ class TankTrailerEnv(gym.Env[np.ndarray, np.ndarray]):
         world = self._world
         # action clip, flat input, RK4 (followset.model._advance_row), eq. (5), observation 0-6, rays
         ok, singular, d, hitch_angle, act_sq = kernels.single_step(
-            s, self._z1, act, a_in, self._flat_mode, self._params, self.sim.substeps, self._goal_c,
+            s, self._z1, act, a_in, flat_mode, self._params, self.sim.substeps, self._goal_c,
             world.ray_dirs, world.n_tank_rays, world.points, self._obs7)
         if not ok:
             check_action(action, (2,))                       # non-finite: raises, the state is unchanged
@@ -380,9 +410,12 @@ class TankTrailerEnv(gym.Env[np.ndarray, np.ndarray]):
             raise gym.error.ResetNeeded("call reset() before render()")
         if self._renderer is None:
             self._renderer = Renderer(self.map_spec, width=self._render_width)
+            for boxes, rgba in self._overlays:
+                self._renderer.add_overlay(boxes, rgba)
         parts = self.map_spec.robot.parts(self._s[:5])
         rays = self._world.ray_endpoints(self._ranges) if self.lidar.n_rays else None
-        frame = self._renderer.frame(parts, self._goal, rays, np.array(self._trace))
+        frame = self._renderer.frame(parts, self._goal, rays, np.array(self._trace),
+                                     marks=np.array(self.render_marks).reshape(-1, 2), alert=self.render_alert)
         if self.render_mode == "human":
             self._renderer.show(frame, self.metadata["render_fps"])
             return None

@@ -29,6 +29,7 @@ _TRAILER = (230, 130, 20)
 _HITCH = (20, 20, 20)
 _RAY = (235, 120, 120)
 _TRACE = (200, 60, 160)
+_MARK = (220, 20, 20)
 
 
 class Renderer:
@@ -77,8 +78,10 @@ class Renderer:
         return img
 
     # ------------------------------------------------------------ frame
-    def frame(self, parts: dict, goal_index: int, rays: np.ndarray | None, trace: np.ndarray | None) -> np.ndarray:
-        """RGB frame (H, W, 3) uint8."""
+    def frame(self, parts: dict, goal_index: int, rays: np.ndarray | None, trace: np.ndarray | None,
+              marks: np.ndarray | None = None, alert: bool = False) -> np.ndarray:
+        """RGB frame (H, W, 3) uint8. ``marks`` (K, 2): points drawn as red crosses (shield interventions);
+        ``alert``: a red border (the shield overrode this step)."""
         img = self._background.copy()
         d = ImageDraw.Draw(img)
         for i, g in enumerate(self.spec.goals):
@@ -91,6 +94,12 @@ class Renderer:
                 d.line(self.px(seg), fill=_RAY, width=1)
         if trace is not None and len(trace) > 1:
             d.line(self.px(trace), fill=_TRACE, width=2)
+        if marks is not None and len(marks):
+            for u, v in self.px(marks):
+                d.line([u - 3, v - 3, u + 3, v + 3], fill=_MARK, width=2)
+                d.line([u - 3, v + 3, u + 3, v - 3], fill=_MARK, width=2)
+        if alert:
+            d.rectangle([0, 0, self.width - 1, self.height - 1], outline=_MARK, width=5)
         d.polygon(self.px(parts["trailer"]), fill=_TRAILER, outline=(0, 0, 0))
         d.polygon(self.px(parts["tank"]), fill=_TANK, outline=(0, 0, 0))
         d.line(self.px(parts["hitch"]), fill=_HITCH, width=2)

@@ -52,7 +52,11 @@ class TankTrailerVectorEnv(VectorEnv):
                  limits: ActionLimits | dict | None = None, rewards: RewardConfig | dict | None = None,
                  lidar: LidarConfig | dict | None = None, goal: int | str | None = None,
                  terminate_on_violation: bool = True, max_episode_steps: int | None = None,
-                 render_width: int = 400):
+                 render_width: int = 400, shield: bool = False):
+        if shield:
+            raise ValueError("parameter 'shield': the native vector env has no shield; use "
+                             "gym.make_vec('TankTrailer-v0', num_envs=N, vectorization_mode='sync', shield=True) "
+                             "(one FollowSetShield per env)")
         if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
             raise ValueError(f"parameter 'num_envs' must be an int >= 1, got {num_envs!r}")
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:

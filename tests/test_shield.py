@@ -1,0 +1,290 @@
+"""The follow-set shield: its compiled pieces against independent references, its API, and its guarantee
+on short runs (the 1000 + 200 episode campaigns are in test_shield_campaign.py)."""
+
+import math
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+
+import trailer_env  # noqa: F401
+from followset import model
+from followset.certificate import CertificateError, cached_certificate
+from followset.controller import TrackingController, beta_row
+from followset.fields import Loiter, SympyField, VanDerPol
+from followset.mapspec import load_map
+from trailer_env import shield_kernels as sk
+from trailer_env.env import TankTrailerEnv
+from trailer_env.geometry import MapGeometry
+from trailer_env.policies import AdversarialPolicy, RandomPolicy
+from trailer_env.shield import FollowSetShield, coverage_raster, make_env
+from trailer_env.world import World
+
+FIELDS = [VanDerPol(scale=0.1, speed=0.05), VanDerPol(mu=2.0, scale=0.5, center=(1.0, -2.0)),
+          Loiter(center=(3.0, -1.0), radius=8.0, speed=1.5), Loiter(center=(0.0, 0.0), radius=5.0, clockwise=True),
+          SympyField("y2 + 0.1*sin(y1)", "-y1 + exp(-y2**2/50)*y2")]
+
+
+@pytest.fixture(scope="module")
+def paper_cert():
+    return cached_certificate(load_map("paper"))
+
+
+@pytest.fixture()
+def shielded(paper_cert):
+    return FollowSetShield(TankTrailerEnv(map="paper"), certificate=paper_cert)
+
+
+# ----------------------------------------------------------------- compiled pieces
+@pytest.mark.parametrize("field", FIELDS, ids=lambda f: type(f).__name__)
+def test_tape_equals_the_numpy_field(field):
+    y = np.random.default_rng(0).normal(size=(500, 2)) * 12
+    ref = np.concatenate([field(y), field.jacobian(y).reshape(-1, 4), field.hessian(y).reshape(-1, 8)], axis=1)
+    np.testing.assert_allclose(field.tape()(y), ref, rtol=1e-12, atol=1e-12)
+
+
+def test_tape_rejects_bad_points():
+    with pytest.raises(ValueError, match="shape"):
+        FIELDS[0].tape()(np.zeros((3, 3)))
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.floats(-3, 3), min_size=6, max_size=6), st.floats(0.3, 3.0))
+def test_beta_imposes_the_error_dynamics(zs, z3):
+    """Independent check of β: with a = β(z), the third derivative of y from the flat system (6)
+    makes ë + k1·ė + k0·e = 0, ë computed by finite differences along ż = (6)."""
+    field = FIELDS[1]
+    z = np.array([zs[0] * 4, zs[1] * 4, z3, zs[2], zs[3], zs[4] * 0.3])
+    ctrl = TrackingController(field, k1=2.0, k0=1.0)
+    a = ctrl(z)[0]
+
+    def errors(zz):
+        return np.concatenate(ctrl.errors(zz))
+
+    def zdot(zz):
+        return np.array([zz[2] * math.cos(zz[4]), zz[2] * math.sin(zz[4]), zz[3], a[0], zz[5], a[1]])  # eq. (6)
+
+    h = 1e-5
+    ed_num = (errors(z + h * zdot(z)) - errors(z - h * zdot(z))) / (2 * h)     # d/dt (e, ė)
+    e, ed = ctrl.errors(z)
+    np.testing.assert_allclose(ed_num[:2], ed, atol=1e-5 * (1 + np.abs(ed).max()))
+    np.testing.assert_allclose(ed_num[2:] + 2.0 * ed + 1.0 * e, 0.0, atol=1e-4 * (1 + np.abs(ed_num).max()))
+
+
+def test_beta_row_flags_the_singular_speed():
+    out = np.empty(6)
+    f = np.zeros(14)
+    assert beta_row(np.array([0, 0, 0.0, 0, 0, 0]), f, 2.0, 1.0, 1e-6, out)
+    assert out[0] == 0 and out[1] == 0
+
+
+@pytest.mark.parametrize("name", ["paper", "harbor", "islands:3"])
+def test_rollout_geometry_matches_pymunk(name):
+    """The shield's violation test (margin 0) against pymunk's collision and workspace answers,
+    on random states, many of them near or inside obstacles."""
+    spec = load_map(name)
+    geo = MapGeometry(spec)
+    world = World(spec)
+    rng = np.random.default_rng(1)
+    pts, nrm, start, _ = geo._flat_pieces
+    sp = np.array([2.0, 1.0, 1e-6, 10.0, 0.05, 0.05, 0, 0, 1, 1])        # hitch limit 10 rad: never
+    P, Pn = np.empty((10, 2)), np.empty((10, 2))
+    (x0, x1), (y0, y1) = spec.workspace
+    verts = np.concatenate([np.asarray(p) for p in spec.obstacles])
+    n_hit = {"collision": 0, "workspace": 0}
+    for i in range(3000):
+        if i % 2:
+            c = verts[rng.integers(len(verts))] + rng.normal(size=2) * 1.5      # near an obstacle
+        else:
+            c = rng.uniform([x0 - 1, y0 - 1], [x1 + 1, y1 + 1])
+        x = np.array([c[0], c[1], rng.uniform(-np.pi, np.pi), 0.0, 1.0, 0.0])
+        x[3] = x[2] + rng.uniform(-1.2, 1.2)
+        code = sk.violation_code(x, sp, geo._robot, geo._reach, pts, nrm, start, geo._piece_bbox, geo._ws, 0.0,
+                                 P, Pn)
+        world.set_state(x[:5])
+        coll, out = world.collides(), world.outside_workspace()
+        if coll:
+            assert code == sk.COLLISION, (name, x)
+            n_hit["collision"] += 1
+        elif out:
+            assert code == sk.WORKSPACE, (name, x)
+            n_hit["workspace"] += 1
+        else:
+            assert code == sk.OK, (name, x, code)
+    assert n_hit["collision"] > 100 and n_hit["workspace"] > 50
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 10_000), st.floats(0.0, 1.2))
+def test_coverage_raster_is_sound(seed, margin):
+    """A point of an ok pixel is at least ``margin`` inside the union of the boxes (sampled square)."""
+    rng = np.random.default_rng(seed)
+    root = np.array([[-4.0, 4.0], [-2.0, 6.0]])
+    n = 16
+    g = (root[:, 1] - root[:, 0]) / n
+    cells = []
+    for i in range(n):
+        for j in range(n):
+            if rng.random() < 0.7:
+                cells.append([[root[0, 0] + i * g[0], root[0, 0] + (i + 1) * g[0]],
+                              [root[1, 0] + j * g[1], root[1, 0] + (j + 1) * g[1]]])
+    cells = np.array(cells).reshape(-1, 2, 2)
+    ok, gx0, gy0, gx, gy = coverage_raster(cells, root, margin)
+    for i, j in zip(*np.nonzero(ok)):
+        p = np.array([gx0 + (i + rng.random()) * gx, gy0 + (j + rng.random()) * gy])
+        q = p + rng.uniform(-margin, margin, size=(50, 2))
+        inside = np.any(np.all((cells[None, :, :, 0] <= q[:, None]) & (q[:, None] <= cells[None, :, :, 1]),
+                               axis=2), axis=1)
+        assert inside.all()
+    if margin == 0 and len(cells):
+        assert ok.sum() > 0
+
+
+# ----------------------------------------------------------------- the wrapper
+def test_make_and_info(paper_cert, tmp_path):
+    env = gym.make("TankTrailer-v0", map="paper", shield=True)
+    assert env.spec.max_episode_steps == 600
+    obs, info = env.reset(seed=3)
+    assert env.observation_space.contains(obs)
+    assert info["shield"]["plan_steps"] >= 0
+    obs, r, term, trunc, info = env.step(env.action_space.sample())
+    sh = info["shield"]
+    assert set(sh) >= {"intervened", "agent_action", "applied_action", "reason", "time"}
+    assert sh["agent_action"].shape == (2,) and sh["applied_action"].shape == (2,)
+    assert {"intervention", "follow_set", "progress", "collision"} <= set(info["rewards"])
+    assert r == pytest.approx(sum(info["rewards"].values()))
+    assert env.observation_space.contains(obs)
+
+
+def test_reset_is_verified_and_deterministic(shielded):
+    for seed in range(5):
+        shielded.reset(seed=seed)
+        status, _ = shielded.verify_backup(shielded.unwrapped.full_state)
+        assert status == "verified"
+
+    def episode():
+        pol = RandomPolicy(7)
+        obs, _ = shielded.reset(seed=11)
+        out = [obs]
+        for _ in range(150):
+            obs, r, *_ , info = shielded.step(pol(shielded))
+            out.append(np.append(obs, [r, info["shield"]["intervened"]]))
+        return out
+
+    a, b = episode(), episode()
+    for u, v in zip(a, b):
+        np.testing.assert_array_equal(u, v)
+
+
+def test_accepted_step_is_what_the_shield_simulated(shielded):
+    """Accepted: the env lands exactly where the shield's rollout started (same kernel, bit for bit);
+    overridden: the applied input is the backup β at the state."""
+    base = shielded.unwrapped
+    pol = RandomPolicy(0)
+    shielded.reset(seed=0)
+    ctrl = TrackingController(shielded.field, hitch=base.hitch)
+    seen = {True: 0, False: 0}
+    for _ in range(300):
+        s = base.full_state
+        a = pol(shielded)
+        _, _, term, trunc, info = shielded.step(a)
+        sh = info["shield"]
+        ref, _ = model.advance(s, sh["applied_action"], base.hitch, base.sim.dt, base.sim.substeps,
+                               base.sim.min_speed, base.sim.stall_accel, wrap=True)
+        np.testing.assert_array_equal(base.full_state, ref)
+        if sh["intervened"]:
+            np.testing.assert_allclose(sh["applied_action"], ctrl.action(s), rtol=1e-12, atol=1e-12)
+            assert sh["reason"]
+        else:
+            np.testing.assert_array_equal(sh["applied_action"], sh["agent_action"])
+            assert sh["reason"] == ""
+        seen[sh["intervened"]] += 1
+        if term or trunc:
+            shielded.reset()
+    assert seen[True] > 0 and seen[False] > 0
+
+
+def test_no_violation_under_attack_short(shielded):
+    """Adversarial and random actions for a few episodes: never a violation, and the attack does
+    violate without the shield (the campaign test has the full counts)."""
+    adv = AdversarialPolicy("paper", seed=1)
+    plain = TankTrailerEnv(map="paper")
+    for env, shield in ((shielded, True), (plain, False)):
+        violations = 0
+        for ep in range(3):
+            env.reset(seed=ep)
+            adv.reset(ep)
+            for _ in range(400):
+                _, _, term, _, info = env.step(adv(env))
+                violations += info["cost"] > 0
+                if term:
+                    break
+        assert (violations == 0) if shield else (violations > 0)
+
+
+def test_bad_inputs(shielded, paper_cert):
+    shielded.reset(seed=0)
+    s = shielded.unwrapped.full_state
+    for bad in ([np.nan, 0.0], [0.0, np.inf], [1.0, 2.0, 3.0], "x"):
+        with pytest.raises(ValueError, match="action"):
+            shielded.step(bad)
+        np.testing.assert_array_equal(shielded.unwrapped.full_state, s)
+    with pytest.raises(ValueError, match="shield"):
+        make_env(map="paper", shield="yes")
+    with pytest.raises(ValueError, match="certificate"):
+        make_env(map="paper", certificate=paper_cert)
+    with pytest.raises(ValueError, match="horizon"):
+        make_env(map="paper", shield={"horizon": -1.0}, certificate=paper_cert)
+    with pytest.raises(ValueError, match="unknown key"):
+        make_env(map="paper", shield={"horizont": 3.0}, certificate=paper_cert)
+    with pytest.raises(ValueError, match="vectorization_mode='sync'"):
+        gym.make_vec("TankTrailer-v0", num_envs=2, shield=True)
+    with pytest.raises(ValueError, match="not a safe start"):
+        # trailer heading against the field and a jackknifed hitch: the backup cannot save it
+        shielded.reset(options={"state": [8.0, 0.0, 0.0, 1.2, 3.0, 0.0]})
+
+
+def test_certificate_for_another_map_is_rejected(paper_cert):
+    with pytest.raises(CertificateError, match="not for the env's map 'harbor'") as exc:
+        FollowSetShield(TankTrailerEnv(map="harbor"), certificate=paper_cert)
+    assert exc.value.code == 3
+
+
+def test_certificate_file_is_checked(paper_cert, tmp_path):
+    path = paper_cert.save(tmp_path / "paper.cert")
+    env = FollowSetShield(TankTrailerEnv(map="paper"), certificate=path)
+    assert env.certificate.map_hash == paper_cert.map_hash
+    raw = bytearray(path.read_bytes())
+    raw[len(raw) // 2] ^= 0xFF
+    (tmp_path / "bad.cert").write_bytes(bytes(raw))
+    with pytest.raises(CertificateError):
+        FollowSetShield(TankTrailerEnv(map="paper"), certificate=tmp_path / "bad.cert")
+
+
+def test_sync_vector_env_is_shielded(paper_cert, monkeypatch):
+    venv = gym.make_vec("TankTrailer-v0", num_envs=2, vectorization_mode="sync", shield=True,
+                        certificate=paper_cert)
+    venv.reset(seed=0)
+    _, _, _, _, info = venv.step(venv.action_space.sample())
+    assert "shield" in info and info["shield"]["intervened"].shape == (2,)
+
+
+def test_render_shows_follow_set_v_and_interventions(paper_cert):
+    env = FollowSetShield(TankTrailerEnv(map="paper", render_mode="rgb_array"), certificate=paper_cert)
+    env.reset(seed=0)
+    plain = TankTrailerEnv(map="paper", render_mode="rgb_array")
+    plain.reset(seed=0)
+    f0, p0 = env.render(), plain.render()
+    assert f0.shape == p0.shape
+    # the overlays tint the free space: the shielded frame differs from the plain one away from the robot
+    assert np.mean(np.any(f0 != p0, axis=-1)) > 0.2
+    adv = AdversarialPolicy("paper", seed=0)
+    for _ in range(300):
+        _, _, term, trunc, info = env.step(adv(env))
+        if info["shield"]["intervened"]:
+            break
+    assert info["shield"]["intervened"]
+    frame = env.render()
+    red = (frame[..., 0] > 200) & (frame[..., 1] < 60) & (frame[..., 2] < 60)
+    assert red[0].mean() > 0.9 and red.sum() > 1000        # red border and the cross of the intervention

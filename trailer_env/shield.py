@@ -1,0 +1,339 @@
+"""The follow-set shield: model-predictive shielding of TankTrailer-v0 with a per-map certificate.
+
+```python
+env = gym.make("TankTrailer-v0", map="paper", shield=True)            # certificate from the cache
+env = FollowSetShield(TankTrailerEnv(map="harbor"), certificate="harbor.cert")
+```
+
+## How it decides
+
+The backup policy is the paper's: the tracking controller β (ë + k1·ė + k0·e = 0)
+making the trailer centre y follow the map's field Ψ, whose follow set and
+viable subset V the certificate proves (:mod:`followset.certificate`). For each
+proposed action the shield
+
+1. simulates the step with the env's own integrator (the same compiled RK4 of
+   :func:`followset.model._advance_row`, the same flat input as the env);
+2. rolls the backup out from the resulting state, again with the env's
+   integrator, for at most ``horizon`` seconds;
+3. accepts the action only if no RK4 substep of the step and of the rollout
+   violates a constraint (true robot geometry against the obstacles with
+   ``collision_margin``, the workspace with ``workspace_margin``, the hitch bound
+   minus ``hitch_margin``) and the rollout reaches a state with small tracking
+   error (|e| ≤ ``tracking_tolerance``, |ė| ≤ ``tracking_rate_tolerance``) and y
+   at least ``viable_margin`` inside V.
+
+Otherwise it applies the backup's action at the current state — the next action
+of the last verified plan, which starts where the robot is (β is a feedback and
+the model deterministic, so following it reproduces the plan). Reset redraws
+the start (from the env's own generator) until the backup is verified from it.
+All of this is one compiled call per step (:mod:`trailer_env.shield_kernels`).
+
+## The guarantee and its assumptions
+
+No step of a shielded episode violates a constraint (the env's ``info["cost"]``
+is 0), whatever the agent does, provided
+
+* the simulated model is the true model (the env is: the shield uses its integrator
+  and its geometry, checked against pymunk by the tests);
+* violations are judged at the RK4 substeps, as the env judges them;
+* after the verified horizon, the robot on the backup with residual tracking
+  error below the tolerances stays in the follow set: V is invariant for the
+  exact Ψ-flow (proved by the certificate) and ``viable_margin`` absorbs the
+  residual error; the shield re-verifies the backup plan as it is followed and
+  logs an error if a plan ever runs out.
+
+What it does not cover: a different model (real robot, other substeps than the
+certificate's env), the backup inputs exceeding the agent's envelope (the
+backup's flat input is applied unclipped, as the proof assumes).
+
+## What it adds to ``info`` and the reward
+
+``info["shield"]``: ``intervened`` (bool), ``agent_action`` (the proposed flat
+input a, (2,)), ``applied_action`` (the flat input applied), ``reason`` ("" when
+accepted, else what failed and where, e.g. ``"backup_rollout: collision at
+t=+3.2 s"``), ``time`` (seconds spent deciding), ``plan_steps`` (control periods
+of the verified backup plan from the new state).
+
+Reward terms (:class:`~trailer_env.config.ShieldConfig` weights), added to the
+reward and to ``info["rewards"]``: ``intervention`` = −intervention_penalty on a
+step the shield overrides; ``follow_set`` = −follow_set_penalty on a step that
+ends with y outside the INSIDE paving (raster lookup: pixels fully covered by
+INSIDE boxes; conservative on the boundary).
+
+## Rendering
+
+The INSIDE paving (green) and V (blue) are drawn under the robot, interventions
+are marked with red crosses at the trailer centre and a red frame border.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from followset.certificate import Certificate, CertificateError, cached_certificate
+from followset.viability import _Raster
+
+from . import dynamics
+from . import shield_kernels as sk
+from .config import ShieldConfig, coerce
+from .env import TankTrailerEnv, check_action
+from .geometry import MapGeometry
+
+__all__ = ["FollowSetShield", "ShieldConfig", "coverage_raster", "make_env"]
+
+logger = logging.getLogger(__name__)
+
+SHIELD_REWARD_TERMS = ("intervention", "follow_set")
+
+
+def coverage_raster(boxes: np.ndarray, root: np.ndarray, margin: float = 0.0):
+    """(ok, x0, y0, gx, gy): ok[i, j] = 1 where raster pixel (i, j), grown by ``margin`` [m] on every
+    side, lies in the union of the dyadic ``boxes`` (K, 2, 2) of the search box ``root`` (2, 2).
+
+    Sound for membership: a point of a pixel with ok = 1 is at least ``margin`` inside the union
+    (boxes that do not sit on the raster are left out, which only shrinks it).
+    """
+    root = np.asarray(root, dtype=float)
+    boxes = np.asarray(boxes, dtype=float).reshape(-1, 2, 2)
+    r = _Raster.fitting(root, boxes)
+    if len(boxes):
+        ranges, on = r.placed(boxes)
+        r.build(ranges[on], np.ones(int(on.sum()), bool))
+        bad = r.bad
+    else:
+        bad = np.ones(tuple(r.n), dtype=np.int64)
+    k = np.ceil(float(margin) / r.g - 1e-12).astype(int)      # pixels the grown square may reach, per axis
+    nx, ny = bad.shape
+    sat = np.zeros((nx + 1, ny + 1), dtype=np.int64)
+    sat[1:, 1:] = bad.cumsum(0).cumsum(1)
+    i = np.arange(nx)
+    j = np.arange(ny)
+    i0, i1 = np.clip(i - k[0], 0, nx), np.clip(i + k[0] + 1, 0, nx)
+    j0, j1 = np.clip(j - k[1], 0, ny), np.clip(j + k[1] + 1, 0, ny)
+    total = sat[i1][:, j1] - sat[i0][:, j1] - sat[i1][:, j0] + sat[i0][:, j0]
+    ok = total == 0
+    # the grown square must not leave the raster either
+    ok &= ((i - k[0] >= 0) & (i + k[0] < nx))[:, None] & ((j - k[1] >= 0) & (j + k[1] < ny))[None, :]
+    return np.ascontiguousarray(ok.astype(np.uint8)), float(root[0, 0]), float(root[1, 0]), float(r.g[0]), \
+        float(r.g[1])
+
+
+class FollowSetShield(gym.Wrapper):
+    __doc__ = __doc__
+
+    def __init__(self, env: gym.Env, certificate: Certificate | str | Path | None = None,
+                 config: ShieldConfig | dict | None = None, cache_dir: str | Path | None = None):
+        """
+        Parameters
+        ----------
+        env : gym.Env
+            A ``TankTrailerEnv`` (or a wrapper of one; the shield should sit *inside*
+            ``TimeLimit``, as ``gym.make(..., shield=True)`` puts it).
+        certificate : Certificate, path or None
+            The map's certificate; None takes it from the cache
+            (:func:`followset.certificate.cached_certificate`, built with a progress
+            bar when missing). It must be for the env's map (else CertificateError).
+        config : ShieldConfig or dict
+            Rollout horizon, tolerances, margins and reward weights.
+        cache_dir : path
+            Certificate cache (default ``$FOLLOWSET_CACHE`` or ``~/.cache/followset``).
+        """
+        super().__init__(env)
+        base = env.unwrapped
+        if not isinstance(base, TankTrailerEnv):
+            raise ValueError(f"FollowSetShield: parameter 'env' must be a TankTrailerEnv (or wrap one), "
+                             f"got {type(base).__name__}")
+        self.config = cfg = coerce(ShieldConfig, config, "config")
+        spec = base.map_spec
+        if certificate is None:
+            cert = cached_certificate(spec, cache_dir=cache_dir, eps=cfg.eps, cell_size=cfg.cell_size)
+        elif isinstance(certificate, (str, Path)):
+            cert = Certificate.load(certificate, spec)
+        elif isinstance(certificate, Certificate):
+            cert = certificate
+            if cert.map_hash != spec.content_hash():
+                raise CertificateError(
+                    f"FollowSetShield: the certificate is for map {cert.manifest.get('map_name')!r} "
+                    f"(hash {cert.map_hash[:12]}), not for the env's map {spec.name!r} "
+                    f"(hash {spec.content_hash()[:12]})", 3)
+        else:
+            raise ValueError(f"FollowSetShield: parameter 'certificate' must be a Certificate, a path or None, "
+                             f"got {type(certificate).__name__}")
+        if len(cert.viable_cells) == 0:
+            raise CertificateError(f"FollowSetShield: the certificate of map {spec.name!r} has an empty viable "
+                                   f"set: no backup is verified anywhere", 5)
+        self.certificate = cert
+        self.field = cert.paving.field
+        self._base = base
+        geo = MapGeometry(spec)
+        pts, nrm, start, _ = geo._flat_pieces
+        ws = geo._ws + np.array([1, -1, 1, -1]) * cfg.workspace_margin
+        self._geom = (geo._robot, geo._reach + cfg.collision_margin, pts, nrm, start, geo._piece_bbox, ws,
+                      float(cfg.collision_margin))
+        tape = self.field.tape(("psi", "jacobian", "hessian"))
+        self._tape = (tape.code, tape.consts, tape.outs, int(tape.n_regs))
+        root = np.asarray(cert.paving.box, dtype=float)
+        self._vok, *vgrid = coverage_raster(cert.viable_cells, root, cfg.viable_margin)
+        self._inside_ok, *self._inside_grid = coverage_raster(cert.paving.inside, root, 0.0)
+        lim = base.limits
+        self._sp = np.array([lim.tracking_k1, lim.tracking_k0, 1e-6, base._hitch_bound - cfg.hitch_margin,
+                             cfg.tracking_tolerance, cfg.tracking_rate_tolerance, *vgrid], dtype=float)
+        dt = base.sim.control_period
+        self._max_steps = int(math.ceil(cfg.horizon / dt))
+        self._min_steps = int(math.ceil(cfg.min_horizon / dt - 1e-9))
+        self._out = np.empty(6)
+        self._zero2 = np.zeros(2)
+        self._plan_left = 0
+        self._n_steps = 0
+        self._n_interventions = 0
+        self._overlays_added = False
+        self.field_speed_check = self._field_speed_report()
+
+    # ------------------------------------------------------------ helpers
+    def _field_speed_report(self) -> dict:
+        """Largest |Ψ| on V's cell centres against the env's speed band (the backup is applied unclipped)."""
+        c = self.certificate.viable_cells.mean(axis=2)
+        v = float(np.max(np.linalg.norm(self.field(c), axis=1))) if len(c) else 0.0
+        lim = self._base.limits
+        rep = {"max_field_speed_on_V": v, "env_max_speed": lim.max_speed}
+        if v > lim.max_speed:
+            logger.warning("shield: the backup field reaches %.2f m/s on V, above the agent's speed cap %.2f m/s; "
+                           "the backup input is applied unclipped (the guarantee holds for the model)",
+                           v, lim.max_speed)
+        return rep
+
+    def _rollout(self, s: np.ndarray) -> tuple[int, int]:
+        q = np.array(s, dtype=float)
+        b = self._base
+        return sk.backup_rollout(q, b._params, b.sim.substeps, self._sp, self._max_steps, self._min_steps,
+                                 *self._tape, self._vok, *self._geom)
+
+    def verify_backup(self, s) -> tuple[str, int]:
+        """(status, periods) of the backup rollout from state s (6,): status 'verified' or what failed."""
+        s = np.asarray(s, dtype=float)
+        if s.shape != (6,):
+            raise ValueError(f"verify_backup: parameter 's' must be a (6,) state (x, v1), got shape {s.shape}")
+        st, k = self._rollout(s)
+        return sk.STATUS[st], int(k)
+
+    def backup_trajectory(self, s, seconds: float) -> np.ndarray:
+        """States (n + 1, 6) of the backup from s every control period for ``seconds`` (no checks)."""
+        b = self._base
+        n = int(math.ceil(seconds / b.sim.control_period))
+        out = np.empty((n + 1, 6))
+        sk.rollout_states(np.asarray(s, dtype=float), b._params, b.sim.substeps, self._sp, n, *self._tape, out)
+        return out
+
+    def in_follow_set(self, y) -> bool:
+        """y (2,) in a raster pixel covered by the INSIDE paving (the ``follow_set`` reward term's test)."""
+        return bool(sk.in_raster(float(y[0]), float(y[1]), self._inside_ok, *self._inside_grid))
+
+    @property
+    def intervention_rate(self) -> float:
+        """Interventions per step since the wrapper was made."""
+        return self._n_interventions / max(self._n_steps, 1)
+
+    # ------------------------------------------------------------ gym API
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        obs, info = self.env.reset(seed=seed, options=options)
+        b = self._base
+        for tries in range(1, self.config.max_start_tries + 1):
+            st, k = self._rollout(b._s)
+            if st == sk.OK:
+                break
+            if options and "state" in options:
+                raise ValueError(f"reset: option 'state' = {b._s.tolist()} is not a safe start for the shield: "
+                                 f"the backup from it fails ({sk.STATUS[st]} after {k * b.sim.control_period:.1f} s)")
+            logger.debug("shield reset: start %s rejected (%s); redrawing", b._s[:5], sk.STATUS[st])
+            obs, info = self.env.reset(options=options)       # the env's generator continues: deterministic
+        else:
+            raise RuntimeError(f"FollowSetShield: no start of map {b.map_spec.name!r} verified safe for the "
+                               f"backup in {self.config.max_start_tries} draws (last: {sk.STATUS[st]})")
+        self._plan_left = int(k)
+        b.render_alert = False
+        if b.render_mode is not None and not self._overlays_added:
+            b.add_render_overlay(self.certificate.paving.inside, (60, 180, 75, 60))
+            b.add_render_overlay(self.certificate.viable_cells, (31, 79, 255, 60))
+            self._overlays_added = True
+        info = dict(info)
+        info["shield"] = {"start_draws": tries, "plan_steps": int(k)}
+        return obs, info
+
+    def step(self, action):
+        t0 = time.perf_counter()
+        b = self._base
+        s = b._s
+        if s is None:
+            raise gym.error.ResetNeeded("call reset() before step()")
+        act = check_action(action, (2,))                    # ValueError on NaN/inf or a wrong shape
+        if b._flat_mode:
+            a_in = self._zero2
+        else:
+            a_in = dynamics.flat_input(s[None], act[None], b.action_mode, b.limits, b.hitch, z=b._z)[0]
+        out = self._out
+        st, phase, k = sk.shield_check(s, act, a_in, b._flat_mode, b._params, b.sim.substeps, self._sp,
+                                       self._max_steps, self._min_steps, *self._tape, self._vok, *self._geom, out)
+        intervened = st != sk.OK
+        agent_a = out[0:2].copy()
+        if intervened:
+            applied = out[2:4].copy()
+            reason = f"{sk.PHASES[phase]}: {sk.STATUS[st]}"
+            if phase == 1:
+                reason += f" at t=+{(k + 1) * b.sim.control_period:.1f} s"
+            b.set_flat_override(applied)
+            y = b.trailer_position
+            b.render_marks.append((float(y[0]), float(y[1])))
+            self._plan_left -= 1
+        else:
+            applied, reason = agent_a, ""
+            self._plan_left = int(k)
+        b.render_alert = intervened
+        decide_s = time.perf_counter() - t0
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        if intervened and self._plan_left < self._min_steps and not terminated:
+            st2, k2 = self._rollout(b._s)                   # extend the plan being followed
+            if st2 == sk.OK:
+                self._plan_left = int(k2)
+            elif self._plan_left < 0:
+                logger.error("shield: the verified backup plan ran out at %s (re-verification: %s); "
+                             "the guarantee's margin assumption is being relied on", b._s[:5], sk.STATUS[st2])
+        cfg = self.config
+        terms = {"intervention": -cfg.intervention_penalty if intervened else 0.0,
+                 "follow_set": 0.0 if self.in_follow_set(b._z1) else -cfg.follow_set_penalty}
+        info["rewards"] = {**info["rewards"], **terms}
+        reward = float(reward) + terms["intervention"] + terms["follow_set"]
+        self._n_steps += 1
+        self._n_interventions += int(intervened)
+        info["shield"] = {"intervened": intervened, "agent_action": agent_a, "applied_action": applied,
+                          "reason": reason, "time": time.perf_counter() - t0, "decide_time": decide_s,
+                          "plan_steps": max(self._plan_left, 0)}
+        return obs, reward, terminated, truncated, info
+
+
+def make_env(shield: bool | dict | ShieldConfig = False, certificate: Certificate | str | Path | None = None,
+             shield_cache: str | Path | None = None, **kwargs) -> gym.Env:
+    """Entry point of ``TankTrailer-v0``: the env, wrapped by :class:`FollowSetShield` if ``shield``.
+
+    ``shield``: False (plain env), True (default :class:`ShieldConfig`), or a ShieldConfig / dict.
+    ``certificate``: the map's certificate or its path (default: from the cache ``shield_cache``).
+    """
+    env = TankTrailerEnv(**kwargs)
+    if shield is False or shield is None:
+        if certificate is not None:
+            raise ValueError("make_env: parameter 'certificate' given but shield=False; pass shield=True")
+        return env
+    if shield is True:
+        config = None
+    elif isinstance(shield, (dict, ShieldConfig)):
+        config = shield
+    else:
+        raise ValueError(f"parameter 'shield' must be a bool, a ShieldConfig or a dict, got {shield!r}")
+    return FollowSetShield(env, certificate=certificate, config=config, cache_dir=shield_cache)

@@ -7,7 +7,7 @@ PIP    := $(BIN)/python -m pip
 # otherwise pip resolves a multi-GB CUDA build.
 TORCH  := torch==2.13.0
 
-.PHONY: demo test bench install install-dev clean
+.PHONY: demo paper test bench install install-train install-dev clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -17,15 +17,27 @@ $(VENV)/.installed: pyproject.toml | $(BIN)/python
 	$(PIP) install --quiet -e .
 	touch $@
 
+$(VENV)/.installed-train: pyproject.toml | $(BIN)/python
+	$(PIP) install --quiet "$(TORCH)"
+	$(PIP) install --quiet -e ".[train]"
+	touch $@
+
 $(VENV)/.installed-dev: pyproject.toml | $(BIN)/python
 	$(PIP) install --quiet "$(TORCH)"
 	$(PIP) install --quiet -e ".[dev]"
 	touch $@
 
 install: $(VENV)/.installed
+install-train: $(VENV)/.installed-train
 install-dev: $(VENV)/.installed-dev
 
-demo: $(VENV)/.installed
+# the main job: certificate of the default map, PPO with and without the shield, evaluation,
+# runs/demo/report.md (about 5 min on 2 cores after setup)
+demo: $(VENV)/.installed-train
+	$(BIN)/python -m training.demo
+
+# the paper's figures and numbers (out/paper/results.md, about 30 s)
+paper: $(VENV)/.installed
 	$(BIN)/python -m followset paper --out out/paper
 
 test: $(VENV)/.installed-dev
@@ -33,6 +45,7 @@ test: $(VENV)/.installed-dev
 
 bench: $(VENV)/.installed-dev
 	$(BIN)/python benchmarks/bench_followset.py
+	$(BIN)/python benchmarks/bench_shield.py
 
 clean:
-	rm -rf $(VENV) out .pytest_cache .hypothesis
+	rm -rf $(VENV) out runs .pytest_cache .hypothesis

@@ -149,6 +149,39 @@ def _taylor_functions(field_key, param_values: tuple, order: int, field: VectorF
             compile_scalar_interval(jac, args))
 
 
+def _ad_functions(field: VectorField, order: int):
+    """The three functions of :func:`_taylor_functions` by interval Taylor-mode AD
+    (:mod:`followset.interval.taylor`), for rational fields (a division in Ψ's tape, e.g.
+    Loiter): their symbolic Lie derivatives up to order K + 1 take minutes of sympy
+    expansion. Same quantities, a different rigorous evaluation; None for other fields."""
+    from .interval.taylor import TAYLOR_OPS
+    from .viability import _TaylorADCoefficients
+    try:
+        tape = _TaylorADCoefficients(field, order).tape
+    except ValueError:                      # a node the AD tape does not support (sin, sqrt, ...)
+        return None
+    if not np.any(tape.code[:, 0] == TAYLOR_OPS["DIV"]):
+        return None                         # polynomial: the symbolic form compiles fast and is tighter
+
+    def box(l1, h1, l2, h2):
+        return np.array([[l1, l2]], dtype=float), np.array([[h1, h2]], dtype=float)
+
+    def coef_fn(l1, h1, l2, h2):
+        J = tape.jets(*box(l1, h1, l2, h2), order + 1, False)[0]     # (K + 2, 2, 1, 2)
+        return tuple(float(J[k, i, 0, b]) for k in range(order + 2) for i in range(2) for b in range(2))
+
+    def top_fn(l1, h1, l2, h2):
+        J = tape.jets(*box(l1, h1, l2, h2), order + 1, False)[0]
+        return tuple(float(J[order + 1, i, 0, b]) for i in range(2) for b in range(2))
+
+    def jac_fn(l1, h1, l2, h2):
+        J = tape.jets(*box(l1, h1, l2, h2), order, True)[0]           # (K + 1, 2, 3, 2)
+        return tuple(float(J[k, i, 1 + v, b]) for k in range(1, order + 1) for i in range(2) for v in range(2)
+                     for b in range(2))
+
+    return coef_fn, top_fn, jac_fn
+
+
 def _pairs(flat):
     return [(flat[i], flat[i + 1]) for i in range(0, len(flat), 2)]
 
@@ -219,6 +252,9 @@ class TaylorIntegrator:
 
     @property
     def _fns(self):
+        ad = _ad_functions(self.field, self.order)
+        if ad is not None:
+            return ad
         return _taylor_functions(self.field._key, self.field._param_values, self.order, self.field)
 
     def _apriori(self, yb, h, coeffs):

@@ -6,7 +6,9 @@ of a paving (greatest fixed point):
 
 1. INSIDE boxes are split into cells no wider than ``cell_size``.
 2. Every cell's flow over a horizon τ is enclosed rigorously, all cells at once:
-   an interval Taylor method (order K, from the symbolic Lie derivatives) with a
+   an interval Taylor method (order K; its coefficients f^[k] and ∂f^[k]/∂y from the
+   symbolic Lie derivatives for polynomial fields, by interval Taylor-mode AD of the
+   ODE for rational ones, :mod:`followset.interval.taylor`) with a
    verified a-priori enclosure per step and QR-Lohner wrapping control, batched
    over the cells with the numpy interval engine. The set at each step end is a
    rotated rectangle ŷ + Q·[r] (the Lohner set); what is swept in between lies in
@@ -51,6 +53,7 @@ import sympy as sp
 from . import interval as ia
 from .fields import VectorField, Y1, Y2
 from .interval.rounding import down, up
+from .interval.taylor import TAYLOR_OPS, compile_taylor_tape
 from .paving import Paving, _BoxIndex
 from .sivia import _bisect
 from .symbolic import compile_interval
@@ -174,6 +177,99 @@ def _taylor_interval_functions(field_key, order: int, field: VectorField):
             compile_interval(list(co[order + 1]), field.symbols))
 
 
+class _SymbolicCoefficients:
+    """f^[k] from the symbolic Lie derivatives (numpy interval engine): any field."""
+
+    def __init__(self, field: VectorField, order: int):
+        self.coef_fn, self.jac_fn, self.top_fn = _taylor_interval_functions(field._key, order, field)
+        self.pv = field._param_values
+
+    def coefs_jac(self, y1, y2):
+        return list(self.coef_fn(y1, y2, *self.pv)), list(self.jac_fn(y1, y2, *self.pv))
+
+    def coefs(self, y1, y2):
+        return list(self.coef_fn(y1, y2, *self.pv))
+
+    def top(self, y1, y2):
+        return self.top_fn(y1, y2, *self.pv)
+
+    def top_f2(self, y1, y2):
+        t1, t2 = self.top_fn(y1, y2, *self.pv)
+        f = self.coef_fn(y1, y2, *self.pv)
+        return t1, t2, f[2], f[3]
+
+
+class _TaylorADCoefficients:
+    """f^[k] (and ∂f^[k]/∂y) by interval Taylor-mode AD of the ODE (numba; rational fields).
+
+    Same quantities as :class:`_SymbolicCoefficients`, enclosed by a different (also
+    rigorous) evaluation: see :mod:`followset.interval.taylor`.
+    """
+
+    def __init__(self, field: VectorField, order: int):
+        self.tape = _taylor_tape(field._key, field._param_values, field)
+        self.K = order
+
+    @staticmethod
+    def _boxes(y1, y2):
+        lo = np.stack(np.broadcast_arrays(y1.lo, y2.lo), 1)
+        hi = np.stack(np.broadcast_arrays(y1.hi, y2.hi), 1)
+        return lo, hi
+
+    def _coefs(self, J):
+        return [ia.Interval(J[:, k, i, 0, 0], J[:, k, i, 0, 1]) for k in range(1, self.K + 1) for i in range(2)]
+
+    def coefs_jac(self, y1, y2):
+        J = self.tape.jets(*self._boxes(y1, y2), self.K, True)
+        jac = [ia.Interval(J[:, k, i, 1 + v, 0], J[:, k, i, 1 + v, 1])
+               for k in range(1, self.K + 1) for i in range(2) for v in range(2)]
+        return self._coefs(J), jac
+
+    def coefs(self, y1, y2):
+        return self._coefs(self.tape.jets(*self._boxes(y1, y2), self.K, False))
+
+    def top(self, y1, y2):
+        J = self.tape.jets(*self._boxes(y1, y2), self.K + 1, False)
+        K1 = self.K + 1
+        return ia.Interval(J[:, K1, 0, 0, 0], J[:, K1, 0, 0, 1]), ia.Interval(J[:, K1, 1, 0, 0], J[:, K1, 1, 0, 1])
+
+    def top_f2(self, y1, y2):
+        J = self.tape.jets(*self._boxes(y1, y2), self.K + 1, False)
+        K1 = self.K + 1
+        return (ia.Interval(J[:, K1, 0, 0, 0], J[:, K1, 0, 0, 1]), ia.Interval(J[:, K1, 1, 0, 0], J[:, K1, 1, 0, 1]),
+                ia.Interval(J[:, 2, 0, 0, 0], J[:, 2, 0, 0, 1]), ia.Interval(J[:, 2, 1, 0, 0], J[:, 2, 1, 0, 1]))
+
+
+@functools.lru_cache(maxsize=16)
+def _taylor_tape(field_key, param_values: tuple, field: VectorField):
+    consts = dict(zip(field.symbols[2:], param_values))
+    return compile_taylor_tape(field.expressions["psi"], (Y1, Y2), consts)
+
+
+#: How f^[k] are enclosed: "symbolic" (Lie derivatives), "ad" (Taylor-mode AD), or "auto":
+#: AD for rational (non-polynomial) fields such as Loiter, whose symbolic Lie derivatives
+#: take ~30-45 s of sympy CSE to compile and are large to evaluate; the symbolic form for
+#: polynomial fields (VanDerPol), where it compiles in ~1 s and encloses a little tighter.
+COEFFICIENTS = "auto"
+
+
+def _coefficients(field: VectorField, order: int, method: str | None = None):
+    method = COEFFICIENTS if method is None else method
+    if method not in ("auto", "ad", "symbolic"):
+        raise ValueError(f"flow_enclosures: parameter 'coefficients' must be 'auto', 'ad' or 'symbolic', "
+                         f"got {method!r}")
+    if method in ("auto", "ad"):
+        try:
+            ad = _TaylorADCoefficients(field, order)
+        except ValueError:
+            if method == "ad":
+                raise
+        else:
+            if method == "ad" or np.any(ad.tape.code[:, 0] == TAYLOR_OPS["DIV"]):
+                return ad
+    return _SymbolicCoefficients(field, order)
+
+
 def _clip_iv(x: ia.Interval, bound: float = 1e150) -> ia.Interval:
     """Keep blown-up enclosures finite-but-huge (such cells fail their checks anyway)."""
     return ia.Interval(np.clip(np.nan_to_num(x.lo, nan=-np.inf), -np.inf, bound),
@@ -181,15 +277,14 @@ def _clip_iv(x: ia.Interval, bound: float = 1e150) -> ia.Interval:
 
 
 def flow_enclosures(field: VectorField, cells: np.ndarray, horizon: float, dt: float,
-                    order: int = 4, n_sub: int = 2):
+                    order: int = 4, n_sub: int = 2, coefficients: str | None = None):
     """Tube and image of the flow from each cell over [0, horizon], all cells at once.
 
     Returns ``(tube_lo, tube_hi, img_lo, img_hi, ok)``: tube boxes (N, S, 2) with
     S = steps·n_sub, image boxes (N, 2) at ``horizon``, and the mask of cells for
     which every step's a-priori enclosure was verified.
     """
-    coef_fn, jac_fn, top_fn = _taylor_interval_functions(field._key, order, field)
-    pv = field._param_values
+    cf = _coefficients(field, order, coefficients)
     K = order
     N = len(cells)
     n_steps = max(1, int(math.ceil(horizon / dt - 1e-9)))
@@ -221,19 +316,19 @@ def flow_enclosures(field: VectorField, cells: np.ndarray, horizon: float, dt: f
     H8 = ia.sqr(ia.Interval(h)) / 8.0
     with np.errstate(all="ignore"):
         for j in range(n_steps):
-            fc = coef_fn(y1, y2, *pv)
+            fc, J = cf.coefs_jac(y1, y2)
             P1, P2 = y1, y2
             for k in range(1, K + 1):
                 P1 = P1 + Tk[k] * fc[2 * k - 2]
                 P2 = P2 + Tk[k] * fc[2 * k - 1]
-            t1, t2 = top_fn(P1, P2, *pv)
+            t1, t2 = cf.top(P1, P2)
             c1, c2 = P1 + Tk[K + 1] * t1, P2 + Tk[K + 1] * t2
             pad = 0.5 * np.maximum(c1.hi - c1.lo, c2.hi - c2.lo) + 1e-9
             B1 = ia.Interval(c1.lo - pad, c1.hi + pad)
             B2 = ia.Interval(c2.lo - pad, c2.hi + pad)
             verified = np.zeros(N, dtype=bool)
             for _ in range(4):
-                t1, t2 = top_fn(B1, B2, *pv)
+                t1, t2 = cf.top(B1, B2)
                 c1, c2 = P1 + Tk[K + 1] * t1, P2 + Tk[K + 1] * t2
                 verified |= (c1.lo > B1.lo) & (c1.hi < B1.hi) & (c2.lo > B2.lo) & (c2.hi < B2.hi)
                 if verified[ok].all():
@@ -244,9 +339,8 @@ def flow_enclosures(field: VectorField, cells: np.ndarray, horizon: float, dt: f
                 B2 = ia.Interval(np.where(verified, B2.lo, np.minimum(B2.lo, c2.lo) - g),
                                  np.where(verified, B2.hi, np.maximum(B2.hi, c2.hi) + g))
             ok &= verified
-            rem1, rem2 = top_fn(B1, B2, *pv)               # f^[K+1](B)
-            # ÿ = 2·f^[2] along the flow: |ÿ| over B bounds the chord deviation on the step
-            ydd1, ydd2 = coef_fn(B1, B2, *pv)[2:4]
+            # f^[K+1](B); ÿ = 2·f^[2] along the flow: |ÿ| over B bounds the chord deviation on the step
+            rem1, rem2, ydd1, ydd2 = cf.top_f2(B1, B2)
             chord[:, j, 0] = (H8 * (2.0 * ia.absolute(ydd1))).hi
             chord[:, j, 1] = (H8 * (2.0 * ia.absolute(ydd2))).hi
             # tube on sub-intervals of the step, ∩ B
@@ -263,7 +357,7 @@ def flow_enclosures(field: VectorField, cells: np.ndarray, horizon: float, dt: f
                 tube_hi[:, col, 1] = np.minimum(Q2.hi, B2.hi)
             # point Taylor polynomial at ŷ + remainder: v ∋ T(ŷ) + h^{K+1} f^[K+1](B)
             m1, m2 = ia.Interval(yh[:, 0]), ia.Interval(yh[:, 1])
-            fm = coef_fn(m1, m2, *pv)
+            fm = cf.coefs(m1, m2)
             v1, v2 = m1, m2
             D1, D2 = y1, y2
             for k in range(1, K + 1):
@@ -274,7 +368,6 @@ def flow_enclosures(field: VectorField, cells: np.ndarray, horizon: float, dt: f
             v1, v2 = v1 + Hk[K + 1] * rem1, v2 + Hk[K + 1] * rem2
             D1, D2 = D1 + Hk[K + 1] * rem1, D2 + Hk[K + 1] * rem2
             # S = I + Σ h^k ∂f^[k]/∂y over [y];  M = S·A
-            J = jac_fn(y1, y2, *pv)
             S = [ia.Interval(1.0), ia.Interval(0.0), ia.Interval(0.0), ia.Interval(1.0)]
             for k in range(1, K + 1):
                 for e in range(4):

@@ -18,7 +18,7 @@ from trailer_env import shield_kernels as sk
 from trailer_env.env import TankTrailerEnv
 from trailer_env.geometry import MapGeometry
 from trailer_env.policies import AdversarialPolicy, RandomPolicy
-from trailer_env.shield import FollowSetShield, coverage_raster, make_env
+from trailer_env.shield import FollowSetShield, depth_raster, make_env
 from trailer_env.world import World
 
 FIELDS = [VanDerPol(scale=0.1, speed=0.05), VanDerPol(mu=2.0, scale=0.5, center=(1.0, -2.0)),
@@ -88,7 +88,7 @@ def test_rollout_geometry_matches_pymunk(name):
     world = World(spec)
     rng = np.random.default_rng(1)
     pts, nrm, start, _ = geo._flat_pieces
-    sp = np.array([2.0, 1.0, 1e-6, 10.0, 0.05, 0.05, 0, 0, 1, 1])        # hitch limit 10 rad: never
+    sp = np.array([2.0, 1.0, 1e-6, 10.0, 0.05, 0.05, 0, 0, 1, 1, 0.05, 2.0, 1.0])   # hitch limit 10 rad: never
     P, Pn = np.empty((10, 2)), np.empty((10, 2))
     (x0, x1), (y0, y1) = spec.workspace
     verts = np.concatenate([np.asarray(p) for p in spec.obstacles])
@@ -116,9 +116,9 @@ def test_rollout_geometry_matches_pymunk(name):
 
 
 @settings(max_examples=40, deadline=None)
-@given(st.integers(0, 10_000), st.floats(0.0, 1.2))
-def test_coverage_raster_is_sound(seed, margin):
-    """A point of an ok pixel is at least ``margin`` inside the union of the boxes (sampled square)."""
+@given(st.integers(0, 10_000), st.floats(0.5, 0.95))
+def test_depth_raster_is_sound(seed, density):
+    """A point of a pixel of depth d is at least d·min(gx, gy) inside the union of the boxes (sampled square)."""
     rng = np.random.default_rng(seed)
     root = np.array([[-4.0, 4.0], [-2.0, 6.0]])
     n = 16
@@ -126,19 +126,41 @@ def test_coverage_raster_is_sound(seed, margin):
     cells = []
     for i in range(n):
         for j in range(n):
-            if rng.random() < 0.7:
+            if rng.random() < density:
                 cells.append([[root[0, 0] + i * g[0], root[0, 0] + (i + 1) * g[0]],
                               [root[1, 0] + j * g[1], root[1, 0] + (j + 1) * g[1]]])
     cells = np.array(cells).reshape(-1, 2, 2)
-    ok, gx0, gy0, gx, gy = coverage_raster(cells, root, margin)
-    for i, j in zip(*np.nonzero(ok)):
+    depth, gx0, gy0, gx, gy = depth_raster(cells, root)
+    for i, j in zip(*np.nonzero(depth >= 0)):
+        m = depth[i, j] * min(gx, gy)
         p = np.array([gx0 + (i + rng.random()) * gx, gy0 + (j + rng.random()) * gy])
-        q = p + rng.uniform(-margin, margin, size=(50, 2))
+        q = np.concatenate([p + rng.uniform(-m, m, size=(40, 2)), p + m * np.array([[1, 1], [-1, -1], [1, -1]])])
         inside = np.any(np.all((cells[None, :, :, 0] <= q[:, None]) & (q[:, None] <= cells[None, :, :, 1]),
                                axis=2), axis=1)
-        assert inside.all()
-    if margin == 0 and len(cells):
-        assert ok.sum() > 0
+        assert inside.all(), (i, j, depth[i, j])
+    if len(cells):
+        assert (depth >= 0).sum() > 0
+
+
+def test_chebyshev_depth_matches_brute_force():
+    rng = np.random.default_rng(5)
+    for density in (0.02, 0.1, 0.4):
+        bad = (rng.random((37, 23)) < density).astype(np.int64)
+        out = np.empty(bad.shape, dtype=np.int16)
+        sk.chebyshev_depth(bad, out)
+        pad = np.pad(bad, 40, constant_values=1)
+        for i in range(bad.shape[0]):
+            for j in range(bad.shape[1]):
+                k = -1
+                while not pad[40 + i - k - 1:40 + i + k + 2, 40 + j - k - 1:40 + j + k + 2].any():
+                    k += 1
+                assert out[i, j] == k, (i, j, out[i, j], k)
+
+
+def test_required_margin_grows_with_the_error():
+    sp = np.array([2.0, 1.0, 1e-6, 1.2, 0.05, 0.05, 0, 0, 0.1, 0.1, 0.05, 2.0, 1.0])
+    assert sk.required_margin(0.0, 0.0, sp) == pytest.approx(0.05)
+    assert sk.required_margin(0.05, 0.05, sp) == pytest.approx(0.05 + 2.0 * 0.15)
 
 
 # ----------------------------------------------------------------- the wrapper

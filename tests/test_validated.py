@@ -142,3 +142,25 @@ def test_spirals_from_near_the_equilibrium():
     hit = shapely.intersects(shapely.polygons(parts["tank"]), poly)
     t_float = np.argmax(hit) * 1e-3
     assert hit.any() and abs(t_float - bad.first_violation_time) < 0.1
+
+
+def test_rational_field_tube_by_taylor_ad_encloses_rk4():
+    """Loiter (rational) gets its Taylor coefficients by interval AD (not minutes of sympy
+    expansion); the one-period tube from a box must hold RK4 solutions from its corners."""
+    from followset.fields import Loiter
+    from followset.validated import _ad_functions
+    f = Loiter(center=(1.0, 2.0), radius=8.0, speed=1.5)
+    assert _ad_functions(f, 8) is not None
+    y0 = np.array([[8.999, 9.001], [1.999, 2.001]])
+    tube = TaylorIntegrator(f, order=8, dt=f.period / 130, tube_width=0.2).integrate(y0, f.period)
+    for c in [(0, 0), (0, 1), (1, 0), (1, 1)]:
+        y = np.array([y0[0, c[0]], y0[1, c[1]]])
+        n = 4000
+        h = f.period / n
+        for k in range(1, n + 1):
+            y = rk4_step(f, y, h)
+            t = k * h
+            i = min(max(int(np.searchsorted(tube.t, t, side="right")) - 1, 0), len(tube.boxes) - 1)
+            hit = [j for j in (i - 1, i, i + 1) if 0 <= j < len(tube.boxes)
+                   and np.all(tube.boxes[j][:, 0] - 1e-9 <= y) and np.all(y <= tube.boxes[j][:, 1] + 1e-9)]
+            assert hit, (c, t, y)

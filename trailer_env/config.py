@@ -154,9 +154,10 @@ class ShieldConfig:
 
     horizon: float = 10.0                   # [s] longest backup rollout (error ~ (1 + t)·e^(−t) at k1=2, k0=1)
     min_horizon: float = 1.0                # [s] shortest backup rollout, even from a converged state
-    tracking_tolerance: float = 0.05        # [m/s]  |e| = |ẏ − Ψ(y)| at the end of the rollout
-    tracking_rate_tolerance: float = 0.05   # [m/s²] |ė| at the end of the rollout
-    viable_margin: float = 0.2              # [m] the end point's distance inside V (absorbs the residual error)
+    tracking_tolerance: float = 0.15        # [m/s]  largest |e| = |ẏ − Ψ(y)| at the end of the rollout
+    tracking_rate_tolerance: float = 0.15   # [m/s²] largest |ė| at the end of the rollout
+    viable_margin: float = 0.05             # [m] clearance inside V asked of the end point, plus …
+    viable_margin_gain: float = 2.0         # [-] … this × the residual drift bound 2|e| + |ė|·1 s [m]
     collision_margin: float = 0.05          # [m] clearance kept from every obstacle during rollouts
     workspace_margin: float = 0.05          # [m] clearance kept from the workspace walls
     hitch_margin_deg: float = 1.0           # [deg] the rollout's hitch limit is the map's bound minus this
@@ -170,6 +171,7 @@ class ShieldConfig:
         _positive("ShieldConfig", horizon=self.horizon, tracking_tolerance=self.tracking_tolerance,
                   tracking_rate_tolerance=self.tracking_rate_tolerance, eps=self.eps, cell_size=self.cell_size)
         _nonneg("ShieldConfig", min_horizon=self.min_horizon, viable_margin=self.viable_margin,
+                viable_margin_gain=self.viable_margin_gain,
                 collision_margin=self.collision_margin, workspace_margin=self.workspace_margin,
                 hitch_margin_deg=self.hitch_margin_deg, intervention_penalty=self.intervention_penalty,
                 follow_set_penalty=self.follow_set_penalty)

@@ -126,6 +126,16 @@ gym.make("TankTrailer-v0", map="paper", action_mode="flat", render_mode=None,
 * ``terminate_on_violation``: end the episode on a step with cost > 0.
 * ``trace_length``: trailer positions kept for the rendered trace.
 
+Arguments of ``gym.make`` only (the registered entry point :func:`trailer_env.shield.make_env`):
+
+* ``shield``: False (default), True or a :class:`~trailer_env.config.ShieldConfig` / dict —
+  wrap the env in :class:`trailer_env.shield.FollowSetShield` (inside ``TimeLimit``): every
+  action is checked by model-predictive shielding against the map's certificate, and
+  ``info["shield"]`` plus the reward terms ``intervention`` and ``follow_set`` are added;
+* ``certificate``: the map's :class:`followset.certificate.Certificate` or its path (default:
+  the cache, built with a progress bar when missing; a stale or altered file is rebuilt);
+* ``shield_cache``: the cache folder (default ``$FOLLOWSET_CACHE`` or ``~/.cache/followset``).
+
 Config arguments accept dicts (``sim={"substeps": 4}``); every bad value
 raises ``ValueError`` naming the parameter. ``env.unwrapped.state`` is x (5,);
 ``full_state`` is (x, v1). The pure step is :func:`trailer_env.dynamics.advance`
@@ -133,7 +143,9 @@ raises ``ValueError`` naming the parameter. ``env.unwrapped.state`` is x (5,);
 
 ## Version History
 
-* v0: initial version.
+* v0: initial version (``shield=True`` and the ``paper`` map's goal ``south`` at (0, −18), which
+  replaced ``south-east`` (16, −18): that disc lay outside the certified viable set, so no
+  shielded agent could reach it).
 """
 
 from __future__ import annotations

@@ -21,7 +21,9 @@ proposed action the shield
    ``collision_margin``, the workspace with ``workspace_margin``, the hitch bound
    minus ``hitch_margin``) and the rollout reaches a state with small tracking
    error (|e| ≤ ``tracking_tolerance``, |ė| ≤ ``tracking_rate_tolerance``) and y
-   at least ``viable_margin`` inside V.
+   deep enough inside V: ``viable_margin`` + ``viable_margin_gain`` × (2|e| + |ė|·1 s)
+   (at the paper's gains the error decays as e(t) = (e0 + (ė0 + e0)t)e^(−t), so the
+   trailer's remaining drift from the field, ∫|e| dt, is at most 2|e0| + |ė0|).
 
 Otherwise it applies the backup's action at the current state — the next action
 of the last verified plan, which starts where the robot is (β is a feedback and
@@ -39,9 +41,11 @@ is 0), whatever the agent does, provided
 * violations are judged at the RK4 substeps, as the env judges them;
 * after the verified horizon, the robot on the backup with residual tracking
   error below the tolerances stays in the follow set: V is invariant for the
-  exact Ψ-flow (proved by the certificate) and ``viable_margin`` absorbs the
-  residual error; the shield re-verifies the backup plan as it is followed and
-  logs an error if a plan ever runs out.
+  exact Ψ-flow (proved by the certificate) and the end point's clearance inside V
+  is at least the residual drift bound times ``viable_margin_gain`` (plus
+  ``viable_margin``). V is invariant in the certificate's sense: from a V cell the
+  flow stays in the INSIDE paving and is back in V after every period/6 (22 s on
+  ``paper``), so between visits y may be outside V but never outside INSIDE.
 
 What it does not cover: a different model (real robot, other substeps than the
 certificate's env), the backup inputs exceeding the agent's envelope (the
@@ -87,18 +91,19 @@ from .config import ShieldConfig, coerce
 from .env import TankTrailerEnv, check_action
 from .geometry import MapGeometry
 
-__all__ = ["FollowSetShield", "ShieldConfig", "coverage_raster", "make_env"]
+__all__ = ["FollowSetShield", "ShieldConfig", "depth_raster", "make_env"]
 
 logger = logging.getLogger(__name__)
 
 SHIELD_REWARD_TERMS = ("intervention", "follow_set")
 
 
-def coverage_raster(boxes: np.ndarray, root: np.ndarray, margin: float = 0.0):
-    """(ok, x0, y0, gx, gy): ok[i, j] = 1 where raster pixel (i, j), grown by ``margin`` [m] on every
-    side, lies in the union of the dyadic ``boxes`` (K, 2, 2) of the search box ``root`` (2, 2).
+def depth_raster(boxes: np.ndarray, root: np.ndarray):
+    """(depth, x0, y0, gx, gy): depth[i, j] = the largest k such that the (2k+1)² block of raster pixels
+    centred on (i, j) lies in the union of the dyadic ``boxes`` (K, 2, 2) of the search box ``root``
+    (2, 2); −1 where pixel (i, j) itself is not covered (:func:`trailer_env.shield_kernels.chebyshev_depth`).
 
-    Sound for membership: a point of a pixel with ok = 1 is at least ``margin`` inside the union
+    Sound for clearance: a point of pixel (i, j) is at least depth·min(gx, gy) [m] inside the union
     (boxes that do not sit on the raster are left out, which only shrinks it).
     """
     root = np.asarray(root, dtype=float)
@@ -107,23 +112,12 @@ def coverage_raster(boxes: np.ndarray, root: np.ndarray, margin: float = 0.0):
     if len(boxes):
         ranges, on = r.placed(boxes)
         r.build(ranges[on], np.ones(int(on.sum()), bool))
-        bad = r.bad
+        bad = np.ascontiguousarray(r.bad, dtype=np.int64)
     else:
         bad = np.ones(tuple(r.n), dtype=np.int64)
-    k = np.ceil(float(margin) / r.g - 1e-12).astype(int)      # pixels the grown square may reach, per axis
-    nx, ny = bad.shape
-    sat = np.zeros((nx + 1, ny + 1), dtype=np.int64)
-    sat[1:, 1:] = bad.cumsum(0).cumsum(1)
-    i = np.arange(nx)
-    j = np.arange(ny)
-    i0, i1 = np.clip(i - k[0], 0, nx), np.clip(i + k[0] + 1, 0, nx)
-    j0, j1 = np.clip(j - k[1], 0, ny), np.clip(j + k[1] + 1, 0, ny)
-    total = sat[i1][:, j1] - sat[i0][:, j1] - sat[i1][:, j0] + sat[i0][:, j0]
-    ok = total == 0
-    # the grown square must not leave the raster either
-    ok &= ((i - k[0] >= 0) & (i + k[0] < nx))[:, None] & ((j - k[1] >= 0) & (j + k[1] < ny))[None, :]
-    return np.ascontiguousarray(ok.astype(np.uint8)), float(root[0, 0]), float(root[1, 0]), float(r.g[0]), \
-        float(r.g[1])
+    depth = np.empty(bad.shape, dtype=np.int16)
+    sk.chebyshev_depth(bad, depth)
+    return depth, float(root[0, 0]), float(root[1, 0]), float(r.g[0]), float(r.g[1])
 
 
 class FollowSetShield(gym.Wrapper):
@@ -181,11 +175,13 @@ class FollowSetShield(gym.Wrapper):
         tape = self.field.tape(("psi", "jacobian", "hessian"))
         self._tape = (tape.code, tape.consts, tape.outs, int(tape.n_regs))
         root = np.asarray(cert.paving.box, dtype=float)
-        self._vok, *vgrid = coverage_raster(cert.viable_cells, root, cfg.viable_margin)
-        self._inside_ok, *self._inside_grid = coverage_raster(cert.paving.inside, root, 0.0)
         lim = base.limits
+        pole = math.sqrt(lim.tracking_k0)
+        self._vok, *vgrid = depth_raster(cert.viable_cells, root)
+        self._inside_ok, *self._inside_grid = depth_raster(cert.paving.inside, root)
         self._sp = np.array([lim.tracking_k1, lim.tracking_k0, 1e-6, base._hitch_bound - cfg.hitch_margin,
-                             cfg.tracking_tolerance, cfg.tracking_rate_tolerance, *vgrid], dtype=float)
+                             cfg.tracking_tolerance, cfg.tracking_rate_tolerance, *vgrid, cfg.viable_margin,
+                             cfg.viable_margin_gain, pole], dtype=float)
         dt = base.sim.control_period
         self._max_steps = int(math.ceil(cfg.horizon / dt))
         self._min_steps = int(math.ceil(cfg.min_horizon / dt - 1e-9))
@@ -234,7 +230,7 @@ class FollowSetShield(gym.Wrapper):
 
     def in_follow_set(self, y) -> bool:
         """y (2,) in a raster pixel covered by the INSIDE paving (the ``follow_set`` reward term's test)."""
-        return bool(sk.in_raster(float(y[0]), float(y[1]), self._inside_ok, *self._inside_grid))
+        return sk.depth_at(float(y[0]), float(y[1]), self._inside_ok, *self._inside_grid) >= 0
 
     @property
     def intervention_rate(self) -> float:
@@ -299,12 +295,15 @@ class FollowSetShield(gym.Wrapper):
         decide_s = time.perf_counter() - t0
         obs, reward, terminated, truncated, info = self.env.step(action)
         if intervened and self._plan_left < self._min_steps and not terminated:
-            st2, k2 = self._rollout(b._s)                   # extend the plan being followed
+            # Past its end the plan needs no extension: its end point was deep enough in V with small
+            # tracking error, which V's invariance covers. Re-verifying just restores a model-checked
+            # look-ahead (it may fail while y is between two visits of V, up to period/6 apart).
+            st2, k2 = self._rollout(b._s)
             if st2 == sk.OK:
                 self._plan_left = int(k2)
-            elif self._plan_left < 0:
-                logger.error("shield: the verified backup plan ran out at %s (re-verification: %s); "
-                             "the guarantee's margin assumption is being relied on", b._s[:5], sk.STATUS[st2])
+            elif self._plan_left == -1:
+                logger.debug("shield: following the backup past its verified plan (in V's certificate); "
+                             "re-verification from %s: %s", b._s[:5], sk.STATUS[st2])
         cfg = self.config
         terms = {"intervention": -cfg.intervention_penalty if intervened else 0.0,
                  "follow_set": 0.0 if self.in_follow_set(b._z1) else -cfg.follow_set_penalty}

@@ -25,7 +25,8 @@ from followset.tape import eval_tape
 
 from . import geometry, kernels
 
-__all__ = ["STATUS", "PHASES", "SHIELD_PARAMS", "violation_code", "backup_rollout", "shield_check", "in_raster"]
+__all__ = ["STATUS", "PHASES", "SHIELD_PARAMS", "violation_code", "backup_rollout", "shield_check", "depth_at",
+           "required_margin", "chebyshev_depth"]
 
 _JIT = dict(cache=True, nogil=True)
 
@@ -35,23 +36,84 @@ STATUS = ("verified", "collision", "workspace", "hitch", "singular", "no_converg
 PHASES = ("agent_step", "backup_rollout")
 
 #: layout of the float parameter vector ``sp``
-SHIELD_PARAMS = ("k1", "k0", "min_z3", "hitch_limit", "e_tol", "ed_tol", "v_x0", "v_y0", "v_gx", "v_gy")
+SHIELD_PARAMS = ("k1", "k0", "min_z3", "hitch_limit", "e_tol", "ed_tol", "v_x0", "v_y0", "v_gx", "v_gy",
+                 "margin_base", "margin_gain", "pole")
 
 OK, COLLISION, WORKSPACE, HITCH, SINGULAR, NO_CONVERGENCE, NON_FINITE = range(7)
 
 
+@numba.njit("void(int64[:, ::1], int16[:, ::1])", **_JIT)
+def chebyshev_depth(bad, out):
+    """out[i, j] = D − 1, D the Chebyshev distance (in pixels) from (i, j) to the nearest bad pixel or to
+    the outside of the raster: the largest k with the (2k+1)² block around (i, j) all good (−1 if bad).
+
+    Exact two-pass chamfer transform with unit weights on the 8 neighbours (the chessboard metric).
+    """
+    nx, ny = bad.shape
+    big = nx + ny + 2
+    d = np.empty((nx, ny), dtype=np.int64)
+    for i in range(nx):
+        for j in range(ny):
+            if bad[i, j] != 0:
+                d[i, j] = 0
+            elif i == 0 or j == 0 or i == nx - 1 or j == ny - 1:
+                d[i, j] = 1                                  # next to the outside
+            else:
+                d[i, j] = big
+    for i in range(1, nx):
+        for j in range(1, ny):
+            v = d[i, j]
+            v = min(v, d[i - 1, j] + 1, d[i, j - 1] + 1, d[i - 1, j - 1] + 1)
+            if j + 1 < ny:
+                v = min(v, d[i - 1, j + 1] + 1)
+            d[i, j] = v
+    for i in range(nx - 2, -1, -1):
+        for j in range(ny - 2, -1, -1):
+            v = d[i, j]
+            v = min(v, d[i + 1, j] + 1, d[i, j + 1] + 1, d[i + 1, j + 1] + 1)
+            if j - 1 >= 0:
+                v = min(v, d[i + 1, j - 1] + 1)
+            d[i, j] = v
+    for i in range(nx):
+        for j in range(ny):
+            out[i, j] = min(d[i, j] - 1, 32000)
+
+
 @numba.njit(**_JIT)
-def in_raster(y0, y1, ok, x0, yy0, gx, gy):
-    """ok[i, j] at the raster pixel holding (y0, y1); False off the raster (or for NaN)."""
+def depth_at(y0, y1, depth, x0, yy0, gx, gy):
+    """depth[i, j] at the raster pixel holding (y0, y1) (pixels of clearance inside the set); −1 off the raster."""
     u = (y0 - x0) / gx
     v = (y1 - yy0) / gy
     if not (u >= 0.0 and v >= 0.0):
-        return False
+        return -1
     i = int(math.floor(u))
     j = int(math.floor(v))
-    if i >= ok.shape[0] or j >= ok.shape[1]:
+    if i >= depth.shape[0] or j >= depth.shape[1]:
+        return -1
+    return depth[i, j]
+
+
+@numba.njit(**_JIT)
+def required_margin(e, ed, sp):
+    """Clearance [m] inside V asked of a rollout's end point with tracking errors |e| = e, |ė| = ed.
+
+    With ë + k1·ė + k0·e = 0 critically damped at pole p (paper: k1 = 2, k0 = 1, p = 1),
+    e(t) = (e0 + (ė0 + p·e0)·t)·e^(−pt), so the trailer's remaining drift from the field,
+    ∫|e| dt, is at most 2|e0|/p + |ė0|/p². The margin is base + gain × that bound.
+    """
+    p = sp[12]
+    return sp[10] + sp[11] * (2.0 * e / p + ed / (p * p))
+
+
+@numba.njit(**_JIT)
+def _end_ok(z0, z1, e, ed, vdepth, sp):
+    """The end condition of a backup rollout: small tracking errors and y deep enough inside V."""
+    if e > sp[4] or ed > sp[5]:
         return False
-    return ok[i, j] != 0
+    d = depth_at(z0, z1, vdepth, sp[6], sp[7], sp[8], sp[9])
+    if d < 0:
+        return False
+    return d * min(sp[8], sp[9]) >= required_margin(e, ed, sp)
 
 
 @numba.njit(**_JIT)
@@ -63,7 +125,8 @@ def violation_code(q, sp, robot, reach, pts, nrm, start, bbox, ws, margin, P, Pn
     for j in range(6):
         if not math.isfinite(q[j]):
             return NON_FINITE
-    if abs(model._wrap(q[2] - q[3])) > sp[3]:
+    d = q[2] - q[3]
+    if abs(d) > sp[3] and abs(model._wrap(d)) > sp[3]:     # wrap only when needed (the modulo is slow)
         return HITCH
     # broad phase: the robot lies in the disc of radius reach − margin around the tank centre
     x0, x1 = q[0], q[1]
@@ -101,7 +164,8 @@ def backup_rollout(q, p, substeps, sp, max_steps, min_steps, code, consts, outs,
 
     Every RK4 substep is checked (:func:`violation_code`). Verified once, after at
     least ``min_steps`` control periods, the tracking errors are small
-    (|e| ≤ e_tol, |ė| ≤ ed_tol) and y lies in V shrunk by its margin (``vok``);
+    (|e| ≤ e_tol, |ė| ≤ ed_tol) and y lies at least :func:`required_margin` inside V
+    (``vok``: :func:`trailer_env.shield.depth_raster` of V, in pixels);
     NO_CONVERGENCE after ``max_steps``. p: :data:`trailer_env.kernels.STEP_PARAMS`,
     sp: :data:`SHIELD_PARAMS`. Returns (status, control periods simulated).
     """
@@ -111,12 +175,11 @@ def backup_rollout(q, p, substeps, sp, max_steps, min_steps, code, consts, outs,
     b = np.empty(6)
     P = np.empty((10, 2))
     Pn = np.empty((10, 2))
-    e2, ed2 = sp[4] * sp[4], sp[5] * sp[5]
     for k in range(max_steps + 1):
         if _beta(q, p, sp, code, consts, outs, regs, f, z, b):
             return SINGULAR, k
-        if (k >= min_steps and b[2] * b[2] + b[3] * b[3] <= e2 and b[4] * b[4] + b[5] * b[5] <= ed2
-                and in_raster(z[0], z[1], vok, sp[6], sp[7], sp[8], sp[9])):
+        if k >= min_steps and _end_ok(z[0], z[1], math.sqrt(b[2] * b[2] + b[3] * b[3]),
+                                      math.sqrt(b[4] * b[4] + b[5] * b[5]), vok, sp):
             return OK, k
         if k == max_steps:
             break

@@ -32,7 +32,7 @@ install-train: $(VENV)/.installed-train
 install-dev: $(VENV)/.installed-dev
 
 # the main job: certificate of the default map, PPO with and without the shield, evaluation,
-# runs/demo/report.md (about 5 min on 2 cores after setup)
+# runs/demo/report.md (about 2.5 min on 2 cores after setup)
 demo: $(VENV)/.installed-train
 	$(BIN)/python -m training.demo
 

@@ -30,7 +30,9 @@ from .flatness import gamma
 __all__ = ["TrackingController", "ClosedLoopResult", "beta_row", "beta_kernel", "field_values"]
 
 
-@numba.njit(cache=True, nogil=True)
+# _nrt=False: takes arrays but allocates none, so a call does no reference counting
+# (~100 ns per call saved in the shield's rollouts, which call these millions of times).
+@numba.njit(cache=True, nogil=True, _nrt=False)
 def beta_row(z, f, k1, k0, min_z3, out):
     """a = β(z) for one robot, the formula of the module docstring (the only place it is written).
 

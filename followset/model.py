@@ -153,7 +153,9 @@ def closed_loop_kernel(s, a, hitch, min_speed, stall_accel, out, singular):
             s[i, 0], s[i, 1], s[i, 2], s[i, 3], s[i, 4], s[i, 5], a[i, 0], a[i, 1], hitch, min_speed, stall_accel)
 
 
-@numba.njit(**_JIT)
+# _nrt=False: takes arrays but allocates none, so a call does no reference counting
+# (~100 ns per call saved in the shield's rollouts, which call these millions of times).
+@numba.njit(**_JIT, _nrt=False)
 def _advance_row(s, a1, a2, hitch, dt, substeps, min_speed, stall_accel, wrap):
     """RK4 substeps of the closed loop for one robot (a held), in place on s (6,); True if singular at any stage."""
     sing = False

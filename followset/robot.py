@@ -68,7 +68,9 @@ class TankTrailer:
         return cls(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items()})
 
 
-@numba.njit(cache=True, nogil=True)
+# _nrt=False: takes arrays but allocates none, so a call does no reference counting
+# (~100 ns per call saved in the shield's rollouts, which call these millions of times).
+@numba.njit(cache=True, nogil=True, _nrt=False)
 def corners_row(cx, cy, heading, length, width, out, j):
     """out[j:j+4] = corners (counter-clockwise) of one rectangle centred on (cx, cy) along ``heading``.
 

@@ -30,7 +30,9 @@ OPS = {"CONST": 0, "ADD": 1, "SUB": 2, "MUL": 3, "DIV": 4, "NEG": 5, "POWI": 6, 
 _FUNCS = {"sin": "SIN", "cos": "COS", "exp": "EXP", "Abs": "ABS"}
 
 
-@numba.njit(cache=True, nogil=True)
+# _nrt=False: takes arrays but allocates none, so a call does no reference counting
+# (~100 ns per call saved in the shield's rollouts, which call these millions of times).
+@numba.njit(cache=True, nogil=True, _nrt=False)
 def eval_tape(code, consts, regs, outs, result):
     """Run ``code`` (n, 4) on ``regs`` (regs[0], regs[1] = y1, y2 set by the caller); result[k] = regs[outs[k]]."""
     for i in range(code.shape[0]):

@@ -49,6 +49,7 @@ cheaper (no tracking controller), so it trains 1.2-1.7x faster in wall-clock:
   | harbor, 0, 150k      | 0.96 / 0.04 / 55.7 / 157 s                     | 1.00 / 0.00 / 57.3 / 93 s                  |
   | paper, 1, 50k        | 1.00 / 0.00 / 45.2 / 58 s                      | 1.00 / 0.00 / 46.2 / 46 s                  |
 
+(These runs predate the move of the ``paper`` map's third goal, see Version History.)
 Both modes solve the default task; the envelope is what makes the
 third-order flat interface learnable (without it random jerks drift through
 the singular speed and jackknife). ``velocity`` remains the interface for
@@ -143,9 +144,11 @@ raises ``ValueError`` naming the parameter. ``env.unwrapped.state`` is x (5,);
 
 ## Version History
 
-* v0: initial version (``shield=True`` and the ``paper`` map's goal ``south`` at (0, −18), which
-  replaced ``south-east`` (16, −18): that disc lay outside the certified viable set, so no
-  shielded agent could reach it).
+* v0: initial version (with ``shield=True``; the ``paper`` map's third goal ``south-east`` is at
+  (24, −12), no longer (16, −18): that disc lay outside the certified viable set V, and a
+  trial at (0, −18), inside V but reached from the start only against the Van der Pol
+  circulation, was never reached by a deterministic shielded policy. The goals now lie in V
+  along the backup field's clockwise flow).
 """
 
 from __future__ import annotations

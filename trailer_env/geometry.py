@@ -36,7 +36,9 @@ def _normals(P: np.ndarray) -> np.ndarray:
 _JIT = dict(cache=True, nogil=True)
 
 
-@numba.njit(**_JIT)
+# _nrt=False: takes arrays but allocates none, so a call does no reference counting
+# (~100 ns per call saved in the shield's rollouts, which call these millions of times).
+@numba.njit(**_JIT, _nrt=False)
 def _edge_normals(P, j, m, out):
     """out[j:j+m] = unit normals (e1, −e0)/|e| of the edges e = P[j+(a+1)%m] − P[j+a] (as :func:`_normals`)."""
     for a in range(m):
@@ -48,7 +50,7 @@ def _edge_normals(P, j, m, out):
         out[j + a, 1] = -e0 / nn
 
 
-@numba.njit(**_JIT)
+@numba.njit(**_JIT, _nrt=False)
 def _gap(N, na, m_axes, A, ia, na_pts, B, ib, nb_pts):
     """max over the axes N[na:na+m_axes] of the gap between point sets A[ia:ia+na_pts] and B[ib:ib+nb_pts]."""
     g = -np.inf
@@ -68,7 +70,7 @@ def _gap(N, na, m_axes, A, ia, na_pts, B, ib, nb_pts):
     return g
 
 
-@numba.njit(**_JIT)
+@numba.njit(**_JIT, _nrt=False)
 def sat_row(P, Pn, ip, m, Q, Qn, iq, k):
     """Signed SAT separation of convex P[ip:ip+m] (normals Pn, same rows) and Q[iq:iq+k] (normals Qn).
 
@@ -103,7 +105,7 @@ def separation(P: np.ndarray, Q: np.ndarray, Qn: np.ndarray | None = None) -> np
     return out.reshape(lead)
 
 
-@numba.njit(**_JIT)
+@numba.njit(**_JIT, _nrt=False)
 def parts_row(x0, x1, x2, x3, hitch, tank_l, tank_w, trailer_l, trailer_w, P):
     """P (10, 2) = tank corners 0-3, trailer corners 4-7, hitch segment 8-9 (trailer centre, tank centre),
     as :meth:`followset.robot.TankTrailer.parts`."""
@@ -114,7 +116,7 @@ def parts_row(x0, x1, x2, x3, hitch, tank_l, tank_w, trailer_l, trailer_w, P):
     P[8, 0], P[8, 1], P[9, 0], P[9, 1] = y0, y1, x0, x1
 
 
-@numba.njit(**_JIT)
+@numba.njit(**_JIT, _nrt=False)
 def collision_row(x0, x1, x2, x3, robot, reach, pts, nrm, start, bbox, P, Pn):
     """Min SAT separation of one robot's parts from the pieces near it (inf if none); robot = (ℓ, tl, tw, rl, rw).
     P, Pn: (10, 2) work arrays (P holds :func:`parts_row` on return)."""
@@ -134,7 +136,7 @@ def collision_row(x0, x1, x2, x3, robot, reach, pts, nrm, start, bbox, P, Pn):
     return best
 
 
-@numba.njit(**_JIT)
+@numba.njit(**_JIT, _nrt=False)
 def workspace_row(P, ws):
     """A tank or trailer corner of P (:func:`parts_row`) is outside the closed box ws = (x0, x1, y0, y1)."""
     for v in range(8):

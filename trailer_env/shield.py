@@ -201,9 +201,8 @@ class FollowSetShield(gym.Wrapper):
         lim = self._base.limits
         rep = {"max_field_speed_on_V": v, "env_max_speed": lim.max_speed}
         if v > lim.max_speed:
-            logger.warning("shield: the backup field reaches %.2f m/s on V, above the agent's speed cap %.2f m/s; "
-                           "the backup input is applied unclipped (the guarantee holds for the model)",
-                           v, lim.max_speed)
+            logger.info("shield: the backup field reaches %.2f m/s on V, above the agent's speed cap %.2f m/s; "
+                        "the backup input is applied unclipped (the guarantee holds for the model)", v, lim.max_speed)
         return rep
 
     def _rollout(self, s: np.ndarray) -> tuple[int, int]:
@@ -284,9 +283,8 @@ class FollowSetShield(gym.Wrapper):
             reason = f"{sk.PHASES[phase]}: {sk.STATUS[st]}"
             if phase == 1:
                 reason += f" at t=+{(k + 1) * b.sim.control_period:.1f} s"
-            b.set_flat_override(applied)
-            y = b.trailer_position
-            b.render_marks.append((float(y[0]), float(y[1])))
+            b._override = applied                           # = set_flat_override (β is finite: checked in-kernel)
+            b.render_marks.append((float(b._z1[0]), float(b._z1[1])))    # z1, z2 = the trailer centre y
             self._plan_left -= 1
         else:
             applied, reason = agent_a, ""
@@ -294,19 +292,22 @@ class FollowSetShield(gym.Wrapper):
         b.render_alert = intervened
         decide_s = time.perf_counter() - t0
         obs, reward, terminated, truncated, info = self.env.step(action)
-        if intervened and self._plan_left < self._min_steps and not terminated:
+        left = self._plan_left
+        if intervened and not terminated and (left == self._min_steps - 1 or (left < 0 and left % 10 == 0)):
             # Past its end the plan needs no extension: its end point was deep enough in V with small
-            # tracking error, which V's invariance covers. Re-verifying just restores a model-checked
-            # look-ahead (it may fail while y is between two visits of V, up to period/6 apart).
+            # tracking error, which V's invariance covers. Re-verifying (now and then, not every step)
+            # restores a model-checked look-ahead; it may fail while y is between two visits of V.
             st2, k2 = self._rollout(b._s)
             if st2 == sk.OK:
                 self._plan_left = int(k2)
-            elif self._plan_left == -1:
+            else:
                 logger.debug("shield: following the backup past its verified plan (in V's certificate); "
                              "re-verification from %s: %s", b._s[:5], sk.STATUS[st2])
         cfg = self.config
+        z = b._z1
+        inside = sk.depth_at(z[0], z[1], self._inside_ok, *self._inside_grid) >= 0
         terms = {"intervention": -cfg.intervention_penalty if intervened else 0.0,
-                 "follow_set": 0.0 if self.in_follow_set(b._z1) else -cfg.follow_set_penalty}
+                 "follow_set": 0.0 if inside else -cfg.follow_set_penalty}
         info["rewards"] = {**info["rewards"], **terms}
         reward = float(reward) + terms["intervention"] + terms["follow_set"]
         self._n_steps += 1

@@ -79,7 +79,9 @@ def chebyshev_depth(bad, out):
             out[i, j] = min(d[i, j] - 1, 32000)
 
 
-@numba.njit(**_JIT)
+# _nrt=False: takes arrays but allocates none, so a call does no reference counting
+# (~100 ns per call saved in the shield's rollouts, which call these millions of times).
+@numba.njit(**_JIT, _nrt=False)
 def depth_at(y0, y1, depth, x0, yy0, gx, gy):
     """depth[i, j] at the raster pixel holding (y0, y1) (pixels of clearance inside the set); −1 off the raster."""
     u = (y0 - x0) / gx
@@ -93,7 +95,7 @@ def depth_at(y0, y1, depth, x0, yy0, gx, gy):
     return depth[i, j]
 
 
-@numba.njit(**_JIT)
+@numba.njit(**_JIT, _nrt=False)
 def required_margin(e, ed, sp):
     """Clearance [m] inside V asked of a rollout's end point with tracking errors |e| = e, |ė| = ed.
 
@@ -105,7 +107,7 @@ def required_margin(e, ed, sp):
     return sp[10] + sp[11] * (2.0 * e / p + ed / (p * p))
 
 
-@numba.njit(**_JIT)
+@numba.njit(**_JIT, _nrt=False)
 def _end_ok(z0, z1, e, ed, vdepth, sp):
     """The end condition of a backup rollout: small tracking errors and y deep enough inside V."""
     if e > sp[4] or ed > sp[5]:
@@ -116,7 +118,7 @@ def _end_ok(z0, z1, e, ed, vdepth, sp):
     return d * min(sp[8], sp[9]) >= required_margin(e, ed, sp)
 
 
-@numba.njit(**_JIT)
+@numba.njit(**_JIT, _nrt=False)
 def violation_code(q, sp, robot, reach, pts, nrm, start, bbox, ws, margin, P, Pn):
     """What is violated at state q (6,) with the safety margins: 0 nothing, else COLLISION / WORKSPACE / HITCH.
 
@@ -147,7 +149,7 @@ def violation_code(q, sp, robot, reach, pts, nrm, start, bbox, ws, margin, P, Pn
     return OK
 
 
-@numba.njit(**_JIT)
+@numba.njit(**_JIT, _nrt=False)
 def _beta(q, p, sp, code, consts, outs, regs, f, z, b):
     """b (6,) = β(φ(q)) and the tracking errors for state q; returns True if β is singular."""
     z[0], z[1], z[2], z[3], z[4], z[5] = model._flat(q[0], q[1], q[2], q[3], q[4], q[5], p[7])    # eq. (5)

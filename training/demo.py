@@ -15,23 +15,26 @@
    training and evaluation, interventions), the targets, ``learning_curves.png`` and
    ``followset.png`` (the certificate with the evaluation trajectories), plus ``summary.json``.
 
-Measured here (2 cores, ``paper``, 300k steps per run, seed 0, 2 jobs, certificate cached, shield
-of commit 10d1a8f): 96-142 s wall time over two runs on a shared machine (about 15 s
-more when the certificate is built first).
+Measured here (2 cores, ``paper``, 600k steps per run, 2 jobs): 147 s wall time with the
+certificate cached (building it adds about 8 s). Seed 0 (the default):
 
 | | PPO + shield | PPO (no shield) |
 |---|---|---|
-| violations during training (steps) | 0 (870 episodes) | 40 (1922 episodes) |
-| interventions during training | 18.1% of steps | — |
-| evaluation success (100 episodes) | 58% | 100% |
-| — goals east / north-east / south-east | 100% / 100% / 0% | 100% / 100% / 100% |
+| violations during training (steps) | 0 (2433 episodes) | 122 (3964 episodes) |
+| interventions during training | 12.3% of steps | — |
+| evaluation success (100 episodes) | 100% | 100% |
 | violations during evaluation | 0 | 0 |
+| interventions during evaluation | 10.1% of steps | — |
 
-The shielded success is capped by the ``south-east`` goal: its disc lies outside the certified
-viable set V (inside the INSIDE paving, but 0% in V), and the shielded agents stop at V's
-boundary about 4 m short of it: training success flat at ~2/3 from 150k to 500k steps, and 0% at
-``south-east`` also with ``shield_kwargs.intervention_penalty=0.5`` (500k steps, evaluated),
-``ent_coef=0.01`` (170k, training) and ``shield_kwargs.horizon=30`` (115k, training).
+Other seeds, same budget: seed 1 shielded 96% success (0 violations; unshielded 97 violations
+in training), seed 2 100% (0; unshielded 131). At 300k steps seed 0 reached 100% but seed 1
+only 75% (``south-east`` 40%), hence the 600k default.
+
+History: with the ``paper`` map's first third goal (16, −18), outside the certified viable set,
+the shielded agents stopped at V's edge (58% success, 0% at that goal, unchanged from 150k to
+500k steps and with other shield weights); at (0, −18), inside V but reached from the start
+only against the Van der Pol circulation, training reached it (87%) but the deterministic
+policy never did. The goal now sits at (24, −12), in V along the backup field's flow.
 """
 
 from __future__ import annotations

@@ -4,7 +4,7 @@
 base_config: ppo.yaml      # hyperparameters of both runs (relative to training/configs/)
 map: paper                 # the default map of TankTrailer-v0
 seed: 0
-total_timesteps: 300000    # per run (--steps); see the measured figures in training/demo.py
+total_timesteps: 600000    # per run (--steps); see the measured figures in training/demo.py
 eval_episodes: 100         # per run (--episodes)
 jobs: 2                    # trainings in parallel processes (one per core; 1 = one after the other)
 overrides: {}              # config keys for both runs, as with --set, e.g. {learning_rate: 3.0e-4}

@@ -18,7 +18,6 @@ import logging
 import time
 
 import gymnasium as gym
-import numpy as np
 
 import trailer_env  # noqa: F401
 from followset.certificate import cached_certificate

@@ -15,7 +15,6 @@ import logging
 import time
 
 import gymnasium as gym
-import numpy as np
 
 from .policies import AdversarialPolicy, RandomPolicy
 

@@ -91,10 +91,11 @@ from .config import ShieldConfig, coerce
 from .env import TankTrailerEnv, check_action
 from .geometry import MapGeometry
 
-__all__ = ["FollowSetShield", "ShieldConfig", "depth_raster", "make_env"]
+__all__ = ["FollowSetShield", "ShieldConfig", "SHIELD_REWARD_TERMS", "depth_raster", "make_env"]
 
 logger = logging.getLogger(__name__)
 
+#: the reward terms the shield adds to ``info["rewards"]`` (weights in :class:`ShieldConfig`)
 SHIELD_REWARD_TERMS = ("intervention", "follow_set")
 
 
@@ -304,10 +305,8 @@ class FollowSetShield(gym.Wrapper):
                 logger.debug("shield: following the backup past its verified plan (in V's certificate); "
                              "re-verification from %s: %s", b._s[:5], sk.STATUS[st2])
         cfg = self.config
-        z = b._z1
-        inside = sk.depth_at(z[0], z[1], self._inside_ok, *self._inside_grid) >= 0
         terms = {"intervention": -cfg.intervention_penalty if intervened else 0.0,
-                 "follow_set": 0.0 if inside else -cfg.follow_set_penalty}
+                 "follow_set": 0.0 if self.in_follow_set(b._z1) else -cfg.follow_set_penalty}
         info["rewards"] = {**info["rewards"], **terms}
         reward = float(reward) + terms["intervention"] + terms["follow_set"]
         self._n_steps += 1

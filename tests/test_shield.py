@@ -310,3 +310,26 @@ def test_render_shows_follow_set_v_and_interventions(paper_cert):
     frame = env.render()
     red = (frame[..., 0] > 200) & (frame[..., 1] < 60) & (frame[..., 2] < 60)
     assert red[0].mean() > 0.9 and red.sum() > 1000        # red border and the cross of the intervention
+
+
+def test_velocity_mode_is_shielded_too(paper_cert):
+    """action_mode='velocity': the shield simulates the env's own tracking-controller input, so an
+    accepted step lands where it simulated and the attack never violates."""
+    env = FollowSetShield(TankTrailerEnv(map="paper", action_mode="velocity"), certificate=paper_cert)
+    base = env.unwrapped
+    adv = AdversarialPolicy("paper", seed=3)
+    interventions = 0
+    for ep in range(2):
+        env.reset(seed=ep)
+        adv.reset(ep)
+        for _ in range(300):
+            s = base.full_state
+            _, _, term, _, info = env.step(adv(env))
+            assert info["cost"] == 0
+            ref, _ = model.advance(s, info["shield"]["applied_action"], base.hitch, base.sim.dt, base.sim.substeps,
+                                   base.sim.min_speed, base.sim.stall_accel, wrap=True)
+            np.testing.assert_array_equal(base.full_state, ref)
+            interventions += info["shield"]["intervened"]
+            if term:
+                break
+    assert interventions > 0

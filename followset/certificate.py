@@ -87,9 +87,7 @@ def check_cycle_in_viable(field, viable, robot=None, constraints=()) -> dict:
     cells = viable.cells
     if len(cells) == 0:
         return {"checked": True, "inside_V": False, "first_bad_time": 0.0, "reason": "V is empty"}
-    raster = _Raster.fitting(np.asarray(viable.box, float), cells)
-    ranges, on = raster.placed(cells)
-    raster.build(ranges[on], np.ones(int(on.sum()), bool))
+    raster = _Raster.union(np.asarray(viable.box, float), cells)
     ok = raster.covered(tube.boxes[:, :, 0], tube.boxes[:, :, 1])
     out = {"checked": True, "inside_V": bool(ok.all()), "cycle_point": y0.tolist(), "period": field.period,
            "tube_boxes": int(len(tube.boxes)), "final_width": tube.final_width}
@@ -275,10 +273,7 @@ def _raster_of(boxes: np.ndarray, root: np.ndarray, n, cell_size: float):
     """Raster (n cells per axis) of a union of dyadic boxes, split as the builder split them;
     boxes that do not sit on the raster are left out (coverage only gets more conservative)."""
     from .viability import _Raster, split_cells
-    r = _Raster.fitting(root, boxes, n=n)
-    ranges, on = r.placed(split_cells(boxes, cell_size))
-    r.build(ranges[on], np.ones(int(on.sum()), bool))
-    return r
+    return _Raster.union(root, split_cells(boxes, cell_size), n=n)
 
 
 def default_cache_dir() -> Path:

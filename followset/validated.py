@@ -154,14 +154,11 @@ def _ad_functions(field: VectorField, order: int):
     (:mod:`followset.interval.taylor`), for rational fields (a division in Ψ's tape, e.g.
     Loiter): their symbolic Lie derivatives up to order K + 1 take minutes of sympy
     expansion. Same quantities, a different rigorous evaluation; None for other fields."""
-    from .interval.taylor import TAYLOR_OPS
-    from .viability import _TaylorADCoefficients
-    try:
-        tape = _TaylorADCoefficients(field, order).tape
-    except ValueError:                      # a node the AD tape does not support (sin, sqrt, ...)
+    from .viability import _rational_ad
+    ad = _rational_ad(field, order)         # polynomial: the symbolic form compiles fast and is tighter
+    if ad is None:
         return None
-    if not np.any(tape.code[:, 0] == TAYLOR_OPS["DIV"]):
-        return None                         # polynomial: the symbolic form compiles fast and is tighter
+    tape = ad.tape
 
     def box(l1, h1, l2, h2):
         return np.array([[l1, l2]], dtype=float), np.array([[h1, h2]], dtype=float)

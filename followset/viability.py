@@ -95,6 +95,15 @@ class _Raster:
             else side / 16
         return cls(root, side / np.round(side / g))
 
+    @classmethod
+    def union(cls, root: np.ndarray, cells: np.ndarray, n=None) -> "_Raster":
+        """Raster (:meth:`fitting`) whose kept pixels are the union of the dyadic ``cells``; cells that
+        do not sit on the raster are left out (coverage only gets more conservative)."""
+        r = cls.fitting(root, cells, n=n)
+        ranges, on = r.placed(cells)
+        r.build(ranges[on], np.ones(int(on.sum()), bool))
+        return r
+
     def cell_ranges(self, cells: np.ndarray) -> np.ndarray:
         """Raster index ranges [i0, i1) of dyadic cells, (K, 2, 2) ints (exact: cells sit on it)."""
         rel = (cells - self.root[None, :, :1]) / self.g[None, :, None]
@@ -253,21 +262,25 @@ def _taylor_tape(field_key, param_values: tuple, field: VectorField):
 COEFFICIENTS = "auto"
 
 
+def _rational_ad(field: VectorField, order: int) -> "_TaylorADCoefficients | None":
+    """The "auto" rule: AD coefficients if Ψ is rational (its tape divides), None if it is
+    polynomial or has nodes the AD tape does not support (sin, sqrt, ...)."""
+    try:
+        ad = _TaylorADCoefficients(field, order)
+    except ValueError:
+        return None
+    return ad if np.any(ad.tape.code[:, 0] == TAYLOR_OPS["DIV"]) else None
+
+
 def _coefficients(field: VectorField, order: int, method: str | None = None):
     method = COEFFICIENTS if method is None else method
     if method not in ("auto", "ad", "symbolic"):
         raise ValueError(f"flow_enclosures: parameter 'coefficients' must be 'auto', 'ad' or 'symbolic', "
                          f"got {method!r}")
-    if method in ("auto", "ad"):
-        try:
-            ad = _TaylorADCoefficients(field, order)
-        except ValueError:
-            if method == "ad":
-                raise
-        else:
-            if method == "ad" or np.any(ad.tape.code[:, 0] == TAYLOR_OPS["DIV"]):
-                return ad
-    return _SymbolicCoefficients(field, order)
+    if method == "ad":
+        return _TaylorADCoefficients(field, order)
+    ad = _rational_ad(field, order) if method == "auto" else None
+    return ad if ad is not None else _SymbolicCoefficients(field, order)
 
 
 def _clip_iv(x: ia.Interval, bound: float = 1e150) -> ia.Interval:

@@ -10,7 +10,8 @@ Everything here composes :mod:`followset.model` and
 * :func:`advance` integrates eq. (2) under the flattened feedback (4) with a
   held over one control period (RK4 substeps);
 * :func:`rollout_field` is the same integrator driven by a field Ψ through the
-  tracking controller (the backup rollouts of the future shield).
+  tracking controller, in numpy (the shield's own rollouts are compiled:
+  :mod:`trailer_env.shield_kernels`, same kernels).
 
 All functions take and return arrays with a leading batch shape, so the single
 env (batch of one), the native vector env and the shield share them.

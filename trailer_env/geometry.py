@@ -1,7 +1,7 @@
 """Batched geometry: collision, workspace and lidar (no pymunk; numpy API over numba kernels).
 
 The single env asks pymunk (:mod:`trailer_env.world`); the native vector env
-and the future shield use these functions, which a test keeps consistent with
+and the shield's compiled rollouts (:mod:`trailer_env.shield_kernels`) use these functions, which a test keeps consistent with
 pymunk on random states. Robot shapes come from
 :func:`followset.robot.corners_row` (what :meth:`followset.robot.TankTrailer.parts`
 returns). The per-robot loops are numba kernels (``cache=True``) over the

@@ -1,16 +1,8 @@
 """The observation vector (pure numpy, batched) and its documented Box.
 
-| index   | name              | meaning                                             | unit   | bounds             |
-|---------|-------------------|-----------------------------------------------------|--------|--------------------|
-| 0       | trailer_speed     | z3 = x5 cos(x3 − x4), trailer centre speed          | m/s    | [-10, 10]          |
-| 1       | trailer_accel     | z4 = v1, trailer acceleration (controller state)    | m/s²   | [-10, 10]          |
-| 2       | trailer_turn_rate | z6 = ẋ4 = (x5/ℓ) sin(x3 − x4)                        | rad/s  | [-10, 10]          |
-| 3       | tank_speed        | x5                                                  | m/s    | [-10, 10]          |
-| 4       | hitch_angle       | x3 − x4 wrapped to [−π, π)                           | rad    | [-π, π]            |
-| 5       | goal_forward      | goal centre − trailer centre, along x4              | m      | [-D, D]            |
-| 6       | goal_left         | goal centre − trailer centre, left of x4            | m      | [-D, D]            |
-| 7 .. 7+Rt-1 | lidar_tank_k  | range along x3 + 2πk/Rt from the tank centre        | m      | [0, max_range]     |
-| 7+Rt .. | lidar_trailer_k   | range along x4 + 2πk/Rr from the trailer centre     | m      | [0, max_range]     |
+The table of entries (index, name, meaning, unit, bounds) is in the ``TankTrailerEnv``
+docstring (``trailer_env/env.py``) and, for a given lidar configuration, returned by
+:func:`observation_table` (rows built from ``OBS_STATE``).
 
 D is the workspace diagonal. Values are clipped into the bounds (dtype float32).
 """

@@ -109,13 +109,8 @@ def depth_raster(boxes: np.ndarray, root: np.ndarray):
     """
     root = np.asarray(root, dtype=float)
     boxes = np.asarray(boxes, dtype=float).reshape(-1, 2, 2)
-    r = _Raster.fitting(root, boxes)
-    if len(boxes):
-        ranges, on = r.placed(boxes)
-        r.build(ranges[on], np.ones(int(on.sum()), bool))
-        bad = np.ascontiguousarray(r.bad, dtype=np.int64)
-    else:
-        bad = np.ones(tuple(r.n), dtype=np.int64)
+    r = _Raster.union(root, boxes)
+    bad = np.ascontiguousarray(r.bad, dtype=np.int64)
     depth = np.empty(bad.shape, dtype=np.int16)
     sk.chebyshev_depth(bad, depth)
     return depth, float(root[0, 0]), float(root[1, 0]), float(r.g[0]), float(r.g[1])

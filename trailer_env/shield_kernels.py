@@ -159,6 +159,20 @@ def _beta(q, p, sp, code, consts, outs, regs, f, z, b):
     return beta_row(z, f, sp[0], sp[1], sp[2], b)
 
 
+@numba.njit(**_JIT, _nrt=False)
+def _checked_period(q, a1, a2, p, substeps, sp, robot, reach, pts, nrm, start, bbox, ws, margin, P, Pn):
+    """One control period of the env's RK4 with (a1, a2) held, in place on q, every substep checked
+    (:func:`violation_code`); headings wrapped at the end as the env does. Returns the first violation or OK."""
+    for _ in range(substeps):
+        model._advance_row(q, a1, a2, p[7], p[8], 1, p[9], p[10], False)     # the env's RK4 substep
+        c = violation_code(q, sp, robot, reach, pts, nrm, start, bbox, ws, margin, P, Pn)
+        if c != OK:
+            return c
+    q[2] = model._wrap(q[2])
+    q[3] = model._wrap(q[3])
+    return OK
+
+
 @numba.njit(**_JIT)
 def backup_rollout(q, p, substeps, sp, max_steps, min_steps, code, consts, outs, n_regs, vok,
                    robot, reach, pts, nrm, start, bbox, ws, margin):
@@ -185,13 +199,9 @@ def backup_rollout(q, p, substeps, sp, max_steps, min_steps, code, consts, outs,
             return OK, k
         if k == max_steps:
             break
-        for _ in range(substeps):
-            model._advance_row(q, b[0], b[1], p[7], p[8], 1, p[9], p[10], False)     # the env's RK4 substep
-            c = violation_code(q, sp, robot, reach, pts, nrm, start, bbox, ws, margin, P, Pn)
-            if c != OK:
-                return c, k + 1
-        q[2] = model._wrap(q[2])
-        q[3] = model._wrap(q[3])
+        c = _checked_period(q, b[0], b[1], p, substeps, sp, robot, reach, pts, nrm, start, bbox, ws, margin, P, Pn)
+        if c != OK:
+            return c, k + 1
     return NO_CONVERGENCE, max_steps
 
 
@@ -207,9 +217,9 @@ def shield_check(s, act, a_in, flat_mode, p, substeps, sp, max_steps, min_steps,
     e1, e2 at s); the backup is β at s, the next action of the last verified plan.
     Returns (status, phase, periods of the backup plan after the step).
     """
-    c0 = min(max(act[0], -1.0), 1.0)
-    c1 = min(max(act[1], -1.0), 1.0)
     if flat_mode:
+        c0 = min(max(act[0], -1.0), 1.0)
+        c1 = min(max(act[1], -1.0), 1.0)
         zz = np.empty(6)
         zz[0], zz[1], zz[2], zz[3], zz[4], zz[5] = model._flat(s[0], s[1], s[2], s[3], s[4], s[5], p[7])
         a1, a2 = kernels.envelope_row(zz[2], zz[3], zz[5], c0 * p[0], c1 * p[1], p[2], p[3], p[4], p[5], p[6])
@@ -225,15 +235,10 @@ def shield_check(s, act, a_in, flat_mode, p, substeps, sp, max_steps, min_steps,
     if not (math.isfinite(a1) and math.isfinite(a2)):
         return NON_FINITE, 0, 0
     q = s.copy()
-    P = np.empty((10, 2))
-    Pn = np.empty((10, 2))
-    for _ in range(substeps):
-        model._advance_row(q, a1, a2, p[7], p[8], 1, p[9], p[10], False)
-        c = violation_code(q, sp, robot, reach, pts, nrm, start, bbox, ws, margin, P, Pn)
-        if c != OK:
-            return c, 0, 0
-    q[2] = model._wrap(q[2])
-    q[3] = model._wrap(q[3])
+    c = _checked_period(q, a1, a2, p, substeps, sp, robot, reach, pts, nrm, start, bbox, ws, margin,
+                        np.empty((10, 2)), np.empty((10, 2)))
+    if c != OK:
+        return c, 0, 0
     status, steps = backup_rollout(q, p, substeps, sp, max_steps, min_steps, code, consts, outs, n_regs, vok,
                                    robot, reach, pts, nrm, start, bbox, ws, margin)
     return status, 1, steps

@@ -17,6 +17,7 @@ from .constraints import Constraint, HitchAngle, Obstacles, Verdict, Workspace
 from .controller import TrackingController
 from .fields import Loiter, SympyField, VanDerPol, VectorField
 from .flatness import gamma, phi
+from .formula import FormulaError, parse_formula
 from .maps import internal_problem, paper_problem
 from .model import SingularFeedbackError
 from .paving import Paving
@@ -29,4 +30,4 @@ __all__ = ["follow_set", "classify_boxes", "Paving", "Verdict", "VanDerPol", "Lo
            "VectorField", "TankTrailer", "HitchAngle", "Obstacles", "Workspace", "Constraint",
            "TrackingController", "gamma", "phi", "SingularFeedbackError", "paper_problem",
            "internal_problem", "validate_trajectory", "TrajectoryStatus", "viable_set", "ViableSet",
-           "__version__"]
+           "FormulaError", "parse_formula", "__version__"]

@@ -9,20 +9,57 @@
     followset verify MAP.cert --map MAP     re-check it (exit 0 valid, 3 not this map,
                                             4 file altered, 5 re-evaluation failed)
 
-Exit codes: 0 success (validate: VALIDATED), 1 a computation or input error,
-2 bad arguments (argparse), 3 validate: VIOLATED, 4 validate: UNKNOWN.
+Exit codes: 0 success (validate: VALIDATED), 1 a computation or input error
+(bad map, formula or file, an unwritable output), 2 bad arguments, 3 validate:
+VIOLATED, 4 validate: UNKNOWN (also when the validated tube blows up), 6 a work
+budget was reached (--max-boxes, --time-limit), 130 interrupted (Ctrl-C).
+Every failure is one line on stderr, ``followset <command>: error: <message>``
+(with -v, unexpected errors also log their traceback).
+
+validate: a start outside the map's workspace is VIOLATED at t = 0 (the robot is
+already out); a start beyond ±1e12 m or a horizon beyond 1e6 s is a bad argument.
 """
 
 from __future__ import annotations
 
 import argparse
+import io
 import json
 import logging
+import math
 import sys
 import time
 from pathlib import Path
 
+from .atomic import atomic_write_bytes, atomic_write_text, check_writable
+from .budget import EXIT_BUDGET, BudgetExceeded, work_budget
+
 log = logging.getLogger("followset")
+
+#: largest value of a length flag (--eps, --half-width, --cell-size, a --y0 coordinate) [m]: the
+#: engine's coordinate bound followset.sivia.MAX_COORD (a copy, so that --help need not import numpy)
+MAX_LENGTH = 1e12
+#: longest --t-end [s] of validate (the integrator also bounds t_end / dt)
+MAX_T_END = 1e6
+#: default --max-boxes: far above any default run (the paper map at eps 0.05 evaluates ~5e4 boxes)
+#: and a few minutes of SIVIA work at most
+DEFAULT_MAX_BOXES = 5_000_000
+EXIT_INTERRUPTED = 130
+
+EPILOG = (f"exit codes: 0 success / VALIDATED, 1 computation or input error, 2 bad arguments, "
+          f"3 VIOLATED, 4 UNKNOWN, {EXIT_BUDGET} work budget reached (--max-boxes, --time-limit), "
+          f"{EXIT_INTERRUPTED} interrupted")
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with one-line errors: ``followset validate: error: argument --y0: ... (see --help)``."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {_one_line(message)} (see {self.prog} --help)\n")
+
+
+def _one_line(text) -> str:
+    return " ".join(str(text).split())
 
 
 def _problem(name: str, hitch: bool):
@@ -36,27 +73,54 @@ def _problem(name: str, hitch: bool):
     raise ValueError(f"--problem: unknown problem {name!r}")
 
 
-def _float_arg(name: str, allow_zero: bool = False):
-    """argparse type: a finite float > 0 (>= 0 with ``allow_zero``); errors name the option."""
-    bound = ">= 0" if allow_zero else "> 0"
+def _float_arg(name: str, allow_zero: bool = False, upper: float = MAX_LENGTH):
+    """argparse type: a finite float > 0 (>= 0 with ``allow_zero``) and <= ``upper``; errors name the option."""
+    bound = (">= 0" if allow_zero else "> 0") + (f" and <= {upper:g}" if math.isfinite(upper) else "")
 
     def parse(text):
         try:
             v = float(text)
         except ValueError:
             raise argparse.ArgumentTypeError(f"{name} must be a number, got {text!r}") from None
-        if not ((v >= 0 if allow_zero else v > 0) and v < float("inf")):
+        if not ((v >= 0 if allow_zero else v > 0) and math.isfinite(v) and v <= upper):
             raise argparse.ArgumentTypeError(f"{name} must be a finite number {bound}, got {text!r}")
         return v
     return parse
 
 
-def _positive_float(name):
-    return _float_arg(name)
+def _positive_float(name, upper: float = MAX_LENGTH):
+    return _float_arg(name, upper=upper)
 
 
 def _nonneg_float(name):
     return _float_arg(name, allow_zero=True)
+
+
+def _coordinate(name: str):
+    """argparse type: a finite coordinate within ±MAX_LENGTH [m]."""
+    def parse(text):
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name} must be a number, got {text!r}") from None
+        if not (math.isfinite(v) and abs(v) <= MAX_LENGTH):
+            raise argparse.ArgumentTypeError(f"{name} must be a finite coordinate within ±{MAX_LENGTH:g} m, "
+                                             f"got {text!r}")
+        return v
+    return parse
+
+
+def _count(name: str):
+    """argparse type: a whole number >= 1 (``5e6`` accepted)."""
+    def parse(text):
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name} must be a whole number >= 1, got {text!r}") from None
+        if not (math.isfinite(v) and v >= 1 and v == int(v)):
+            raise argparse.ArgumentTypeError(f"{name} must be a whole number >= 1, got {text!r}")
+        return int(v)
+    return parse
 
 
 def _draw(paving, path: Path, title: str, overlay=None):
@@ -77,8 +141,12 @@ def _draw(paving, path: Path, title: str, overlay=None):
     handles += [h for h in ax.get_lines() if not h.get_label().startswith("_")]
     ax.legend(handles=handles, loc="upper right", fontsize=8, framealpha=0.9)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    buf = io.BytesIO()
+    try:
+        fig.savefig(buf, format="png", dpi=110)
+    finally:
+        plt.close(fig)
+    atomic_write_bytes(path, buf.getvalue())  # rendered first: a failing write leaves the old figure intact
 
 
 def _limit_cycle_overlay(field, n_periods: float = 1.0):
@@ -88,11 +156,15 @@ def _limit_cycle_overlay(field, n_periods: float = 1.0):
 
     def overlay(ax):
         y = np.array([0.5 / getattr(field, "scale", 1.0), 0.0])
-        dt = 0.005
-        for _ in range(int(40 / dt)):
-            y = rk4_step(field, y, dt)
+        span = n_periods * float(getattr(field, "period", 7.0))
+        if not (math.isfinite(span) and span > 0):
+            return
+        # a map's field may have any period: at most ~1e5 RK4 steps for the drawn cycle
+        dt = max(0.005, span / 100_000)
+        for _ in range(int(40 / 0.005)):
+            y = rk4_step(field, y, 0.005)
         pts = [y]
-        for _ in range(int(n_periods * getattr(field, "period", 7.0) / dt) + 1):
+        for _ in range(int(span / dt) + 1):
             y = rk4_step(field, y, dt)
             pts.append(y)
         pts = np.array(pts)
@@ -109,6 +181,7 @@ def cmd_demo(args) -> int:
              "External follow set, paper map (Fig. 11 analog)"),
             ("internal_scale1", "internal", False, args.eps_internal,
              "Internal follow set, hitch ≤ 70°, Van der Pol scale 1 (Fig. 12 analog)")]
+    check_writable(out / "results.json")
     for key, prob, hitch, eps, title in jobs:
         kw = _problem(prob, hitch)
         t0 = time.perf_counter()
@@ -119,7 +192,7 @@ def cmd_demo(args) -> int:
               overlay=_limit_cycle_overlay(kw["field"]))
         results[key] = {"seconds": secs, **paving.summary()}
         log.info("%s: %s in %.2f s -> %s", key, paving, secs, out / f"{key}.png")
-    (out / "results.json").write_text(json.dumps(results, indent=2))
+    atomic_write_text(out / "results.json", json.dumps(results, indent=2))
     print(f"follow sets written to {out.resolve()} (results.json, *.png, *.npz)")
     return 0
 
@@ -162,10 +235,11 @@ def _map_problem(args) -> tuple[dict, str]:
 
 def cmd_pave(args) -> int:
     from .sivia import follow_set
+    out = Path(args.out)
+    for path in (out.with_suffix(".npz"), out.with_suffix(".png")):
+        check_writable(path)  # before the computation, not after it
     kw, name = _map_problem(args)
     paving = follow_set(eps=args.eps, progress=args.progress, **kw)
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
     npz = paving.save(out.with_suffix(".npz"))
     _draw(paving, out.with_suffix(".png"), f"{name}, eps = {args.eps}",
           overlay=_limit_cycle_overlay(kw["field"]) if hasattr(kw["field"], "period") else None)
@@ -180,12 +254,18 @@ def cmd_validate(args) -> int:
     from .validated import validate_trajectory
     kw, name = _map_problem(args)
     y0 = np.array(args.y0, dtype=float)
+    if np.max(np.abs(y0)) + args.half_width > MAX_LENGTH:
+        raise ValueError(f"--y0 {args.y0[0]:g} {args.y0[1]:g} with --half-width {args.half_width:g}: the start box "
+                         f"reaches beyond ±{MAX_LENGTH:g} m")
     box = np.stack([y0 - args.half_width, y0 + args.half_width], axis=1)
     res = validate_trajectory(kw["field"], box, args.t_end, kw["robot"], kw["constraints"])
     report = {"map": name, "y0": args.y0, "half_width": args.half_width, "t_end": args.t_end,
               "status": res.status.value, "first_violation_time": res.first_violation_time,
               "first_unknown_time": res.first_unknown_time, "tube_boxes": int(len(res.tube.boxes)),
-              "final_width": res.tube.final_width, "seconds": res.tube.seconds}
+              "final_width": res.tube.final_width, "seconds": res.tube.seconds,
+              "t_reached": res.t_reached, "blowup": res.blowup}
+    if res.blowup and res.status.value == "UNKNOWN":
+        log.warning("validate: the tube blew up (%s): UNKNOWN from t = %.6g s on", res.blowup, res.t_reached)
     print(json.dumps(report, indent=2))
     return {"VALIDATED": 0, "VIOLATED": 3, "UNKNOWN": 4}[res.status.value]
 
@@ -215,6 +295,7 @@ def cmd_paper(args) -> int:
 def cmd_certify(args) -> int:
     from .certificate import certify
     from .mapspec import load_map
+    check_writable(args.output)  # before the computation, not after it
     spec = load_map(args.map)
     cert = certify(spec, eps=args.eps, cell_size=args.cell_size, progress=args.progress)
     out = cert.save(args.output)
@@ -239,8 +320,8 @@ def cmd_verify(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="followset", description=__doc__,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = _Parser(prog="followset", description=__doc__, epilog=EPILOG,
+                 formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("-v", "--verbose", action="store_true", help="log at INFO level")
     sub = ap.add_subparsers(dest="command", required=True)
 
@@ -266,26 +347,37 @@ def build_parser() -> argparse.ArgumentParser:
         sp_.add_argument("--no-workspace", action="store_true", help="drop the workspace bound")
         sp_.add_argument("--no-hitch", action="store_true", help="drop the map's hitch bound")
 
-    p = sub.add_parser("pave", help="compute one follow set, save it (.npz) and draw it (.png)")
+    def budget_options(sp_):
+        sp_.add_argument("--max-boxes", type=_count("--max-boxes"), default=DEFAULT_MAX_BOXES,
+                         help=f"most boxes a paving (or a tube, a viable set's cells) may use "
+                              f"(default {DEFAULT_MAX_BOXES:g}); reached: exit {EXIT_BUDGET}")
+        sp_.add_argument("--time-limit", type=_positive_float("--time-limit", upper=math.inf), default=None,
+                         metavar="SECONDS", help=f"wall-clock limit (default none); reached: exit {EXIT_BUDGET}")
+
+    p = sub.add_parser("pave", help="compute one follow set, save it (.npz) and draw it (.png)", epilog=EPILOG)
     map_options(p)
+    budget_options(p)
     p.add_argument("--eps", type=_positive_float("--eps"), default=0.05, help="SIVIA precision [m]")
     p.add_argument("--out", default="out/paving", help="output path without suffix")
     p.add_argument("--progress", action="store_true", default=None, help="show a progress bar")
     p.set_defaults(func=cmd_pave)
 
     v = sub.add_parser("validate", help="validate the Ψ-flow from a point (or small box) on a map; "
-                                        "exit 0 VALIDATED, 3 VIOLATED, 4 UNKNOWN")
+                                        "exit 0 VALIDATED, 3 VIOLATED, 4 UNKNOWN", epilog=EPILOG)
     map_options(v)
-    v.add_argument("--y0", type=float, nargs=2, required=True, metavar=("Y1", "Y2"),
-                   help="start of the trailer centre [m]")
+    budget_options(v)
+    v.add_argument("--y0", type=_coordinate("--y0"), nargs=2, required=True, metavar=("Y1", "Y2"),
+                   help="start of the trailer centre [m] (outside the map's workspace: VIOLATED)")
     v.add_argument("--half-width", type=_nonneg_float("--half-width"), default=0.0,
                    help="half-width of the start box [m] (default 0: a point)")
-    v.add_argument("--t-end", type=_positive_float("--t-end"), required=True, help="horizon [s]")
+    v.add_argument("--t-end", type=_positive_float("--t-end", upper=MAX_T_END), required=True,
+                   help=f"horizon [s] (at most {MAX_T_END:g})")
     v.set_defaults(func=cmd_validate)
 
     c = sub.add_parser("certify", help="build a map's safety certificate (follow set, viable set, "
-                                       "validated limit cycle)")
+                                       "validated limit cycle)", epilog=EPILOG)
     c.add_argument("map", help="map: built-in name or JSON file")
+    budget_options(c)
     c.add_argument("-o", "--output", required=True, help="certificate file to write (.cert)")
     c.add_argument("--eps", type=_positive_float("--eps"), default=0.1, help="SIVIA precision [m] (0.1)")
     c.add_argument("--cell-size", type=_positive_float("--cell-size"), default=0.5,
@@ -319,18 +411,35 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    """Run the CLI; returns the exit code (see the module docstring). Never a traceback on stderr
+    without -v: every failure is one line ``followset <command>: error: <message>``."""
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(levelname)s %(name)s: %(message)s")
     from .certificate import CertificateError
+    from .validated import TubeBlowUp
+    prog = f"followset {args.command}"
+
+    def fail(message, code: int) -> int:
+        print(f"{prog}: error: {_one_line(message)}", file=sys.stderr)
+        return code
+
     try:
-        return args.func(args)
-    except CertificateError as exc:
-        print(f"followset: error: {exc}", file=sys.stderr)
-        return exc.code
-    except ValueError as exc:
-        print(f"followset: error: {exc}", file=sys.stderr)
-        return 1
+        # the budget is a context: follow_set, viable_set and the integrator honour it wherever they run
+        with work_budget(max_boxes=getattr(args, "max_boxes", None), seconds=getattr(args, "time_limit", None)):
+            return args.func(args)
+    except KeyboardInterrupt:
+        return fail("interrupted", EXIT_INTERRUPTED)
+    except BudgetExceeded as exc:
+        return fail(exc, EXIT_BUDGET)
+    except CertificateError as exc:        # a ValueError carrying its own exit code (3, 4, 5)
+        return fail(exc, exc.code)
+    except (ValueError, OSError, TubeBlowUp) as exc:  # incl. MapSpecError, FormulaError, AtomicWriteError
+        return fail(exc, 1)
+    except Exception as exc:  # noqa: BLE001 - the CLI's last line of defence: one line, not a traceback
+        if args.verbose:
+            log.exception("%s: unexpected error", prog)
+        return fail(f"unexpected {type(exc).__name__}: {exc} (run with -v for the traceback)", 1)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -18,12 +18,13 @@ import dataclasses
 import math
 from enum import IntEnum
 from fractions import Fraction
-from typing import Iterable
+from typing import Any, Iterable, Mapping
 
 import mpmath
 import numpy as np
 
 from . import interval as ia
+from . import jsoncheck
 from .enclosure import BoxEnclosure, Part
 from .interval.rounding import down, up
 
@@ -146,8 +147,22 @@ def validate_polygon(vertices, name: str = "polygon") -> np.ndarray:
         if P[i] == P[(i + 1) % n]:
             raise ValueError(f"{name}: repeated vertex {v[i].tolist()} at index {i}")
     area2 = sum(P[i][0] * P[(i + 1) % n][1] - P[(i + 1) % n][0] * P[i][1] for i in range(n))
+    problem = _self_intersection(P)
+    # a symmetric bow-tie has zero net area but crossing edges: name the crossing, the cause;
+    # zero area without a crossing (collinear vertices) is reported as such
+    if problem is not None and (area2 != 0 or problem[0] == "cross"):
+        kind, a, b = problem
+        raise ValueError(f"{name}: self-intersecting (edges {a} and {b} {kind})")
     if area2 == 0:
         raise ValueError(f"{name}: zero area")
+    if area2 < 0:
+        v = v[::-1].copy()
+    return v
+
+
+def _self_intersection(P) -> tuple[str, int, int] | None:
+    """The first pair of edges (in index order) that cross or fold back: ("cross" | "fold back", a, b)."""
+    n = len(P)
     for i in range(n):
         for j in range(i + 1, n):
             if j == i + 1 or (i == 0 and j == n - 1):
@@ -155,13 +170,11 @@ def validate_polygon(vertices, name: str = "polygon") -> np.ndarray:
                 a, b = (i, j) if j == i + 1 else (j, i)
                 p, q, r = P[a], P[(a + 1) % n], P[(b + 1) % n]
                 if _orient(p, q, r) == 0 and ((q[0] - p[0]) * (r[0] - q[0]) + (q[1] - p[1]) * (r[1] - q[1])) < 0:
-                    raise ValueError(f"{name}: self-intersecting (edges {a} and {b} fold back)")
+                    return "fold back", a, b
                 continue
             if _segments_intersect(P[i], P[(i + 1) % n], P[j], P[(j + 1) % n]):
-                raise ValueError(f"{name}: self-intersecting (edges {i} and {j} cross)")
-    if area2 < 0:
-        v = v[::-1].copy()
-    return v
+                return "cross", i, j
+    return None
 
 
 def _is_convex(P) -> bool:
@@ -401,14 +414,40 @@ def _check_box(box, name: str) -> np.ndarray:
 _TYPES = {"HitchAngle": HitchAngle, "Obstacles": Obstacles, "Workspace": Workspace}
 
 
-def constraint_from_dict(d) -> Constraint:
-    if not isinstance(d, dict) or "type" not in d:
-        raise ValueError(f"constraint: expected a mapping with a 'type' key, got {d!r}")
-    cls = _TYPES.get(d["type"])
-    if cls is None:
-        raise ValueError(f"constraint: unknown type {d['type']!r}; known: {sorted(_TYPES)}")
-    kw = {k: v for k, v in d.items() if k != "type"}
-    try:
-        return cls(**kw)
-    except TypeError as exc:
-        raise ValueError(f"constraint {d['type']}: {exc}") from exc
+#: keys of each type's dict (besides "type")
+_KEYS = {"HitchAngle": ("max_deg",), "Obstacles": ("polygons",), "Workspace": ("bounds",)}
+
+
+def constraint_from_dict(d: Mapping[str, Any]) -> Constraint:
+    """Inverse of :meth:`Constraint.to_dict` for untrusted input (a certificate manifest).
+
+    Numbers must be reals (not bools or strings), finite and within
+    ±:data:`~followset.jsoncheck.MAX_COORD`; polygon and vertex counts are bounded
+    (:mod:`followset.jsoncheck`). Errors are ``ValueError`` naming the type, the
+    key and the bad value.
+    """
+    if not isinstance(d, Mapping) or "type" not in d:
+        raise ValueError(f"constraint: expected a mapping with a 'type' key, got {jsoncheck.brief(d)}")
+    kind = d["type"]
+    if not isinstance(kind, str) or kind not in _TYPES:
+        raise ValueError(f"constraint: unknown type {jsoncheck.brief(kind)}; known: {sorted(_TYPES)}")
+    where = f"constraint {kind}"
+    jsoncheck.check_keys({k: v for k, v in d.items() if k != "type"}, where, _KEYS[kind])
+    if kind == "HitchAngle":
+        return HitchAngle(jsoncheck.number(d.get("max_deg", 70.0), f"{where}: max_deg", lo=0.0, hi=90.0,
+                                           lo_open=True, hi_open=True, unit="deg"))
+    if kind == "Workspace":
+        if "bounds" not in d:
+            return Workspace()
+        return Workspace(tuple(map(tuple, jsoncheck.numbers_array(d["bounds"], (2, 2), f"{where}: bounds").tolist())))
+    polys = jsoncheck.bounded_list(d.get("polygons", []), f"{where}: polygons", jsoncheck.MAX_POLYGONS,
+                                   what="polygons")
+    out, total = [], 0
+    for i, p in enumerate(polys):
+        verts = jsoncheck.bounded_list(p, f"{where}: polygons[{i}]", jsoncheck.MAX_POLYGON_VERTICES,
+                                       what="vertices")
+        total += len(verts)
+        if total > jsoncheck.MAX_TOTAL_VERTICES:
+            raise ValueError(f"{where}: polygons: more than {jsoncheck.MAX_TOTAL_VERTICES} vertices in all")
+        out.append(jsoncheck.numbers_array(verts, (len(verts), 2), f"{where}: polygons[{i}]"))
+    return Obstacles(tuple(out))

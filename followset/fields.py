@@ -25,9 +25,10 @@ import numpy as np
 import sympy as sp
 
 from . import interval as ia
-from .symbolic import compile_float, compile_interval
+from .formula import MAX_DIGITS, FormulaError, parse_formula
+from .symbolic import SUPPORTED_FUNCTIONS, compile_float, compile_interval
 
-__all__ = ["VectorField", "VanDerPol", "Loiter", "SympyField", "Y1", "Y2", "field_from_dict"]
+__all__ = ["VectorField", "VanDerPol", "Loiter", "SympyField", "Y1", "Y2", "field_from_dict", "param_symbols"]
 
 Y1, Y2 = sp.symbols("y1 y2", real=True)
 
@@ -65,7 +66,7 @@ class VectorField:
 
     @property
     def symbols(self) -> tuple[sp.Symbol, ...]:
-        return (Y1, Y2, *_param_symbols(self._param_names))
+        return (Y1, Y2, *param_symbols(self._param_names))
 
     @property
     def expressions(self) -> "_Derivations":
@@ -78,9 +79,9 @@ class VectorField:
         e = self.expressions["psi"]
         if not substitute:
             return tuple(e)
-        subs = {s: sp.Rational(v) for s, v in zip(_param_symbols(self._param_names),
+        subs = {s: sp.Rational(v) for s, v in zip(param_symbols(self._param_names),
                                                   self._param_values)}
-        return tuple(sp.sympify(x).subs(subs) for x in e)
+        return tuple(sp.sympify(x, strict=True).subs(subs) for x in e)   # strict: never parses text
 
     # -- float evaluation ------------------------------------------------------
     def _eval_float(self, name: str, y) -> np.ndarray:
@@ -133,7 +134,7 @@ class VectorField:
         if t is None:
             d = _derive(self)
             exprs = [e for n in names for e in d[n]]
-            consts = dict(zip(_param_symbols(self._param_names), self._param_values))
+            consts = dict(zip(param_symbols(self._param_names), self._param_values))
             t = _COMPILED[key] = compile_tape(exprs, (Y1, Y2), consts)
         return t
 
@@ -177,8 +178,12 @@ class VectorField:
 
 
 @functools.lru_cache(maxsize=None)
-def _param_symbols(names: tuple[str, ...]) -> tuple[sp.Symbol, ...]:
+def param_symbols(names: tuple[str, ...]) -> tuple[sp.Symbol, ...]:
+    """The sympy symbols (``p_<name>``, real) standing for a field's parameters ``names`` in its derivations."""
     return tuple(sp.Symbol(f"p_{n}", real=True) for n in names)
+
+
+_param_symbols = param_symbols   # the old private name, still imported by followset.validated
 
 
 _DERIVED: dict = {}
@@ -198,7 +203,7 @@ class _Derivations:
     """Symbolic quantities of one field, derived on first use and cached."""
 
     def __init__(self, field: VectorField):
-        psyms = _param_symbols(field._param_names)
+        psyms = param_symbols(field._param_names)
         p1, p2 = field._symbolic(dict(zip(field._param_names, psyms)))
         self._psi = sp.Matrix([p1, p2])
         self._y = sp.Matrix([Y1, Y2])
@@ -268,10 +273,33 @@ def _compiled(field: VectorField, name: str, backend: str) -> Callable:
 
 
 def _check_finite(owner: str, **values):
+    """Each value must be a finite real number; errors name the parameter (hostile files: no traceback)."""
     for name, v in values.items():
-        arr = np.asarray(v, dtype=float)
-        if not np.all(np.isfinite(arr)):
+        try:   # text is refused, not converted: a number in a file is a JSON number
+            arr = None if isinstance(v, (str, bytes)) else np.asarray(v, dtype=float)
+        except (TypeError, ValueError):
+            arr = None
+        if arr is None or arr.ndim != 0:
+            raise ValueError(f"{owner}: parameter {name!r} must be a number, got {_short(v)}")
+        if not np.isfinite(arr):
             raise ValueError(f"{owner}: parameter {name!r} must be finite, got {v!r}")
+
+
+def _center(owner: str, v) -> tuple[float, float]:
+    """``center`` as 2 finite floats; errors name the parameter."""
+    try:
+        arr = None if isinstance(v, (str, bytes)) else np.asarray(v, dtype=float)
+    except (TypeError, ValueError):
+        arr = None
+    if arr is None or arr.shape != (2,) or not np.all(np.isfinite(arr)):
+        raise ValueError(f"{owner}: parameter 'center' must be 2 finite coordinates, got {_short(v)}")
+    return float(arr[0]), float(arr[1])
+
+
+def _short(v, n: int = 80) -> str:
+    """repr of a value for an error message, cut to ``n`` characters (values may come from hostile files)."""
+    r = repr(v)
+    return r if len(r) <= n else r[:n] + "..."
 
 
 @dataclasses.dataclass(frozen=True)
@@ -292,11 +320,8 @@ class VanDerPol(VectorField):
     _param_names = ("mu", "scale", "cx", "cy", "speed")
 
     def __post_init__(self):
-        object.__setattr__(self, "center", tuple(float(c) for c in self.center))
-        _check_finite("VanDerPol", mu=self.mu, scale=self.scale, center=self.center,
-                      speed=self.speed)
-        if len(self.center) != 2:
-            raise ValueError(f"VanDerPol: parameter 'center' must have 2 coordinates, got {self.center}")
+        object.__setattr__(self, "center", _center("VanDerPol", self.center))
+        _check_finite("VanDerPol", mu=self.mu, scale=self.scale, speed=self.speed)
         if self.mu <= 0:
             raise ValueError(f"VanDerPol: parameter 'mu' must be > 0, got {self.mu}")
         if self.scale <= 0:
@@ -345,11 +370,8 @@ class Loiter(VectorField):
     _param_names = ("cx", "cy", "radius", "speed", "gain", "turn")
 
     def __post_init__(self):
-        object.__setattr__(self, "center", tuple(float(c) for c in self.center))
-        _check_finite("Loiter", center=self.center, radius=self.radius, speed=self.speed,
-                      gain=self.gain)
-        if len(self.center) != 2:
-            raise ValueError(f"Loiter: parameter 'center' must have 2 coordinates, got {self.center}")
+        object.__setattr__(self, "center", _center("Loiter", self.center))
+        _check_finite("Loiter", radius=self.radius, speed=self.speed, gain=self.gain)
         for name in ("radius", "speed", "gain"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"Loiter: parameter {name!r} must be > 0, got {getattr(self, name)}")
@@ -376,10 +398,14 @@ class Loiter(VectorField):
 
 @dataclasses.dataclass(frozen=True)
 class SympyField(VectorField):
-    """A user field from two sympy expressions (or strings) in ``y1``, ``y2``.
+    """A user field from two formulas in ``y1``, ``y2``.
 
-    ``SympyField("y2", "-(y1**2 - 1)*y2 - y1")``. Strings are parsed with exact
-    rationals (``0.01`` is 1/100). ``speed`` scales time.
+    ``SympyField("y2", "-(y1**2 - 1)*y2 - y1")``. Strings are read by
+    :func:`followset.formula.parse_formula` (never evaluated; exact rationals:
+    ``0.01`` is 1/100; errors are :class:`~followset.formula.FormulaError`, a
+    ``ValueError``). Python code may also pass sympy expressions (or numbers): they
+    are stored as their text, which must itself be a valid formula. ``speed``
+    scales time.
     """
 
     psi1: str = "y2"
@@ -390,29 +416,58 @@ class SympyField(VectorField):
 
     def __post_init__(self):
         for name in ("psi1", "psi2"):
-            v = getattr(self, name)
-            expr = sp.sympify(v, rational=True, locals={"y1": Y1, "y2": Y2}) if isinstance(v, str) \
-                else sp.sympify(v).subs({sp.Symbol("y1"): Y1, sp.Symbol("y2"): Y2})
-            free = expr.free_symbols - {Y1, Y2}
-            if free:
-                raise ValueError(f"SympyField: parameter {name!r} has unknown symbols "
-                                 f"{sorted(map(str, free))}; only y1, y2 are allowed")
-            object.__setattr__(self, name, str(expr))
+            # stored as text that parse_formula reads back to the same tree (to_dict, manifests)
+            object.__setattr__(self, name, str(_formula(name, getattr(self, name))))
         _check_finite("SympyField", speed=self.speed)
         if self.speed <= 0:
             raise ValueError(f"SympyField: parameter 'speed' must be > 0, got {self.speed}")
-        # compile now so unsupported functions are reported at construction
-        _derive(self)
+        # compile now so unsupported functions are reported at construction; the derivatives every
+        # consumer needs (the controller's JΨ, HΨ) must compile too: Abs(y1) has sign(y1) there
+        d = _derive(self)
         _compiled(self, "psi", "interval")
+        bad = {type(f).__name__ for e in (*d["jacobian"], *d["hessian"]) for f in e.atoms(sp.Function)}
+        bad -= set(SUPPORTED_FUNCTIONS)
+        if bad:
+            raise FormulaError(f"SympyField: the derivatives of ({_short(self.psi1)}, {_short(self.psi2)}) use "
+                               f"{', '.join(sorted(bad))}, which cannot be compiled; supported functions: "
+                               f"{', '.join(SUPPORTED_FUNCTIONS)}")
 
     def _structure_key(self):
         return (self.psi1, self.psi2)
 
     def _symbolic(self, p):
-        loc = {"y1": Y1, "y2": Y2}
-        e1 = sp.sympify(self.psi1, rational=True, locals=loc)
-        e2 = sp.sympify(self.psi2, rational=True, locals=loc)
+        e1 = parse_formula(self.psi1, _FORMULA_SYMBOLS, where="SympyField: psi1")
+        e2 = parse_formula(self.psi2, _FORMULA_SYMBOLS, where="SympyField: psi2")
         return p["speed"] * e1, p["speed"] * e2
+
+
+_FORMULA_SYMBOLS = {"y1": Y1, "y2": Y2}
+
+
+def _formula(name: str, v) -> sp.Expr:
+    """SympyField's parameter ``name`` as a sympy expression in Y1, Y2.
+
+    Text (from a file or a flag) goes through the parser only. A sympy expression
+    built by Python code is printed and parsed back, which checks its symbols and
+    functions the same way and guarantees its stored text is readable.
+    """
+    where = f"SympyField: parameter {name!r}"
+    if isinstance(v, sp.Expr):
+        free = sorted(str(s) for s in v.free_symbols if str(s) not in _FORMULA_SYMBOLS)
+        if free:
+            raise FormulaError(f"{where} has unknown symbols {free}; only y1, y2 are allowed")
+        v = str(v)
+    elif isinstance(v, (int, np.integer)) and not isinstance(v, bool):
+        if abs(int(v)) >= 10**MAX_DIGITS:       # (str() of a huge int raises, and the parser refuses it)
+            raise FormulaError(f"{where}: number with more than {MAX_DIGITS} digits")
+        v = str(int(v))
+    elif isinstance(v, (float, np.floating)):
+        v = repr(float(v))                      # 'inf' and 'nan' are then refused by the parser
+    elif not isinstance(v, str):
+        # anything else (dict, list, None, ...) is refused: sympify would have converted containers
+        # element by element, evaluating strings inside them
+        raise FormulaError(f"{where} must be a formula string, got {type(v).__name__}")
+    return parse_formula(v, _FORMULA_SYMBOLS, where=where)
 
 
 _FIELD_TYPES = {"VanDerPol": VanDerPol, "Loiter": Loiter, "SympyField": SympyField}
@@ -421,16 +476,17 @@ _FIELD_TYPES = {"VanDerPol": VanDerPol, "Loiter": Loiter, "SympyField": SympyFie
 def field_from_dict(d: Mapping) -> VectorField:
     """Inverse of :meth:`VectorField.to_dict`; errors name the bad key."""
     if not isinstance(d, Mapping) or "type" not in d:
-        raise ValueError(f"field: expected a mapping with a 'type' key, got {d!r}")
+        raise ValueError(f"field: expected a mapping with a 'type' key, got {_short(d)}")
     kind = d["type"]
-    cls = _FIELD_TYPES.get(kind)
+    cls = _FIELD_TYPES.get(kind) if isinstance(kind, str) else None
     if cls is None:
-        raise ValueError(f"field: unknown type {kind!r}; known: {sorted(_FIELD_TYPES)}")
+        raise ValueError(f"field: unknown type {_short(kind)}; known: {sorted(_FIELD_TYPES)}")
     names = {f.name for f in dataclasses.fields(cls)}
     kwargs = {k: v for k, v in d.items() if k != "type"}
     unknown = set(kwargs) - names
     if unknown:
-        raise ValueError(f"field {kind}: unknown parameter(s) {sorted(unknown)}; known: {sorted(names)}")
+        raise ValueError(f"field {kind}: unknown parameter(s) {sorted(map(str, unknown))}; "
+                         f"known: {sorted(names)}")
     for k, v in kwargs.items():
         if isinstance(v, list):
             kwargs[k] = tuple(v)

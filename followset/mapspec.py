@@ -28,6 +28,22 @@ JSON schema (all lengths in metres, angles in degrees)::
 Every error is a :class:`MapSpecError` (a ``ValueError``) naming the source and
 the offending field, e.g. ``map 'my.json': obstacles[2]: self-intersecting``.
 
+Map files are untrusted (they are downloaded and shared): nothing in one is
+evaluated as code, and the loader refuses, with such an error,
+
+* numbers that are not JSON numbers (``true``, ``"1"``) or not finite, and every
+  coordinate, size and radius beyond ±:data:`~followset.jsoncheck.MAX_COORD` = 1e6 m;
+  booleans where a boolean is expected (``clockwise``) must be ``true``/``false``;
+* more than :data:`MAX_GOALS` goals, :data:`~followset.jsoncheck.MAX_POLYGONS`
+  obstacles, :data:`~followset.jsoncheck.MAX_POLYGON_VERTICES` vertices per
+  obstacle or :data:`~followset.jsoncheck.MAX_TOTAL_VERTICES` in all (the polygon
+  checks are exact and quadratic: the counts bound memory and time);
+* files over :data:`MAX_FILE_BYTES` (10 MiB), not UTF-8, empty, not a JSON
+  object, or nested deeper than :data:`~followset.jsoncheck.MAX_DEPTH` levels;
+* names over :data:`MAX_NAME_CHARS` characters, descriptions over
+  :data:`MAX_DESCRIPTION_CHARS`, ``SympyField`` formulas over :data:`MAX_FORMULA_CHARS`,
+  start speeds over :data:`MAX_START_SPEED`, start headings beyond ±:data:`MAX_HEADING_DEG`.
+
 Built-in maps live in ``followset/data/maps/*.json`` (``paper``, ``harbor``);
 :func:`generate_islands` makes seeded procedural island maps, also reachable
 by name as ``"islands"`` or ``"islands:<seed>"``.
@@ -46,12 +62,16 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from . import jsoncheck
+from .atomic import atomic_write_text
 from .constraints import HitchAngle, Obstacles, Workspace, convex_pieces, validate_polygon
 from .fields import VectorField, field_from_dict
+from .jsoncheck import MAX_COORD, MAX_POLYGON_VERTICES, MAX_POLYGONS, MAX_TOTAL_VERTICES, brief
 from .robot import TankTrailer
 
-__all__ = ["MapSpec", "MapSpecError", "GoalRegion", "StartRegion", "load_map", "builtin_map_names",
-           "generate_islands", "SCHEMA", "MAPS_DIR"]
+__all__ = ["MapSpec", "MapSpecError", "GoalRegion", "StartRegion", "load_map", "read_json", "builtin_map_names",
+           "generate_islands", "SCHEMA", "MAPS_DIR", "MAX_FILE_BYTES", "MAX_GOALS", "MAX_NAME_CHARS",
+           "MAX_DESCRIPTION_CHARS", "MAX_START_SPEED", "MAX_HEADING_DEG", "MAX_FORMULA_CHARS"]
 
 logger = logging.getLogger(__name__)
 
@@ -61,43 +81,51 @@ _TOP_KEYS = {"schema", "name", "description", "workspace", "obstacles", "hitch_b
              "start", "goals", "field"}
 _REQUIRED = ("name", "workspace", "obstacles", "start", "goals", "field")
 
+MAX_FILE_BYTES = 10 * 2**20     # [bytes] largest map file read
+MAX_GOALS = 64                  # [-] goal discs of one map
+MAX_NAME_CHARS = 200            # [-] map, obstacle and goal names
+MAX_DESCRIPTION_CHARS = 20_000  # [-]
+MAX_START_SPEED = 100.0         # [m/s] start.speed
+MAX_HEADING_DEG = 720.0         # [deg] |start.heading_deg| (two turns either way)
+
+#: how each field parameter a map may give is checked before :func:`~followset.fields.field_from_dict`
+#: (number: finite, within ±MAX_COORD; the field classes check signs and ranges)
+_FIELD_PARAMS = {"mu": "number", "scale": "number", "radius": "number", "speed": "number", "gain": "number",
+                 "center": "point", "clockwise": "flag", "psi1": "formula", "psi2": "formula"}
+MAX_FORMULA_CHARS = 2000        # [-] SympyField expressions (parsed by followset.fields)
+
 
 class MapSpecError(ValueError):
     """A map file or dict is invalid; the message names the source and the field."""
 
 
-def _err(source: str, field: str, msg: str) -> MapSpecError:
-    return MapSpecError(f"map {source!r}: {field}: {msg}")
-
-
-def _floats(v, shape, source, field) -> np.ndarray:
-    try:
-        a = np.asarray(v, dtype=float)
-    except (TypeError, ValueError):
-        raise _err(source, field, f"expected numbers of shape {shape}, got {v!r}") from None
-    if a.shape != shape:
-        raise _err(source, field, f"expected shape {shape}, got {a.shape}: {v!r}")
-    if not np.all(np.isfinite(a)):
-        raise _err(source, field, f"must be finite, got {a.tolist()}")
-    return a
-
-
-def _box(v, source, field) -> tuple[tuple[float, float], tuple[float, float]]:
-    b = _floats(v, (2, 2), source, field)
+def _box(v, field) -> tuple[tuple[float, float], tuple[float, float]]:
+    b = jsoncheck.numbers_array(v, (2, 2), field)
     if np.any(b[:, 0] >= b[:, 1]):
-        raise _err(source, field, f"empty or inverted box (need lo < hi), got {b.tolist()}")
+        raise ValueError(f"{field}: empty or inverted box (need lo < hi), got {b.tolist()}")
     return (tuple(map(float, b[0])), tuple(map(float, b[1])))
 
 
-def _keys(d, allowed, required, source, field):
+def _check_field_params(d) -> None:
+    """Type-check the parameters of a ``field`` object (its type and classes are field_from_dict's)."""
     if not isinstance(d, Mapping):
-        raise _err(source, field, f"expected an object, got {type(d).__name__}: {d!r}")
-    unknown = set(d) - set(allowed)
-    if unknown:
-        raise _err(source, field, f"unknown key(s) {sorted(unknown)}; known: {sorted(allowed)}")
-    for k in required:
-        if k not in d:
-            raise _err(source, f"{field}.{k}" if field else k, "missing required field")
+        raise ValueError(f"field: expected an object with a 'type' key, got {type(d).__name__}: {brief(d)}")
+    if "type" not in d:
+        raise ValueError("field.type: missing required field")
+    jsoncheck.text(d["type"], "field.type", MAX_NAME_CHARS)
+    for k, v in d.items():
+        if not isinstance(k, str):   # unknown names are field_from_dict's to report, per field type
+            raise ValueError(f"field: parameter names must be strings, got {brief(k)}")
+        kind = _FIELD_PARAMS.get(k)
+        where = f"field.{k}"
+        if kind == "number":
+            jsoncheck.number(v, where)
+        elif kind == "point":
+            jsoncheck.numbers_array(v, (2,), where)
+        elif kind == "flag":
+            jsoncheck.flag(v, where)
+        elif kind == "formula":
+            jsoncheck.text(v, where, MAX_FORMULA_CHARS)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -214,7 +242,7 @@ class MapSpec:
     def to_json(self, path: str | os.PathLike | None = None) -> str:
         text = json.dumps(self.to_dict(), indent=2)
         if path is not None:
-            Path(path).write_text(text + "\n")
+            atomic_write_text(path, text + "\n")
         return text
 
     def content_hash(self) -> str:
@@ -239,84 +267,89 @@ class MapSpec:
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any], source: str = "<dict>") -> "MapSpec":
-        """Validate ``d`` against the schema; errors name ``source`` and the field."""
-        _keys(d, _TOP_KEYS, _REQUIRED, source, "")
+        """Validate ``d`` against the schema; errors (:class:`MapSpecError`) name ``source`` and the field."""
+        try:
+            return cls._parse(d)
+        except MapSpecError:
+            raise
+        except ValueError as exc:
+            raise MapSpecError(f"map {source!r}: {exc}") from None
+
+    @classmethod
+    def _parse(cls, d) -> "MapSpec":
+        # every error is a ValueError "<field path>: <problem>"; from_dict prefixes the source
+        jsoncheck.check_depth(d, "")
+        jsoncheck.check_keys(d, "", _TOP_KEYS, _REQUIRED)
         if "schema" in d and d["schema"] != SCHEMA:
-            raise _err(source, "schema", f"expected {SCHEMA!r}, got {d['schema']!r}")
-        name = d["name"]
-        if not isinstance(name, str) or not name:
-            raise _err(source, "name", f"must be a non-empty string, got {name!r}")
-        workspace = _box(d["workspace"], source, "workspace")
+            raise ValueError(f"schema: expected {SCHEMA!r}, got {brief(d['schema'])}")
+        name = jsoncheck.text(d["name"], "name", MAX_NAME_CHARS, non_empty=True)
+        workspace = _box(d["workspace"], "workspace")
         (wx0, wx1), (wy0, wy1) = workspace
 
-        robot_d = d.get("robot", {})
-        try:
-            robot = TankTrailer.from_dict(robot_d) if robot_d else TankTrailer()
-        except (TypeError, ValueError) as exc:
-            raise _err(source, "robot", str(exc)) from None
+        robot = TankTrailer.from_dict(d["robot"], "robot") if "robot" in d else TankTrailer()
 
-        hb = d.get("hitch_bound_deg", 70.0)
-        if isinstance(hb, bool) or not isinstance(hb, (int, float)) or not (0.0 < hb < 90.0):
-            raise _err(source, "hitch_bound_deg", f"must be a number in (0, 90), got {hb!r}")
+        hb = jsoncheck.number(d.get("hitch_bound_deg", 70.0), "hitch_bound_deg", lo=0.0, hi=90.0,
+                              lo_open=True, hi_open=True, unit="deg")
 
-        raw_obs = d["obstacles"]
-        if not isinstance(raw_obs, list):
-            raise _err(source, "obstacles", f"expected a list of polygons, got {type(raw_obs).__name__}")
-        polys, names = [], []
+        raw_obs = jsoncheck.bounded_list(d["obstacles"], "obstacles", MAX_POLYGONS, what="polygons")
+        polys, names, total = [], [], 0
         for i, o in enumerate(raw_obs):
             f = f"obstacles[{i}]"
             if isinstance(o, Mapping):
-                _keys(o, {"name", "vertices"}, ("vertices",), source, f)
-                verts, oname = o["vertices"], str(o.get("name", ""))
+                jsoncheck.check_keys(o, f, {"name", "vertices"}, ("vertices",))
+                verts, vf = o["vertices"], f + ".vertices"
+                oname = jsoncheck.text(o.get("name", ""), f + ".name", MAX_NAME_CHARS)
             else:
-                verts, oname = o, ""
-            try:
-                p = validate_polygon(verts, name=f)
-            except ValueError as exc:
-                raise MapSpecError(f"map {source!r}: {exc}") from None
+                verts, vf, oname = o, f, ""
+            verts = jsoncheck.bounded_list(verts, vf, MAX_POLYGON_VERTICES, what="vertices [x, y]")
+            total += len(verts)
+            if total > MAX_TOTAL_VERTICES:
+                raise ValueError(f"{f}: the obstacles have more than {MAX_TOTAL_VERTICES} vertices in all")
+            p = validate_polygon(jsoncheck.numbers_array(verts, (len(verts), 2), vf), name=f)
             if p[:, 0].min() < wx0 or p[:, 0].max() > wx1 or p[:, 1].min() < wy0 or p[:, 1].max() > wy1:
-                raise _err(source, f, "polygon leaves the workspace")
+                raise ValueError(f"{f}: polygon leaves the workspace")
             polys.append(p)
             names.append(oname)
 
-        st = d["start"]
-        _keys(st, {"box", "heading_deg", "speed"}, ("box",), source, "start")
-        sbox = _box(st["box"], source, "start.box")
+        st = jsoncheck.check_keys(d["start"], "start", {"box", "heading_deg", "speed"}, ("box",))
+        sbox = _box(st["box"], "start.box")
         if sbox[0][0] < wx0 or sbox[0][1] > wx1 or sbox[1][0] < wy0 or sbox[1][1] > wy1:
-            raise _err(source, "start.box", f"must lie inside the workspace {workspace}, got {sbox}")
-        hd = _floats(st.get("heading_deg", [0.0, 0.0]), (2,), source, "start.heading_deg")
+            raise ValueError(f"start.box: must lie inside the workspace {workspace}, got {sbox}")
+        hd = jsoncheck.numbers_array(st.get("heading_deg", [0.0, 0.0]), (2,), "start.heading_deg",
+                                     bound=MAX_HEADING_DEG)
         if hd[0] > hd[1]:
-            raise _err(source, "start.heading_deg", f"need lo <= hi, got {hd.tolist()}")
-        sp = st.get("speed", 1.0)
-        if isinstance(sp, bool) or not isinstance(sp, (int, float)) or not (0 < sp < math.inf):
-            raise _err(source, "start.speed", f"must be a finite speed > 0 [m/s], got {sp!r}")
-        start = StartRegion(sbox, (float(hd[0]), float(hd[1])), float(sp))
+            raise ValueError(f"start.heading_deg: need lo <= hi, got {hd.tolist()}")
+        sp = jsoncheck.number(st.get("speed", 1.0), "start.speed", lo=0.0, lo_open=True, hi=MAX_START_SPEED,
+                              unit="m/s")
+        start = StartRegion(sbox, (float(hd[0]), float(hd[1])), sp)
 
         raw_goals = d["goals"]
         if not isinstance(raw_goals, list) or not raw_goals:
-            raise _err(source, "goals", f"expected a non-empty list of goal discs, got {raw_goals!r}")
+            raise ValueError(f"goals: expected a non-empty list of goal discs, got {brief(raw_goals)}")
+        jsoncheck.bounded_list(raw_goals, "goals", MAX_GOALS, min_len=1, what="goal discs")
         goals = []
         for i, g in enumerate(raw_goals):
             f = f"goals[{i}]"
-            _keys(g, {"name", "center", "radius"}, ("center", "radius"), source, f)
-            c = _floats(g["center"], (2,), source, f + ".center")
+            jsoncheck.check_keys(g, f, {"name", "center", "radius"}, ("center", "radius"))
+            c = jsoncheck.numbers_array(g["center"], (2,), f + ".center")
             r = g["radius"]
-            if isinstance(r, bool) or not isinstance(r, (int, float)) or not (0 < r < math.inf):
-                raise _err(source, f + ".radius", f"must be a finite radius > 0 [m], got {r!r}")
+            if isinstance(r, bool) or not isinstance(r, (int, float)) or not (0 < r <= MAX_COORD):
+                raise ValueError(f"{f}.radius: must be a finite radius in (0, {MAX_COORD:g}] m, got {brief(r)}")
             if not (wx0 <= c[0] <= wx1 and wy0 <= c[1] <= wy1):
-                raise _err(source, f + ".center", f"must lie inside the workspace {workspace}, got {c.tolist()}")
-            goals.append(GoalRegion((float(c[0]), float(c[1])), float(r), str(g.get("name", ""))))
+                raise ValueError(f"{f}.center: must lie inside the workspace {workspace}, got {c.tolist()}")
+            gname = jsoncheck.text(g.get("name", ""), f + ".name", MAX_NAME_CHARS)
+            goals.append(GoalRegion((float(c[0]), float(c[1])), float(r), gname))
 
+        _check_field_params(d["field"])
         try:
             field = field_from_dict(d["field"])
         except (TypeError, ValueError) as exc:
-            raise _err(source, "field", str(exc)) from None
+            msg = str(exc)
+            raise ValueError(msg if msg.startswith("field") else f"field: {msg}") from None
 
-        desc = d.get("description", "")
-        if not isinstance(desc, str):
-            raise _err(source, "description", f"must be a string, got {desc!r}")
+        desc = jsoncheck.text(d.get("description", ""), "description", MAX_DESCRIPTION_CHARS)
         return cls(name=name, workspace=workspace, obstacles=tuple(polys), start=start,
-                   goals=tuple(goals), field=field, hitch_bound_deg=float(hb), robot=robot,
+                   goals=tuple(goals), field=field, hitch_bound_deg=hb, robot=robot,
                    obstacle_names=tuple(names), description=desc)
 
 
@@ -327,32 +360,73 @@ def builtin_map_names() -> list[str]:
 
 
 def load_map(map: "str | os.PathLike | Mapping | MapSpec" = "paper") -> MapSpec:
-    """A :class:`MapSpec` from a built-in name, ``"islands[:seed]"``, a JSON path, a dict or a MapSpec."""
+    """A :class:`MapSpec` from a built-in name, ``"islands[:seed]"``, a JSON path, a dict or a MapSpec.
+
+    Files are read as untrusted input (see the module docstring for the limits);
+    every error is a :class:`MapSpecError` naming the file.
+    """
     if isinstance(map, MapSpec):
         return map
     if isinstance(map, Mapping):
         return MapSpec.from_dict(map)
-    if not isinstance(map, (str, os.PathLike)):
-        raise MapSpecError(f"map: expected a name, a path, a dict or a MapSpec, got {type(map).__name__}: {map!r}")
-    s = os.fspath(map)
+    s = os.fspath(map) if isinstance(map, (str, os.PathLike)) else None
+    if not isinstance(s, str):
+        raise MapSpecError(f"map: expected a name, a path, a dict or a MapSpec, got {type(map).__name__}: "
+                           f"{brief(map)}")
     if s == "islands" or s.startswith("islands:"):
         seed = s.partition(":")[2] or "0"
         try:
-            return generate_islands(int(seed))
+            n = int(seed)
         except ValueError:
-            raise MapSpecError(f"map {s!r}: the islands seed must be an integer, got {seed!r}") from None
+            n = -1
+        if n < 0:
+            raise MapSpecError(f"map {brief(s)}: the islands seed must be an integer >= 0, got {brief(seed)}")
+        return generate_islands(n)
     path = Path(s)
     if not path.suffix and (MAPS_DIR / f"{s}.json").is_file():
         path = MAPS_DIR / f"{s}.json"
     if not path.is_file():
-        raise MapSpecError(f"map {s!r}: no such built-in map or file; built-ins: {builtin_map_names()}")
-    try:
-        data = json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise MapSpecError(f"map {str(path)!r}: invalid JSON: {exc}") from None
-    spec = MapSpec.from_dict(data, source=str(path))
+        raise MapSpecError(f"map {brief(s)}: no such built-in map or file; built-ins: {builtin_map_names()}")
+    spec = MapSpec.from_dict(read_json(path, what="map"), source=str(path))
     logger.debug("loaded map %s from %s (hash %s)", spec.name, path, spec.content_hash()[:12])
     return spec
+
+
+def read_json(path: str | os.PathLike, what: str = "map", max_bytes: int = MAX_FILE_BYTES) -> Any:
+    """The JSON value of the UTF-8 file ``path``, read as untrusted input.
+
+    Refuses (:class:`MapSpecError` ``"<what> '<path>': ..."``) a file over
+    ``max_bytes``, one that cannot be read, is not UTF-8 (a binary file), is
+    empty, is not JSON, or nests beyond what the parser's recursion allows.
+    ``NaN`` / ``Infinity`` are refused too (not JSON; the number checks would
+    reject them anyway).
+    """
+    src = f"{what} {str(path)!r}"
+    try:
+        with open(path, "rb") as fh:
+            raw = fh.read(max_bytes + 1)     # never more than the limit in memory
+    except OSError as exc:
+        raise MapSpecError(f"{src}: cannot read the file ({exc.strerror or exc})") from None
+    if len(raw) > max_bytes:
+        raise MapSpecError(f"{src}: file larger than {max_bytes} bytes; not a map")
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise MapSpecError(f"{src}: not UTF-8 text (a binary file?): byte {raw[exc.start]:#04x} at offset "
+                           f"{exc.start}") from None
+    if not text.strip():
+        raise MapSpecError(f"{src}: the file is empty")
+
+    def no_constant(name: str):
+        raise ValueError(f"{name} is not a JSON number")
+
+    try:
+        return json.loads(text, parse_constant=no_constant)
+    except RecursionError:
+        raise MapSpecError(f"{src}: invalid JSON: nested too deeply") from None
+    except ValueError as exc:   # json.JSONDecodeError, NaN / Infinity, integers of > 4300 digits
+        msg = str(exc)
+        raise MapSpecError(f"{src}: invalid JSON: {msg[:200]}{' ...' if len(msg) > 200 else ''}") from None
 
 
 # ---------------------------------------------------------------- procedural islands

@@ -164,13 +164,20 @@ class Paving:
                 "outside": np.asarray(self.outside, float)}
 
     def save(self, path) -> Path:
+        """Write the paving to ``path`` (``.npz`` appended if missing) atomically; returns the path.
+
+        A failing write (disk full, a file-size limit) leaves an existing file
+        unchanged and no partial or temporary file
+        (:class:`followset.atomic.AtomicWriteError`, an ``OSError``).
+        """
+        from .atomic import atomic_write
         path = Path(path)
         if path.suffix != ".npz":
             path = path.with_suffix(path.suffix + ".npz") if path.suffix else path.with_suffix(".npz")
-        path.parent.mkdir(parents=True, exist_ok=True)
         man = json.dumps(self.manifest(), sort_keys=True).encode()
-        np.savez_compressed(path, manifest=np.frombuffer(man, dtype=np.uint8), **self._arrays())
-        return path
+        arrays = self._arrays()
+        return atomic_write(path, lambda fh: np.savez_compressed(fh, manifest=np.frombuffer(man, dtype=np.uint8),
+                                                                 **arrays))
 
     @classmethod
     def load(cls, path) -> "Paving":

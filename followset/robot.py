@@ -9,11 +9,17 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from typing import Any, Mapping
 
 import numba
 import numpy as np
 
-__all__ = ["TankTrailer", "rectangle_corners"]
+from . import jsoncheck
+
+__all__ = ["TankTrailer", "rectangle_corners", "MAX_ROBOT_SIZE"]
+
+#: [m] largest hitch length, tank or trailer size accepted from a file (a bound, not a design limit)
+MAX_ROBOT_SIZE = 1000.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -61,11 +67,26 @@ class TankTrailer:
         return {"hitch": self.hitch, "tank": list(self.tank), "trailer": list(self.trailer)}
 
     @classmethod
-    def from_dict(cls, d) -> "TankTrailer":
-        unknown = set(d) - {"hitch", "tank", "trailer"}
-        if unknown:
-            raise ValueError(f"robot: unknown key(s) {sorted(unknown)}; known: hitch, tank, trailer")
-        return cls(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items()})
+    def from_dict(cls, d: Mapping[str, Any], name: str = "robot") -> "TankTrailer":
+        """Inverse of :meth:`to_dict` for untrusted input (a map file, a certificate manifest).
+
+        Missing keys take the defaults. Errors are ``ValueError`` naming ``name``, the
+        parameter and the bad value: numbers must be reals (not bools or strings),
+        lengths in (0, :data:`MAX_ROBOT_SIZE`] m.
+        """
+        d = jsoncheck.check_keys(d, name, ("hitch", "tank", "trailer"))
+        kw: dict[str, Any] = {}
+        if "hitch" in d:
+            kw["hitch"] = jsoncheck.number(d["hitch"], f"{name}: parameter 'hitch'", lo=0.0, lo_open=True,
+                                           hi=MAX_ROBOT_SIZE, unit="m")
+        for part in ("tank", "trailer"):
+            if part in d:
+                v = jsoncheck.numbers_array(d[part], (2,), f"{name}: parameter {part!r} (length, width)",
+                                            bound=MAX_ROBOT_SIZE)
+                if not np.all(v > 0):
+                    raise ValueError(f"{name}: parameter {part!r} must be (length, width) > 0 m, got {v.tolist()}")
+                kw[part] = (float(v[0]), float(v[1]))
+        return cls(**kw)
 
 
 # _nrt=False: takes arrays but allocates none, so a call does no reference counting

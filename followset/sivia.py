@@ -17,15 +17,25 @@ from typing import Sequence
 import numpy as np
 
 from . import interval as ia
+from .budget import box_limit, check_time, exceeded_boxes
 from .constraints import Constraint, Verdict, _check_box, combine
 from .enclosure import enclose
 from .fields import VectorField
 from .paving import Paving
 from .robot import TankTrailer
 
-__all__ = ["follow_set", "classify_boxes"]
+__all__ = ["follow_set", "classify_boxes", "MAX_COORD", "MIN_REL_EPS"]
 
 log = logging.getLogger(__name__)
+
+#: largest |coordinate| of a search box [m]: beyond it box widths, areas and the
+#: robot's interval geometry lose all meaning (and overflow near 1e154 / 1e308)
+MAX_COORD = 1e12
+#: eps below MIN_REL_EPS x (the box's scale) cannot be resolved: bisection would stall
+#: at the float spacing of the coordinates (midpoint == an end) and never finish
+MIN_REL_EPS = 2.0 ** -40
+#: frontiers larger than this are classified in slices (bounded memory, time budget checked between)
+CLASSIFY_CHUNK = 1 << 18
 
 
 def classify_boxes(field: VectorField, robot: TankTrailer, constraints: Sequence[Constraint],
@@ -55,6 +65,12 @@ def _validate(constraints, box, eps, robot, field):
     if not np.isfinite(eps_f) or eps_f <= 0:
         raise ValueError(f"follow_set: parameter 'eps' must be a finite number > 0, got {eps!r}")
     b = _check_box(box, "follow_set: parameter 'box'")
+    if np.any(np.abs(b) > MAX_COORD):
+        raise ValueError(f"follow_set: parameter 'box' has a coordinate beyond ±{MAX_COORD:g} m, got {b.tolist()}")
+    scale = float(max(np.max(np.abs(b)), np.max(b[:, 1] - b[:, 0])))
+    if eps_f < MIN_REL_EPS * scale:
+        raise ValueError(f"follow_set: parameter 'eps' must be >= {MIN_REL_EPS * scale:.3g} m (a finer eps is below "
+                         f"the float resolution of a search box of scale {scale:.4g} m), got {eps!r}")
     constraints = list(constraints)
     for i, c in enumerate(constraints):
         if not isinstance(c, Constraint):
@@ -83,19 +99,45 @@ def follow_set(field: VectorField, robot: TankTrailer | None = None,
         Boxes are bisected while their widest side exceeds ``eps`` [m].
     progress : bool or None
         tqdm progress bar over the boxes resolved (None: when the work is large).
-    max_boxes : int
-        Safety valve on the total number of boxes evaluated.
+    max_boxes : int or None
+        Safety valve on the total number of boxes evaluated (None: only the
+        :func:`followset.budget.work_budget` in force, if any; otherwise the
+        tighter of the two applies).
+
+    Raises
+    ------
+    ValueError
+        A bad parameter (named in the message), including a box beyond
+        ±:data:`MAX_COORD` or an eps below the box's float resolution.
+    followset.budget.BudgetExceeded
+        The box or time budget was reached; also raised up front when eps is so
+        small that one side of the box alone needs more leaves than the budget.
     """
     robot = TankTrailer() if robot is None else robot
     constraints, b, eps = _validate(constraints, box, eps, robot, field)
+    limit, source = box_limit(max_boxes, "follow_set")
     t0 = time.perf_counter()
-    total_area = float(np.prod(b[:, 1] - b[:, 0]))
+    sides = b[:, 1] - b[:, 0]
+    total_area = float(np.prod(sides))
+    # logs, not area / eps**2: that overflows (eps = 1e308) or divides by zero (eps**2 underflows)
+    log2_leaves = float(np.log2(sides).sum() - 2.0 * np.log2(eps))
+    # unless the root box is decided at once, the set's boundary crosses it and SIVIA resolves that
+    # crossing down to eps: ~ (widest side / eps) leaves is the floor of a typical paving (the paper map
+    # evaluates ~40x more). A request whose floor alone exceeds the budget is hopeless: refuse it now.
+    min_leaves = float(np.ceil(np.max(sides) / eps))
+    if limit is not None and min_leaves > limit:
+        raise exceeded_boxes("follow_set", limit, source,
+                             f"refused before starting: eps={eps:g} resolves {min_leaves:.3g} boxes along one "
+                             f"{float(np.max(sides)):.4g} m side of the search box alone "
+                             f"(up to 2^{log2_leaves:.1f} leaves over its {total_area:.4g} m²)",
+                             hint="raise eps or the box budget")
     frontier = b[None].copy()
     kept = {Verdict.INSIDE: [], Verdict.OUTSIDE: [], Verdict.UNDECIDED: []}
     evaluated = 0
     levels = 0
+    resolved = 0.0
     bar = None
-    est_levels = int(np.ceil(np.log2(max(total_area / eps**2, 1.0)))) + 1
+    est_levels = int(np.ceil(max(log2_leaves, 0.0))) + 1
     if progress or (progress is None and est_levels > 26):
         try:
             from tqdm.auto import tqdm
@@ -103,30 +145,39 @@ def follow_set(field: VectorField, robot: TankTrailer | None = None,
                        leave=False)
         except ImportError:  # pragma: no cover - tqdm is a dependency
             bar = None
-    while len(frontier):
-        levels += 1
-        evaluated += len(frontier)
-        if evaluated > max_boxes:
-            raise RuntimeError(f"follow_set: more than max_boxes={max_boxes} boxes; raise eps "
-                               f"(now {eps}) or max_boxes")
-        v = classify_boxes(field, robot, constraints, frontier)
-        widths = frontier[:, :, 1] - frontier[:, :, 0]
-        small = widths.max(axis=1) <= eps
-        done_area = 0.0
-        for verdict in (Verdict.INSIDE, Verdict.OUTSIDE):
-            sel = frontier[v == verdict]
-            kept[verdict].append(sel)
-            done_area += float(np.prod(sel[:, :, 1] - sel[:, :, 0], axis=1).sum())
-        und = v == Verdict.UNDECIDED
-        final = frontier[und & small]
-        kept[Verdict.UNDECIDED].append(final)
-        done_area += float(np.prod(final[:, :, 1] - final[:, :, 0], axis=1).sum())
-        frontier = _bisect(frontier[und & ~small])
+
+    def so_far() -> str:
+        return (f"SIVIA level {levels}: {evaluated} boxes evaluated, {len(frontier)} in the frontier, "
+                f"{100.0 * resolved / total_area:.1f}% of the {total_area:.4g} m² search box resolved")
+
+    try:
+        while len(frontier):
+            levels += 1
+            check_time("follow_set", so_far())
+            if limit is not None and evaluated + len(frontier) > limit:
+                raise exceeded_boxes("follow_set", limit, source, so_far(),
+                                     hint=f"raise eps (now {eps:g}) or the box budget")
+            evaluated += len(frontier)
+            v = _classify_sliced(field, robot, constraints, frontier, so_far)
+            widths = frontier[:, :, 1] - frontier[:, :, 0]
+            small = widths.max(axis=1) <= eps
+            done_area = 0.0
+            for verdict in (Verdict.INSIDE, Verdict.OUTSIDE):
+                sel = frontier[v == verdict]
+                kept[verdict].append(sel)
+                done_area += float(np.prod(sel[:, :, 1] - sel[:, :, 0], axis=1).sum())
+            und = v == Verdict.UNDECIDED
+            final = frontier[und & small]
+            kept[Verdict.UNDECIDED].append(final)
+            done_area += float(np.prod(final[:, :, 1] - final[:, :, 0], axis=1).sum())
+            frontier = _bisect(frontier[und & ~small])
+            resolved += done_area
+            if bar is not None:
+                bar.update(done_area)
+            log.debug("SIVIA level %d: %d boxes evaluated, %d to bisect", levels, int(v.size), len(frontier) // 2)
+    finally:
         if bar is not None:
-            bar.update(done_area)
-        log.debug("SIVIA level %d: %d boxes evaluated, %d to bisect", levels, int(v.size), len(frontier) // 2)
-    if bar is not None:
-        bar.close()
+            bar.close()
     seconds = time.perf_counter() - t0
     cat = {k: (np.concatenate(v) if v else np.zeros((0, 2, 2))) for k, v in kept.items()}
     paving = Paving(box=b, eps=eps, inside=cat[Verdict.INSIDE], undecided=cat[Verdict.UNDECIDED],
@@ -136,6 +187,22 @@ def follow_set(field: VectorField, robot: TankTrailer | None = None,
     log.info("follow_set: %d INSIDE, %d UNDECIDED, %d OUTSIDE boxes in %.3f s (%d evaluated)",
              len(paving.inside), len(paving.undecided), len(paving.outside), seconds, evaluated)
     return paving
+
+
+def _classify_sliced(field, robot, constraints, frontier: np.ndarray, so_far) -> np.ndarray:
+    """:func:`classify_boxes` over a frontier, in slices of CLASSIFY_CHUNK boxes when it is large.
+
+    Verdicts are per box, so slicing changes nothing but peak memory; the time
+    budget is checked between slices, so a huge level cannot overrun it by much.
+    """
+    if len(frontier) <= CLASSIFY_CHUNK:
+        return classify_boxes(field, robot, constraints, frontier)
+    parts = []
+    for start in range(0, len(frontier), CLASSIFY_CHUNK):
+        if start:
+            check_time("follow_set", f"{so_far()} ({start} of this level's boxes classified)")
+        parts.append(classify_boxes(field, robot, constraints, frontier[start:start + CLASSIFY_CHUNK]))
+    return np.concatenate(parts)
 
 
 def _bisect(boxes: np.ndarray) -> np.ndarray:

@@ -1,137 +1,82 @@
 """Compile sympy expressions once, for floats (numpy) and for intervals.
 
-One emitter turns a list of sympy expressions into Python source (after common
-subexpression elimination); the *backend namespace* decides what the names in
-that source mean. For floats they are numpy functions; for intervals they are
-the outward-rounded functions of :mod:`followset.interval`. So the float code
-used by the simulator and the interval code used by SIVIA come from the same
-expression tree: one derivation, two evaluations.
+One emitter turns the intermediate form of :mod:`followset.expr_ir` (after CSE)
+into Python source; the *backend namespace* decides what the names in it mean:
+numpy functions for floats, the outward-rounded functions of
+:mod:`followset.interval` for intervals. So the float code of the simulator and
+the interval code of SIVIA come from one expression tree. Exact constants are
+float literals; the others (1/3, ``Float('0.01')``) are their nearest float,
+resp. their one-ulp enclosure (the rule of :mod:`followset.expr_ir`). No text of
+the expressions (not even symbol names) reaches the source: arguments are
+positional, every name comes from a fixed table.
 
-Constants are handled for rigour in the interval backend:
-
-* integers, and Floats that are binary floats equal to the decimal they print as
-  (``0.5``, ``2.0``, ``0.25``), are exact;
-* a rational ``p/q`` becomes ``[down(p/q), up(p/q)]``;
-* any other sympy ``Float`` (e.g. ``0.01`` parsed from text, whose real value is
-  not a binary float) becomes a one-ulp enclosure of its nearest float. sympy
-  stores ``Float('0.01')`` and ``Float(0.01)`` identically, so a Python float
-  that is not a short decimal gets this (sound, one ulp wider) enclosure too.
-
-Supported: ``+ - * /``, integer powers, ``sqrt`` (power 1/2), ``sin``, ``cos``,
-``exp``, ``Abs``. Anything else raises ``ValueError`` naming the function.
+Supported: ``+ - * /``, integer powers, ``sqrt`` (powers p/2), ``sin``, ``cos``,
+``exp``, ``Abs``, ``pi``. Anything else raises ``ValueError`` naming the function.
 """
 
 from __future__ import annotations
 
 import math
-from fractions import Fraction
 from typing import Callable, Sequence
 
 import numpy as np
 import sympy as sp
 
 from . import interval as ia
-from .interval.rounding import down, up, widen_down, widen_up
+from .expr_ir import SUPPORTED_FUNCTIONS, Program, translate
+from .interval.rounding import widen_down, widen_up
 
 __all__ = ["compile_float", "compile_interval", "SUPPORTED_FUNCTIONS"]
 
-SUPPORTED_FUNCTIONS = ("sin", "cos", "exp", "sqrt", "Abs")
+_CALLS = {"POWI": "pw", "SQRT": "sqrt", "SIN": "sin", "COS": "cos", "EXP": "exp", "ABS": "Abs"}
 
 
-def _float_is_exact(f: sp.Float) -> bool:
-    """True if ``f``'s real value is unambiguous: it is a binary float that is also the
-    decimal it prints as (0.5, 3.0, 0.25). sympy stores ``Float('0.1')`` as the nearest
-    binary64, exactly like ``Float(0.1)``, so the two cannot be told apart; the text
-    meant 1/10, so such constants get the one-ulp enclosure (holding both readings)."""
-    try:
-        v = float(f)
-        return sp.Rational(f) == sp.Rational(v) and Fraction(repr(v)) == Fraction(v)
-    except (OverflowError, ValueError):
-        return False
+def _source(prog: Program) -> tuple[str, list]:
+    """Python source of ``prog`` and its inexact constants (bound in the scope as ``_k<i>``).
 
+    A node used once is written inline (as in the sympy tree: numpy temporaries are
+    freed at once), one used more often is computed once into a variable. Each text
+    carries its precedence (0 sum, 1 product, 2 negation, 3 atom) so that left folds
+    need no parentheses and Python evaluates them in the IR's order.
+    """
+    uses, text, body, consts = prog.uses(), [], [], []
 
-class _Emitter:
-    def __init__(self):
-        self.lines: list[str] = []
+    def arg(i: int, prec: int) -> str:
+        s, p = text[i]
+        return s if p >= prec else f"({s})"
 
-    def expr(self, e) -> str:
-        if e.is_Symbol:
-            return str(e)
-        if e.is_Integer:
-            n = int(e)
-            if abs(n) > 2**53:
-                raise ValueError(f"integer constant {n} is too large to be exact")
-            return f"({n})"
-        if e.is_Rational:
-            return f"rat({int(e.p)}, {int(e.q)})"
-        if e.is_Float:
-            if _float_is_exact(e):
-                return f"({float(e)!r})"
-            return f"flt({float(e)!r})"
-        if e is sp.pi:
-            return "PI"
-        if e.is_Add:
-            return "(" + " + ".join(self.expr(a) for a in e.args) + ")"
-        if e.is_Mul:
-            coeff, rest = e.as_coeff_Mul()
-            if coeff == -1:
-                return "(-" + self.expr(rest) + ")"
-            return "(" + " * ".join(self.expr(a) for a in e.args) + ")"
-        if e.is_Pow:
-            base, ex = e.args
-            if ex.is_Integer:
-                return f"pw({self.expr(base)}, {int(ex)})"
-            if ex == sp.Rational(1, 2):
-                return f"sqrt({self.expr(base)})"
-            if ex == sp.Rational(-1, 2):
-                return f"(1.0 / sqrt({self.expr(base)}))"
-            if ex.is_Rational and ex.q == 2:
-                return f"(pw(sqrt({self.expr(base)}), {int(ex.p)}))"
-            raise ValueError(f"unsupported power in field expression: exponent {ex} in {e}")
-        if isinstance(e, sp.Function) or e.is_Function:
-            name = type(e).__name__
-            if name not in SUPPORTED_FUNCTIONS:
-                raise ValueError(f"unsupported function {name!r} in field expression {e}; "
-                                 f"supported: {', '.join(SUPPORTED_FUNCTIONS)}")
-            return f"{name}(" + ", ".join(self.expr(a) for a in e.args) + ")"
-        raise ValueError(f"unsupported expression node {type(e).__name__}: {e}")
-
-
-def _source(exprs: Sequence[sp.Expr], args: Sequence[sp.Symbol]) -> str:
-    exprs = [sp.sympify(e) for e in exprs]
-    reps, reduced = sp.cse(exprs, symbols=sp.numbered_symbols("_c"), optimizations="basic")
-    em = _Emitter()
-    body = [f"    {sym} = {em.expr(val)}" for sym, val in reps]
-    outs = ", ".join(em.expr(r) for r in reduced)
-    head = "def _compiled(" + ", ".join(str(a) for a in args) + "):"
-    return "\n".join([head, *body, f"    return ({outs},)"])
+    for i, node in enumerate(prog.nodes):
+        op, a, c = node.op, node.args, node.const
+        if op == "INPUT":
+            s, p = f"_a{node.n}", 3
+        elif op == "CONST" and c.lo == c.hi:
+            s, p = f"({c.lo!r})", 3
+        elif op == "CONST":
+            consts.append(c)
+            s, p = f"_k{len(consts) - 1}", 3
+        elif op == "PI":
+            s, p = "PI", 3
+        elif op == "ADD":
+            s, p = f"{arg(a[0], 0)} + {arg(a[1], 1)}", 0
+        elif op == "MUL":
+            s, p = f"{arg(a[0], 1)} * {arg(a[1], 2)}", 1
+        elif op == "NEG":
+            s, p = f"-{arg(a[0], 3)}", 2
+        else:
+            s, p = f"{_CALLS[op]}({text[a[0]][0]}{f', {node.n}' if op == 'POWI' else ''})", 3
+        if uses[i] > 1 and op not in ("INPUT", "CONST", "PI"):
+            body.append(f"    _t{i} = {s}")
+            s, p = f"_t{i}", 3
+        text.append((s, p))
+    head = f"def _compiled({', '.join(f'_a{k}' for k in range(prog.n_inputs))}):"
+    return "\n".join([head, *body, f"    return ({', '.join(text[o][0] for o in prog.outputs)},)"]), consts
 
 
 # ----------------------------------------------------------------- backends
-def _float_ns():
-    return {
-        "rat": lambda p, q: p / q,
-        "flt": float,
-        "pw": lambda x, n: x**n if n >= 0 else 1.0 / x ** (-n),
-        "sqrt": np.sqrt, "sin": np.sin, "cos": np.cos, "exp": np.exp, "Abs": np.abs,
-        "PI": math.pi,
-    }
-
-
-def _rat_interval(p: int, q: int) -> ia.Interval:
-    """Enclosure of the rational p/q (any size of p and q)."""
-    try:
-        v = p / q  # Python's int true division is correctly rounded, whatever the sizes
-    except OverflowError:  # |p/q| beyond the largest float
-        big = float(np.finfo(float).max)
-        return ia.Interval(big, np.inf) if (p > 0) == (q > 0) else ia.Interval(-np.inf, -big)
-    if Fraction(v) == Fraction(p, q):
-        return ia.Interval(v)
-    return ia.Interval(down(v), up(v))
-
-
-def _flt_interval(v: float) -> ia.Interval:
-    return ia.Interval(down(v), up(v))
+def _float_ns(consts) -> dict:
+    return {"pw": lambda x, n: x**n if n >= 0 else 1.0 / x ** (-n), "sqrt": np.sqrt, "sin": np.sin,
+            "cos": np.cos, "exp": np.exp, "Abs": np.abs, "PI": math.pi,
+            **{f"_k{k}": c.nearest for k, c in enumerate(consts)}}
 
 
 def _exp_interval(x):
@@ -145,17 +90,15 @@ def _exp_interval(x):
     return ia.Interval(lo, hi)
 
 
-def _interval_ns():
-    return {
-        "rat": _rat_interval, "flt": _flt_interval, "pw": ia.power, "sqrt": ia.sqrt,
-        "sin": ia.sin, "cos": ia.cos, "exp": _exp_interval, "Abs": ia.absolute, "PI": ia.PI,
-    }
+def _interval_ns(consts) -> dict:
+    return {"pw": ia.power, "sqrt": ia.sqrt, "sin": ia.sin, "cos": ia.cos, "exp": _exp_interval,
+            "Abs": ia.absolute, "PI": ia.PI, **{f"_k{k}": ia.Interval(c.lo, c.hi) for k, c in enumerate(consts)}}
 
 
-def _build(exprs, args, ns) -> Callable:
-    src = _source(exprs, args)
-    scope = dict(ns)
-    exec(compile(src, "<followset.symbolic>", "exec"), scope)  # noqa: S102 - our own emitted code
+def _build(exprs, args, make_ns, owner: str) -> Callable:
+    src, consts = _source(translate(exprs, args, owner=owner))
+    scope = make_ns(consts)
+    exec(compile(src, "<followset.symbolic>", "exec"), scope)  # noqa: S102 - emitted from IR nodes only
     fn = scope["_compiled"]
     fn.__doc__ = src
     return fn
@@ -163,7 +106,7 @@ def _build(exprs, args, ns) -> Callable:
 
 def compile_float(exprs: Sequence[sp.Expr], args: Sequence[sp.Symbol]) -> Callable:
     """f(*arrays) -> tuple of float arrays broadcast to the arguments' shape."""
-    fn = _build(exprs, args, _float_ns())
+    fn = _build(exprs, args, _float_ns, "compile_float")
 
     def evaluate(*vals):
         shape = np.broadcast_shapes(*(np.shape(v) for v in vals))
@@ -177,7 +120,7 @@ def compile_float(exprs: Sequence[sp.Expr], args: Sequence[sp.Symbol]) -> Callab
 
 def compile_interval(exprs: Sequence[sp.Expr], args: Sequence[sp.Symbol]) -> Callable:
     """f(*Intervals-or-floats) -> tuple of Intervals enclosing the exact results."""
-    fn = _build(exprs, args, _interval_ns())
+    fn = _build(exprs, args, _interval_ns, "compile_interval")
 
     def evaluate(*vals):
         shape = np.broadcast_shapes(*(np.shape(v.lo) if isinstance(v, ia.Interval)

@@ -1,9 +1,10 @@
 """Compile sympy expressions to a *tape*: straight-line float code that numba kernels evaluate.
 
 The third backend of :mod:`followset.symbolic` (after numpy floats and
-outward-rounded intervals), from the same expression tree: after common
-subexpression elimination every node becomes one instruction
-``(op, dst, a, b)`` on a register file. A tape is plain arrays, so one compiled,
+outward-rounded intervals), from the same expression tree: every node of the
+intermediate form of :mod:`followset.expr_ir` (after common subexpression
+elimination) becomes one instruction ``(op, dst, a, b)`` on a register file,
+constants their nearest floats. A tape is plain arrays, so one compiled,
 cached kernel (:func:`eval_tape`) evaluates the fields of every map inside other
 numba kernels (the shield's backup rollouts call Ψ, JΨ and HΨ thousands of
 times per step) without compiling anything per field.
@@ -16,18 +17,20 @@ simulator's backend, not a rigorous one).
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Sequence
 
 import numba
 import numpy as np
 import sympy as sp
 
+from .expr_ir import translate
+
 __all__ = ["Tape", "compile_tape", "eval_tape", "OPS"]
 
 #: instruction set: name -> opcode (dst = op(r[a], r[b]); POWI's b is the integer exponent, CONST's a the constant)
 OPS = {"CONST": 0, "ADD": 1, "SUB": 2, "MUL": 3, "DIV": 4, "NEG": 5, "POWI": 6, "SQRT": 7, "SIN": 8, "COS": 9,
        "EXP": 10, "ABS": 11}
-_FUNCS = {"sin": "SIN", "cos": "COS", "exp": "EXP", "Abs": "ABS"}
 
 
 # _nrt=False: takes arrays but allocates none, so a call does no reference counting
@@ -101,85 +104,19 @@ class Tape:
         return out.reshape(y.shape[:-1] + (len(self.outs),))
 
 
-class _Emitter:
-    def __init__(self, inputs: dict, constants: dict):
-        self.code: list[tuple[int, int, int, int]] = []
-        self.consts: list[float] = []
-        self.reg: dict = dict(inputs)          # sympy node -> register
-        self.n = max(inputs.values()) + 1
-        self.constants = constants             # symbol -> float value (bound parameters)
-
-    def _new(self, op: str, a: int = 0, b: int = 0) -> int:
-        d = self.n
-        self.n += 1
-        self.code.append((OPS[op], d, a, b))
-        return d
-
-    def _const(self, v: float) -> int:
-        self.consts.append(float(v))
-        return self._new("CONST", len(self.consts) - 1)
-
-    def _fold(self, op: str, regs: list[int]) -> int:
-        r = regs[0]
-        for q in regs[1:]:
-            r = self._new(op, r, q)
-        return r
-
-    def emit(self, e) -> int:
-        if e in self.reg:
-            return self.reg[e]
-        r = self._emit(e)
-        self.reg[e] = r
-        return r
-
-    def _emit(self, e) -> int:
-        if e.is_Symbol:
-            if e in self.constants:
-                return self._const(self.constants[e])
-            raise ValueError(f"tape: free symbol {e} is neither an input nor a bound parameter")
-        if e.is_Integer:
-            n = int(e)
-            if abs(n) > 2**53:
-                raise ValueError(f"tape: integer constant {n} is too large to be exact")
-            return self._const(float(n))
-        if e.is_Rational:
-            return self._const(int(e.p) / int(e.q))     # correctly rounded (Python int division)
-        if e.is_Float:
-            return self._const(float(e))
-        if e is sp.pi:
-            return self._const(np.pi)
-        if e.is_Add:
-            return self._fold("ADD", [self.emit(a) for a in e.args])
-        if e.is_Mul:
-            coeff, rest = e.as_coeff_Mul()
-            if coeff == -1:
-                return self._new("NEG", self.emit(rest))
-            return self._fold("MUL", [self.emit(a) for a in e.args])
-        if e.is_Pow:
-            base, ex = e.args
-            if ex.is_Integer:
-                return self._new("POWI", self.emit(base), int(ex))
-            if ex == sp.Rational(1, 2):
-                return self._new("SQRT", self.emit(base))
-            if ex.is_Rational and ex.q == 2:
-                return self._new("POWI", self._new("SQRT", self.emit(base)), int(ex.p))
-            raise ValueError(f"tape: unsupported power, exponent {ex} in {e}")
-        name = type(e).__name__
-        if name in _FUNCS:
-            (arg,) = e.args
-            return self._new(_FUNCS[name], self.emit(arg))
-        raise ValueError(f"tape: unsupported expression node {name}: {e}")
-
-
 def compile_tape(exprs: Sequence[sp.Expr], inputs: Sequence[sp.Symbol] = (), constants: dict | None = None) -> Tape:
     """Tape of ``exprs`` in the two ``inputs`` (registers 0, 1), ``constants`` {symbol: float} bound."""
     if len(inputs) != 2:
         raise ValueError(f"compile_tape: parameter 'inputs' must be two symbols (y1, y2), got {inputs!r}")
-    exprs = [sp.sympify(e) for e in exprs]
-    reps, reduced = sp.cse(exprs, symbols=sp.numbered_symbols("_t"), optimizations="basic")
-    em = _Emitter({inputs[0]: 0, inputs[1]: 1}, dict(constants or {}))
-    for sym, val in reps:
-        em.reg[sym] = em.emit(val)
-    outs = [em.emit(r) for r in reduced]
-    code = np.array(em.code, dtype=np.int64).reshape(-1, 4)
-    return Tape(code, np.array(em.consts, dtype=float), np.array(outs, dtype=np.int64), em.n)
+    prog = translate(exprs, inputs, constants, owner="compile_tape")
+    code: list[tuple[int, int, int, int]] = []
+    consts: list[float] = []
+    for d, node in enumerate(prog.nodes):   # node d writes register d (INPUT k is node k: register k)
+        if node.op in ("CONST", "PI"):
+            consts.append(math.pi if node.op == "PI" else node.const.nearest)
+            code.append((OPS["CONST"], d, len(consts) - 1, 0))
+        elif node.op != "INPUT":
+            a, b = (*node.args, 0)[:2]
+            code.append((OPS[node.op], d, a, node.n if node.op == "POWI" else b))
+    return Tape(np.array(code, dtype=np.int64).reshape(-1, 4), np.array(consts, dtype=float),
+                np.array(prog.outputs, dtype=np.int64), len(prog.nodes))

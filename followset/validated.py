@@ -20,6 +20,16 @@ Method (Nedialkov-Jackson-Corliss interval Taylor series, Lohner's QR variant):
 
 All soundness lies in interval operations; floats (midpoints, Q) are free
 choices whose inverses are enclosed rigorously.
+
+Hostile input: :meth:`TaylorIntegrator.integrate` refuses starts beyond
+±:data:`MAX_COORD` and horizons of more than :data:`MAX_STEPS` nominal steps
+(``ValueError``), honours the time budget of :func:`followset.budget.work_budget`
+(``BudgetExceeded``), and raises :class:`TubeBlowUp` (an ``ArithmeticError``,
+carrying the tube computed so far) when the tube blows up: no a-priori
+enclosure down to ``min_dt``, an overflow, or boxes that are non-finite, wider
+than :data:`MAX_TUBE_WIDTH` or beyond ±MAX_COORD. :func:`validate_trajectory`
+never raises on a blow-up: the result is UNKNOWN from the blow-up time on
+(VIOLATED if a violation was proven before it).
 """
 
 from __future__ import annotations
@@ -27,6 +37,7 @@ from __future__ import annotations
 import dataclasses
 import enum
 import functools
+import logging
 import math
 import time
 from typing import Sequence
@@ -34,11 +45,20 @@ from typing import Sequence
 import numpy as np
 import sympy as sp
 
+from .budget import box_limit, check_time, exceeded_boxes
 from .fields import VectorField, Y1, Y2, _param_symbols
 from .interval.scalar_codegen import compile_scalar_interval
+from .sivia import MAX_COORD  # one coordinate bound for search boxes, starts and tube boxes
 
-__all__ = ["TaylorIntegrator", "Tube", "TrajectoryStatus", "TrajectoryResult", "validate_trajectory",
-           "integrate_tube"]
+__all__ = ["TaylorIntegrator", "Tube", "TubeBlowUp", "TrajectoryStatus", "TrajectoryResult",
+           "validate_trajectory", "integrate_tube", "MAX_COORD", "MAX_TUBE_WIDTH", "MAX_STEPS"]
+
+#: a tube box wider than this [m] has blown up: it proves nothing and its arithmetic is near overflow
+MAX_TUBE_WIDTH = 1e12
+#: most nominal steps (t_end / dt) of one integration: beyond it the tube's memory is the problem
+MAX_STEPS = 10_000_000
+
+log = logging.getLogger(__name__)
 
 _NX = math.nextafter
 _NINF, _PINF = -math.inf, math.inf
@@ -201,6 +221,11 @@ class Tube:
         return self.step_boxes[-1]
 
     @property
+    def t_reached(self) -> float:
+        """End of the time span the tube covers (t_end unless the integration blew up)."""
+        return float(self.step_times[-1])
+
+    @property
     def final_width(self) -> float:
         b = self.final_box
         return float(np.max(b[:, 1] - b[:, 0]))
@@ -223,6 +248,21 @@ class Tube:
                                          label=label, zorder=4))
         ax.autoscale_view()
         return ax
+
+
+class TubeBlowUp(ArithmeticError):
+    """The validated tube blew up at time ``t``; ``tube`` holds the (sound) tube over [0, t]."""
+
+    def __init__(self, message: str, t: float, tube: "Tube"):
+        super().__init__(message)
+        self.t = t
+        self.tube = tube
+
+
+def _box_ok(box) -> bool:
+    """A tube box that still means something: finite, not huge, within ±MAX_COORD."""
+    return all(math.isfinite(lo) and math.isfinite(hi) and hi - lo <= MAX_TUBE_WIDTH
+               and -MAX_COORD <= lo and hi <= MAX_COORD for lo, hi in box)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -283,8 +323,17 @@ class TaylorIntegrator:
         if y0.shape != (2, 2) or not np.all(np.isfinite(y0)) or np.any(y0[:, 0] > y0[:, 1]):
             raise ValueError(f"validate: parameter 'y0' must be a point (2,) or a box ((lo, hi), (lo, hi)) "
                              f"with lo <= hi, finite; got {y0.tolist()}")
+        if np.any(np.abs(y0) > MAX_COORD):
+            raise ValueError(f"validate: parameter 'y0' has a coordinate beyond ±{MAX_COORD:g} m, got {y0.tolist()}")
+        try:
+            t_end = float(t_end)
+        except (TypeError, ValueError):
+            raise ValueError(f"validate: parameter 't_end' must be a number, got {t_end!r}") from None
         if not (math.isfinite(t_end) and t_end > 0):
             raise ValueError(f"validate: parameter 't_end' must be a finite time > 0, got {t_end!r}")
+        if t_end / self.dt > MAX_STEPS:
+            raise ValueError(f"validate: parameter 't_end' = {t_end!r} s needs {t_end / self.dt:.3g} steps of "
+                             f"dt = {self.dt:g} s, more than {MAX_STEPS}")
         coef_fn, top_fn, jac_fn = self._fns
         K = self.order
         yhat = [float(np.mean(y0[0])), float(np.mean(y0[1]))]
@@ -296,73 +345,98 @@ class TaylorIntegrator:
         step_t, step_b = [0.0], [np.array(yb)]
         sub_t, sub_b = [0.0], []
         h = self.dt
+
+        def tube_so_far() -> Tube:  # _step appends only whole steps, so the lists are always consistent
+            return Tube(np.array(sub_t), np.array(sub_b).reshape(-1, 2, 2), np.array(step_t),
+                        np.array(step_b).reshape(-1, 2, 2), time.perf_counter() - t_start)
+
+        limit, source = box_limit(None)  # tube boxes count against the work budget's box limit (memory)
         while t < t_end * (1 - 1e-15):
-            h = min(h, t_end - t)
-            coeffs = _pairs(coef_fn(yb[0][0], yb[0][1], yb[1][0], yb[1][1]))
-            coeffs = [(coeffs[2 * k], coeffs[2 * k + 1]) for k in range(K + 2)]
-            res = self._apriori(yb, h, coeffs)
-            while res is None:
-                h *= 0.5
-                if h < self.min_dt:
-                    raise ArithmeticError(f"validated integration failed at t = {t:.6g} s: no a-priori "
-                                          f"enclosure even with dt = {h:.3g} s (the tube blew up)")
-                res = self._apriori(yb, h, coeffs)
-            Btube, top_B = res
-            # point Taylor polynomial at ŷ + remainder
-            cp = _pairs(coef_fn(yhat[0], yhat[0], yhat[1], yhat[1]))
-            cp = [(cp[2 * k], cp[2 * k + 1]) for k in range(K + 2)]
-            hh = (h, h)
-            v = _taylor_sum(cp[0], cp, hh, K)
-            hK = _tpow(hh, K + 1)
-            v[0] = _add(v[0], _mul(hK, top_B[0]))
-            v[1] = _add(v[1], _mul(hK, top_B[1]))
-            # S = I + Σ h^k ∂f^[k]/∂y over [y]
-            jf = _pairs(jac_fn(yb[0][0], yb[0][1], yb[1][0], yb[1][1]))
-            S = [(1.0, 1.0), (0.0, 0.0), (0.0, 0.0), (1.0, 1.0)]
-            for k in range(1, K + 1):
-                hk = _tpow(hh, k)
-                for e in range(4):
-                    S[e] = _add(S[e], _mul(hk, jf[4 * (k - 1) + e]))
-            Ai = tuple(_point(float(a)) for a in A.ravel())
-            M = _mat_mat(S, Ai)
-            # QR-Lohner: new orthogonal basis from mid(M), longest column first
-            Mm = np.array([[_mid(M[0]), _mid(M[1])], [_mid(M[2]), _mid(M[3])]])
-            rw = np.array([r[0][1] - r[0][0], r[1][1] - r[1][0]])
-            order_cols = np.argsort(-np.linalg.norm(Mm, axis=0) * rw)
-            Q, _ = np.linalg.qr(Mm[:, order_cols])
-            if not np.all(np.isfinite(Q)):
-                Q = np.eye(2)
-            Qi = _inverse_enclosure(Q)
-            yhat_new = [_mid(v[0]), _mid(v[1])]
-            dv = (_sub(v[0], _point(yhat_new[0])), _sub(v[1], _point(yhat_new[1])))
-            r_new = _add_vec(_mat_vec(_mat_mat(Qi, M), r), _mat_vec(Qi, dv))
-            Qp = tuple(_point(float(a)) for a in Q.ravel())
-            ar = _mat_vec(Qp, r_new)
-            yb_new = [_add(_point(yhat_new[0]), ar[0]), _add(_point(yhat_new[1]), ar[1])]
-            # intersect with the direct (mean-value-free) Taylor enclosure of the set
-            direct = _taylor_sum(yb, coeffs, hh, K)
-            direct = [_add(direct[0], _mul(hK, top_B[0])), _add(direct[1], _mul(hK, top_B[1]))]
-            yb_new = [(max(yb_new[i][0], direct[i][0]), min(yb_new[i][1], direct[i][1])) for i in range(2)]
-            # tube refinement on sub-intervals of [0, h]
-            width = max(Btube[0][1] - Btube[0][0], Btube[1][1] - Btube[1][0])
-            n_sub = max(1, min(64, int(math.ceil(width / self.tube_width))))
-            for i in range(n_sub):
-                s0, s1 = h * i / n_sub, h * (i + 1) / n_sub
-                ts = (_NX(s0, _NINF) if s0 > 0 else 0.0, _NX(s1, _PINF))
-                box = _taylor_sum(yb, coeffs, ts, K)
-                tK = _tpow(ts, K + 1)
-                box = [_add(box[0], _mul(tK, top_B[0])), _add(box[1], _mul(tK, top_B[1]))]
-                box = [(max(box[j][0], Btube[j][0]), min(box[j][1], Btube[j][1])) for j in range(2)]
-                sub_b.append(box)
-                sub_t.append(t + s1 if i < n_sub - 1 else None)
-            t = t + h
-            sub_t[-1] = t
-            yhat, A, r, yb = yhat_new, Q, r_new, yb_new
+            check_time("validate", f"t = {t:.6g} of {t_end:g} s ({len(step_t) - 1} steps)")
+            if limit is not None and len(sub_b) > limit:
+                raise exceeded_boxes("validate", limit, source, f"{len(sub_b)} tube boxes up to t = {t:.6g} of "
+                                                                f"{t_end:g} s", hint="shorten t_end")
+            try:
+                t, h, state = self._step(t, t_end, h, yhat, A, r, yb, sub_t, sub_b)
+            except (ArithmeticError, np.linalg.LinAlgError) as exc:  # overflow, singular basis, no a-priori
+                raise TubeBlowUp(f"validated integration failed at t = {t:.6g} s: {exc}", t,
+                                 tube_so_far()) from exc
+            yhat, A, r, yb = state
             step_t.append(t)
             step_b.append(np.array(yb))
-            h = min(self.dt, 2 * h)
-        return Tube(np.array(sub_t), np.array(sub_b), np.array(step_t), np.array(step_b),
-                    time.perf_counter() - t_start)
+        return tube_so_far()
+
+    def _step(self, t, t_end, h, yhat, A, r, yb, sub_t, sub_b):
+        """One step from t: appends its sub-boxes; returns (t + h, next nominal h, (ŷ, A, r, [y]))."""
+        coef_fn, top_fn, jac_fn = self._fns
+        K = self.order
+        h = min(h, t_end - t)
+        coeffs = _pairs(coef_fn(yb[0][0], yb[0][1], yb[1][0], yb[1][1]))
+        coeffs = [(coeffs[2 * k], coeffs[2 * k + 1]) for k in range(K + 2)]
+        res = self._apriori(yb, h, coeffs)
+        while res is None:
+            h *= 0.5
+            if h < self.min_dt:
+                raise ArithmeticError(f"no a-priori enclosure even with dt = {h:.3g} s (the tube blew up)")
+            res = self._apriori(yb, h, coeffs)
+        Btube, top_B = res
+        if not _box_ok(Btube):
+            raise ArithmeticError(f"the a-priori enclosure is non-finite or huge: {Btube}")
+        # point Taylor polynomial at ŷ + remainder
+        cp = _pairs(coef_fn(yhat[0], yhat[0], yhat[1], yhat[1]))
+        cp = [(cp[2 * k], cp[2 * k + 1]) for k in range(K + 2)]
+        hh = (h, h)
+        v = _taylor_sum(cp[0], cp, hh, K)
+        hK = _tpow(hh, K + 1)
+        v[0] = _add(v[0], _mul(hK, top_B[0]))
+        v[1] = _add(v[1], _mul(hK, top_B[1]))
+        # S = I + Σ h^k ∂f^[k]/∂y over [y]
+        jf = _pairs(jac_fn(yb[0][0], yb[0][1], yb[1][0], yb[1][1]))
+        S = [(1.0, 1.0), (0.0, 0.0), (0.0, 0.0), (1.0, 1.0)]
+        for k in range(1, K + 1):
+            hk = _tpow(hh, k)
+            for e in range(4):
+                S[e] = _add(S[e], _mul(hk, jf[4 * (k - 1) + e]))
+        Ai = tuple(_point(float(a)) for a in A.ravel())
+        M = _mat_mat(S, Ai)
+        # QR-Lohner: new orthogonal basis from mid(M), longest column first
+        Mm = np.array([[_mid(M[0]), _mid(M[1])], [_mid(M[2]), _mid(M[3])]])
+        rw = np.array([r[0][1] - r[0][0], r[1][1] - r[1][0]])
+        order_cols = np.argsort(-np.linalg.norm(Mm, axis=0) * rw)
+        Q, _ = np.linalg.qr(Mm[:, order_cols])
+        if not np.all(np.isfinite(Q)):
+            Q = np.eye(2)
+        Qi = _inverse_enclosure(Q)
+        yhat_new = [_mid(v[0]), _mid(v[1])]
+        dv = (_sub(v[0], _point(yhat_new[0])), _sub(v[1], _point(yhat_new[1])))
+        r_new = _add_vec(_mat_vec(_mat_mat(Qi, M), r), _mat_vec(Qi, dv))
+        Qp = tuple(_point(float(a)) for a in Q.ravel())
+        ar = _mat_vec(Qp, r_new)
+        yb_new = [_add(_point(yhat_new[0]), ar[0]), _add(_point(yhat_new[1]), ar[1])]
+        # intersect with the direct (mean-value-free) Taylor enclosure of the set
+        direct = _taylor_sum(yb, coeffs, hh, K)
+        direct = [_add(direct[0], _mul(hK, top_B[0])), _add(direct[1], _mul(hK, top_B[1]))]
+        yb_new = [(max(yb_new[i][0], direct[i][0]), min(yb_new[i][1], direct[i][1])) for i in range(2)]
+        if not _box_ok(yb_new):
+            raise ArithmeticError(f"the enclosure of y(t + h) is non-finite or huge: {yb_new}")
+        # tube refinement on sub-intervals of [0, h]
+        width = max(Btube[0][1] - Btube[0][0], Btube[1][1] - Btube[1][0])
+        n_sub = max(1, min(64, int(math.ceil(width / self.tube_width))))
+        boxes = []
+        for i in range(n_sub):
+            s0, s1 = h * i / n_sub, h * (i + 1) / n_sub
+            ts = (_NX(s0, _NINF) if s0 > 0 else 0.0, _NX(s1, _PINF))
+            box = _taylor_sum(yb, coeffs, ts, K)
+            tK = _tpow(ts, K + 1)
+            box = [_add(box[0], _mul(tK, top_B[0])), _add(box[1], _mul(tK, top_B[1]))]
+            box = [(max(box[j][0], Btube[j][0]), min(box[j][1], Btube[j][1])) for j in range(2)]
+            boxes.append(box)
+        # appended only once the whole step succeeded: a blow-up leaves whole steps behind
+        for i, box in enumerate(boxes):
+            sub_b.append(box)
+            sub_t.append(t + h * (i + 1) / n_sub if i < n_sub - 1 else t + h)
+        t = t + h
+        return t, min(self.dt, 2 * h), (yhat_new, Q, r_new, yb_new)
 
 
 def _add_vec(a, b):
@@ -387,9 +461,15 @@ class TrajectoryResult:
     verdicts: np.ndarray              # per tube box (Verdict values)
     first_violation_time: float | None = None
     first_unknown_time: float | None = None
+    blowup: str | None = None         # why the tube ended before t_end (None: it reached t_end)
 
     def __bool__(self):
         return self.status is TrajectoryStatus.VALIDATED
+
+    @property
+    def t_reached(self) -> float:
+        """End of the time span the tube covers (t_end unless it blew up)."""
+        return self.tube.t_reached
 
 
 def validate_trajectory(field: VectorField, y0, t_end: float, robot=None, constraints: Sequence = (),
@@ -397,25 +477,44 @@ def validate_trajectory(field: VectorField, y0, t_end: float, robot=None, constr
     """Validate the Ψ-flow from y0 (point or small box) over [0, t_end] against constraints.
 
     VALIDATED: the robot following Ψ from any y(0) ∈ [y0] satisfies every
-    constraint for all t ∈ [0, t_end]. VIOLATED: a tube box is OUTSIDE, so a
-    violation is certain (``first_violation_time`` = start of that box's time
-    span). UNKNOWN: some box is UNDECIDED (``first_unknown_time``).
+    constraint for all t ∈ [0, t_end]. VIOLATED: a tube box (or the start box
+    itself, at t = 0) is OUTSIDE, so a violation is certain
+    (``first_violation_time`` = start of that box's time span). UNKNOWN: some
+    box is UNDECIDED (``first_unknown_time``), or the tube blew up before
+    t_end (``blowup`` says why; ``first_unknown_time`` is at most the blow-up
+    time and the tube covers [0, ``t_reached``]). Raises ``ValueError`` for bad
+    parameters and :class:`followset.budget.BudgetExceeded` when a time budget
+    is reached, never on a blow-up.
     """
     from .constraints import Verdict
     from .robot import TankTrailer
     from .sivia import classify_boxes
     robot = TankTrailer() if robot is None else robot
+    constraints = list(constraints)
     integrator_kwargs.setdefault("tube_width", 0.1)  # thin boxes: constraints decide more often
-    tube = TaylorIntegrator(field, **integrator_kwargs).integrate(y0, t_end)
-    verdicts = classify_boxes(field, robot, list(constraints), tube.boxes)
+    blowup = None
+    try:
+        tube = TaylorIntegrator(field, **integrator_kwargs).integrate(y0, t_end)
+    except TubeBlowUp as exc:
+        log.info("validate_trajectory: %s; the result is UNKNOWN from then on", exc)
+        tube, blowup = exc.tube, str(exc)
+    verdicts = (classify_boxes(field, robot, constraints, tube.boxes) if len(tube.boxes)
+                else np.zeros(0, dtype=np.int8))
     out = np.nonzero(verdicts == Verdict.OUTSIDE)[0]
     und = np.nonzero(verdicts == Verdict.UNDECIDED)[0]
     first_out = float(tube.t[out[0]]) if out.size else None
     first_und = float(tube.t[und[0]]) if und.size else None
-    if out.size:
+    if not out.size and (blowup is not None or und.size):
+        # y(0) lies in the start box: an OUTSIDE start box proves a violation at t = 0 even when the
+        # tube proves nothing (it blew up, e.g. a start far outside the map's workspace)
+        if classify_boxes(field, robot, constraints, tube.step_boxes[:1])[0] == Verdict.OUTSIDE:
+            first_out = 0.0
+    if blowup is not None:
+        first_und = tube.t_reached if first_und is None else min(first_und, tube.t_reached)
+    if first_out is not None:
         status = TrajectoryStatus.VIOLATED
-    elif und.size:
+    elif first_und is not None:
         status = TrajectoryStatus.UNKNOWN
     else:
         status = TrajectoryStatus.VALIDATED
-    return TrajectoryResult(status, tube, verdicts, first_out, first_und)
+    return TrajectoryResult(status, tube, verdicts, first_out, first_und, blowup)

@@ -51,6 +51,7 @@ import numpy as np
 import sympy as sp
 
 from . import interval as ia
+from .budget import check_boxes, check_time
 from .fields import VectorField, Y1, Y2
 from .interval.rounding import down, up
 from .interval.taylor import TAYLOR_OPS, compile_taylor_tape
@@ -70,6 +71,7 @@ def split_cells(boxes: np.ndarray, cell_size: float) -> np.ndarray:
     out = []
     todo = np.asarray(boxes, dtype=float)
     while len(todo):
+        check_boxes(sum(map(len, out)) + len(todo), "viable_set", f"INSIDE boxes split to cells <= {cell_size:g} m")
         big = (todo[:, :, 1] - todo[:, :, 0]).max(axis=1) > cell_size
         out.append(todo[~big])
         todo = _bisect(todo[big])
@@ -329,6 +331,7 @@ def flow_enclosures(field: VectorField, cells: np.ndarray, horizon: float, dt: f
     H8 = ia.sqr(ia.Interval(h)) / 8.0
     with np.errstate(all="ignore"):
         for j in range(n_steps):
+            check_time("viable_set", f"flow enclosures of {N} cells, step {j} of {n_steps}")
             fc, J = cf.coefs_jac(y1, y2)
             P1, P2 = y1, y2
             for k in range(1, K + 1):
@@ -651,6 +654,7 @@ def viable_set(paving: Paving, field: VectorField | None = None, cell_size: floa
     raster.build(ranges, keep)
     it = 0
     while it < max_iter:
+        check_time("viable_set", f"fixed point iteration {it}, {int(keep.sum())} of {n} cells kept")
         it += 1
         idx = img_q[keep[owner[img_q]]]
         bad = ~raster.covered_sweeps(C0[idx], C1[idx], QQ[idx], EE[idx])

@@ -89,7 +89,12 @@ def test_rehashed_forgeries_fail_the_re_evaluation(paper_cert, tmp_path):
     spec, cert, path = paper_cert
 
     def inside_over_obstacle(d, man):
-        d["inside"] = np.concatenate([d["inside"], [[[9.0, 11.0], [-1.0, 1.0]]]])  # in the obstacle
+        # an OUTSIDE box in the obstacle relabelled INSIDE: the paving stays a partition of the box
+        out = d["outside"]
+        at = (out[:, 0, 0] <= 10) & (10 <= out[:, 0, 1]) & (out[:, 1, 0] <= 0) & (0 <= out[:, 1, 1])
+        k = int(np.nonzero(at)[0][0])
+        d["inside"] = np.concatenate([d["inside"], out[k:k + 1]])
+        d["outside"] = np.delete(out, k, axis=0)
     bad = _rewrite(path, tmp_path / "forged_inside.cert", inside_over_obstacle, rehash=True)
     with pytest.raises(CertificateError, match="not proven safe") as e:
         verify(bad, spec)
@@ -100,6 +105,8 @@ def test_rehashed_forgeries_fail_the_re_evaluation(paper_cert, tmp_path):
         cells = d["viable"]
         top = cells[np.argmax(cells[:, 1, 1])]
         d["viable"] = np.concatenate([cells, [top + np.array([[0.0, 0.0], [0.5, 0.5]])]])
+        man["viable"]["kept_cells"] += 1            # the metadata kept consistent, as a forger would
+        man["viable"]["area"] += float(np.prod(top[:, 1] - top[:, 0]))
     bad = _rewrite(path, tmp_path / "forged_viable.cert", viable_next_to_wall, rehash=True)
     with pytest.raises(CertificateError) as e:
         verify(bad, spec)

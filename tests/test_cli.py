@@ -51,6 +51,7 @@ def test_bad_arguments_exit_2_naming_the_argument(argv, name):
     r = subprocess.run([sys.executable, "-m", "followset", *argv], capture_output=True, text=True)
     assert r.returncode == 2
     assert name in r.stderr
+    assert len(r.stderr.splitlines()) == 1, r.stderr   # one line, no usage dump or traceback
 
 
 def test_unknown_map_is_an_error_naming_it(tmp_path):

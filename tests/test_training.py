@@ -60,7 +60,7 @@ def sac_run(tmp_path_factory):
 @pytest.mark.parametrize("fixture", ["ppo_run", "sac_run"])
 def test_run_folder_holds_model_config_git_and_metrics(fixture, request):
     run_dir, cfg, info = request.getfixturevalue(fixture)
-    for f in ("model.zip", "vecnormalize.pkl", "config.yaml", "run_info.yaml", "metrics.csv", "train.log",
+    for f in ("model.zip", "vecnormalize.npz", "config.yaml", "run_info.yaml", "metrics.csv", "train.log",
               "sb3/progress.csv"):
         assert (run_dir / f).is_file(), f
     assert yaml.safe_load((run_dir / "config.yaml").read_text()) == cfg

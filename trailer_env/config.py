@@ -10,10 +10,30 @@ import dataclasses
 import math
 from typing import Any, Mapping, TypeVar
 
-__all__ = ["SimConfig", "ActionLimits", "RewardConfig", "LidarConfig", "ShieldConfig", "coerce", "ACTION_MODES"]
+import numpy as np
+
+__all__ = ["SimConfig", "ActionLimits", "RewardConfig", "LidarConfig", "ShieldConfig", "coerce", "ACTION_MODES",
+           "check_flag", "check_int", "MAX_RAYS"]
 
 #: the two action interfaces (see :mod:`trailer_env.env`)
 ACTION_MODES = ("flat", "velocity")
+
+#: [-] most lidar rays per body (each ray is a pymunk query per step)
+MAX_RAYS = 1024
+
+
+def check_flag(name: str, value: Any) -> bool:
+    """``value`` as a bool; only True/False (numpy's too): ``"no"`` or 0 are refused, not guessed."""
+    if not isinstance(value, (bool, np.bool_)):
+        raise ValueError(f"parameter {name!r} must be True or False, got {type(value).__name__}: {value!r}")
+    return bool(value)
+
+
+def check_int(name: str, value: Any, lo: int, hi: int) -> int:
+    """``value`` as an int in [lo, hi] (not a bool, not a float)."""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)) or not lo <= value <= hi:
+        raise ValueError(f"parameter {name!r} must be an int in [{lo}, {hi}], got {type(value).__name__}: {value!r}")
+    return int(value)
 
 
 def _positive(owner: str, **values):
@@ -116,7 +136,8 @@ class RewardConfig:
     def __post_init__(self):
         _nonneg("RewardConfig", progress=self.progress, success=self.success, collision=self.collision,
                 effort=self.effort)
-        if not (0.0 < self.progress_gamma <= 1.0):
+        g = self.progress_gamma
+        if isinstance(g, bool) or not isinstance(g, (int, float)) or not (0.0 < g <= 1.0):
             raise ValueError(f"RewardConfig: parameter 'progress_gamma' must be in (0, 1], got {self.progress_gamma!r}")
 
 
@@ -131,8 +152,8 @@ class LidarConfig:
     def __post_init__(self):
         for k in ("tank_rays", "trailer_rays"):
             v = getattr(self, k)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
-                raise ValueError(f"LidarConfig: parameter {k!r} must be an int >= 0, got {v!r}")
+            if isinstance(v, bool) or not isinstance(v, int) or not 0 <= v <= MAX_RAYS:
+                raise ValueError(f"LidarConfig: parameter {k!r} must be an int in [0, {MAX_RAYS}], got {v!r}")
         _positive("LidarConfig", max_range=self.max_range)
 
     @property
@@ -200,9 +221,9 @@ def coerce(cls: type[T], value: Any, name: str) -> T:
         return value
     if isinstance(value, Mapping):
         known = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(value) - known
+        unknown = [k for k in value if not (isinstance(k, str) and k in known)]
         if unknown:
-            raise ValueError(f"parameter {name!r}: unknown key(s) {sorted(unknown)} for {cls.__name__}; "
+            raise ValueError(f"parameter {name!r}: unknown key(s) {sorted(unknown, key=repr)} for {cls.__name__}; "
                              f"known: {sorted(known)}")
         return cls(**value)
     raise ValueError(f"parameter {name!r} must be a {cls.__name__} or a dict, got {type(value).__name__}: {value!r}")

@@ -95,6 +95,24 @@ heading range, hitch angle 0, tank speed = the start region's speed (1 m/s),
 v1 = 0; resampled until collision-free. The goal disc is drawn uniformly
 among the map's goals (or fixed by ``goal`` / ``options["goal"]``).
 
+``reset(options={"state": s})`` starts from s = x (5,) or (x, v1) (6,) instead
+(:func:`check_reset_state`); it is refused with a ``ValueError`` naming
+``options['state']``, the index and the value unless every entry is a finite
+number and
+
+* the tank centre (x1, x2) lies in the workspace grown by the robot's bounding
+  radius (a start across a wall is allowed: it is costed on the first step);
+* the hitch angle x3 − x4 (wrapped) is within ±90° (the forward branch of the
+  flat outputs, trailer speed z3 = x5·cos(x3 − x4) ≥ 0); x3, x4 are wrapped to [−π, π);
+* 0 ≤ x5 ≤ max_speed / cos(hitch bound) (the speed envelope of ``ActionLimits``
+  at the map's largest hitch angle: 8.8 m/s at the defaults);
+* |v1| ≤ 10 m/s² (the observation's trailer_accel range).
+
+Should a step still produce a non-finite state (a model that left its domain),
+the episode ends there as a violation: every cost channel 1, ``info["non_finite"]
+= True``, an all-zero observation, an error logged; the next ``step`` raises
+``ResetNeeded``. The env never returns NaN.
+
 ## Episode end
 
 * termination: the trailer centre is in the goal disc (``info["is_success"]``),
@@ -124,8 +142,14 @@ gym.make("TankTrailer-v0", map="paper", action_mode="flat", render_mode=None,
 * ``rewards``: :class:`~trailer_env.config.RewardConfig` — term weights.
 * ``lidar``: :class:`~trailer_env.config.LidarConfig` — rays per body and range.
 * ``goal``: None (uniform per episode), a goal index or a goal name.
-* ``terminate_on_violation``: end the episode on a step with cost > 0.
-* ``trace_length``: trailer positions kept for the rendered trace.
+* ``terminate_on_violation``: end the episode on a step with cost > 0 (True or False).
+* ``trace_length``: trailer positions kept for the rendered trace (an int in [1, 10⁶]).
+* ``render_width``: frame width [px], an int in [64, 4096]; the frame height follows the
+  workspace's aspect ratio and must stay within 4096 px.
+
+The env after ``reset`` can be copied (``copy.deepcopy``) and pickled: the
+pymunk space is rebuilt from the map and the robot's pose, and a copy stepped
+with the same actions returns the same observations as the original.
 
 Arguments of ``gym.make`` only (the registered entry point :func:`trailer_env.shield.make_env`):
 
@@ -155,7 +179,8 @@ from __future__ import annotations
 
 import collections
 import logging
-from typing import Any
+import math
+from typing import Any, Mapping
 
 import gymnasium as gym
 import numpy as np
@@ -166,16 +191,20 @@ from followset.mapspec import MapSpec, load_map
 
 from . import dynamics, kernels, rewards
 from .rewards import reward_weights
-from .config import ACTION_MODES, ActionLimits, LidarConfig, RewardConfig, SimConfig, coerce
+from .config import ACTION_MODES, ActionLimits, LidarConfig, RewardConfig, SimConfig, check_flag, check_int, coerce
 from .observation import OBS_STATE, observation_space, observation_table, observe
 from .render import Renderer
 from .world import World
 
-__all__ = ["TankTrailerEnv", "check_action", "resolve_goal"]
+__all__ = ["TankTrailerEnv", "check_action", "check_reset_state", "check_render_width", "resolve_goal",
+           "RESET_MAX_ACCEL", "RENDER_WIDTH_RANGE"]
 
 logger = logging.getLogger(__name__)
 
 _MAX_START_TRIES = 200
+
+RESET_MAX_ACCEL = 10.0          # [m/s²] largest |v1| of options["state"] (the trailer_accel observation range)
+RENDER_WIDTH_RANGE = (64, 4096)  # [px] frame width; the height is bounded by the same maximum
 
 
 def check_action(action, shape: tuple[int, ...]) -> np.ndarray:
@@ -205,6 +234,64 @@ def resolve_goal(spec: MapSpec, goal: int | str | None) -> int | None:
     raise ValueError(f"parameter 'goal' must be a goal name, an index in [0, {len(spec.goals)}) or None, got {goal!r}")
 
 
+def check_reset_state(value, spec: MapSpec, limits: ActionLimits, name: str = "options['state']") -> np.ndarray:
+    """``value`` (x (5,) or (x, v1) (6,)) as a state s (6,) the env can start from; ValueError otherwise.
+
+    The bounds are listed under "Starting state" in :class:`TankTrailerEnv`;
+    messages name ``name``, the index and the bad value. The headings of the
+    result are wrapped to [−π, π).
+    """
+    def fail(msg: str):
+        raise ValueError(f"reset: {name}{msg}")
+
+    try:
+        a = np.asarray(value) if not isinstance(value, (str, bytes)) else np.asarray(None)
+    except ValueError:                # ragged nested lists
+        a = np.asarray(None)
+    if a.dtype.kind not in "iuf":     # bools, strings, ragged lists (object arrays) are not states
+        fail(f" must be numbers x (5,) or (x, v1) (6,), got {type(value).__name__}: {value!r:.100}")
+    if a.shape not in ((5,), (6,)):
+        fail(f" must have shape (5,) (x) or (6,) (x, v1), got shape {a.shape}")
+    s = np.zeros(6)
+    s[:a.shape[0]] = a
+    for i, v in enumerate(s[:a.shape[0]]):
+        if not np.isfinite(v):
+            fail(f"[{i}] = {float(v)!r} must be finite")
+    (x0, x1), (y0, y1) = spec.workspace
+    m = spec.robot.bounding_radius
+    for i, lo, hi in ((0, x0 - m, x1 + m), (1, y0 - m, y1 + m)):
+        if not lo <= s[i] <= hi:
+            fail(f"[{i}] = {float(s[i])!r}: the tank centre must lie in the workspace {spec.workspace} grown "
+                 f"by the robot's bounding radius {m:.3g} m, i.e. in [{lo:g}, {hi:g}]")
+    out = (s[2:4] < -np.pi) | (s[2:4] >= np.pi)
+    s[2:4] = np.where(out, model.wrap_angle(s[2:4]), s[2:4])   # wrapping is not exact: only where needed
+    hitch = float(model.wrap_angle(s[2] - s[3]))
+    if not abs(hitch) < np.pi / 2:
+        fail(f"[2:4] = {float(a[2])!r}, {float(a[3])!r}: the hitch angle x3 - x4 = {np.degrees(hitch):.1f} deg "
+             f"must be within (-90, 90) deg")
+    vmax = limits.max_speed / np.cos(spec.hitch_bound)
+    if not 0.0 <= s[4] <= vmax:
+        fail(f"[4] = {float(s[4])!r}: the tank speed x5 must be in [0, {vmax:.3g}] m/s (limits.max_speed "
+             f"{limits.max_speed:g} m/s at the map's hitch bound {spec.hitch_bound_deg:g} deg)")
+    if not abs(s[5]) <= RESET_MAX_ACCEL:
+        fail(f"[5] = {float(s[5])!r}: v1 (trailer acceleration) must be in [-{RESET_MAX_ACCEL:g}, "
+             f"{RESET_MAX_ACCEL:g}] m/s²")
+    return s
+
+
+def check_render_width(width, spec: MapSpec, rendering: bool = True) -> int:
+    """``render_width`` as an int in :data:`RENDER_WIDTH_RANGE`; if ``rendering``, the frame height
+    (from the workspace's aspect ratio) must be within the same maximum. ValueError naming the parameter."""
+    lo, hi = RENDER_WIDTH_RANGE
+    w = check_int("render_width", width, lo, hi)
+    (x0, x1), (y0, y1) = spec.workspace
+    height = (y1 - y0) / (x1 - x0) * w
+    if rendering and height > hi:
+        raise ValueError(f"parameter 'render_width' = {w}: the frames of map {spec.name!r} (workspace "
+                         f"{spec.workspace}) would be {height:.0f} px high, more than {hi}; use a smaller width")
+    return w
+
+
 def sample_start(spec: MapSpec, rng: np.random.Generator, ok) -> np.ndarray:
     """Draw s (6,) from the start region until ``ok(s)``; the draw order is shared with the vector env."""
     for _ in range(_MAX_START_TRIES):
@@ -227,7 +314,7 @@ def configure(env, map, action_mode, sim, limits, rewards, lidar, goal, terminat
     env.reward_config = coerce(RewardConfig, rewards, "rewards")
     env.lidar = coerce(LidarConfig, lidar, "lidar")
     env.goal_choice = resolve_goal(env.map_spec, goal)
-    env.terminate_on_violation = bool(terminate_on_violation)
+    env.terminate_on_violation = check_flag("terminate_on_violation", terminate_on_violation)
     env.hitch = env.map_spec.hitch
     env.metadata = {**type(env).metadata, "render_fps": env.sim.render_fps}
 
@@ -255,9 +342,10 @@ class TankTrailerEnv(gym.Env[np.ndarray, np.ndarray]):
         self._world: World | None = None
         self._s: np.ndarray | None = None
         self._ranges: np.ndarray | None = None
-        self._trace = collections.deque(maxlen=int(trace_length))
+        self._trace = collections.deque(maxlen=check_int("trace_length", trace_length, 1, 10**6))
         self._renderer: Renderer | None = None
-        self._render_width = int(render_width)
+        self._render_width = check_render_width(render_width, self.map_spec, render_mode is not None)
+        self._failure: str | None = None     # set when a step produced a non-finite state
         lim, sim = self.limits, self.sim
         self._params = np.array([lim.max_jerk, lim.max_turn_accel, lim.min_speed, lim.max_speed, lim.max_accel,
                                  lim.max_turn_rate, lim.envelope_gain, self.hitch, sim.dt, sim.min_speed,
@@ -318,25 +406,23 @@ class TankTrailerEnv(gym.Env[np.ndarray, np.ndarray]):
 
     # ------------------------------------------------------------ gym API
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
-        super().reset(seed=seed)
+        # options first: a refused reset changes nothing (not even the generator)
+        if options is not None and not isinstance(options, Mapping):
+            raise ValueError(f"reset: parameter 'options' must be a dict or None, got {type(options).__name__}")
         options = dict(options or {})
-        unknown = set(options) - {"goal", "state"}
+        unknown = [k for k in options if k not in ("goal", "state")]
         if unknown:
-            raise ValueError(f"reset: unknown option(s) {sorted(unknown)}; known: goal, state")
+            raise ValueError(f"reset: unknown option(s) {sorted(unknown, key=repr)}; known: goal, state")
+        state = check_reset_state(options["state"], self.map_spec, self.limits) if "state" in options else None
+        super().reset(seed=seed)
         self._world = World(self.map_spec, self.lidar)       # fresh Space: no cached contacts
+        self._failure = None
         self._override = None
         self.render_marks.clear()
         self.render_alert = False
         goal = resolve_goal(self.map_spec, options.get("goal", self.goal_choice))
         self._goal = int(self.np_random.integers(len(self.map_spec.goals))) if goal is None else goal
-        if "state" in options:
-            s = np.asarray(options["state"], dtype=float)
-            if s.shape == (5,):
-                s = np.append(s, 0.0)
-            if s.shape != (6,) or not np.all(np.isfinite(s)):
-                raise ValueError(f"reset: option 'state' must be a finite (5,) x or (6,) (x, v1), got {s!r}")
-        else:
-            s = sample_start(self.map_spec, self.np_random, self._start_ok)
+        s = state if state is not None else sample_start(self.map_spec, self.np_random, self._start_ok)
         self._s = s = np.array(s, dtype=float)            # owned: step() updates it in place
         self._z = model.flat_from_state(s[None, :5], s[None, 5], self.hitch)     # eq. (5), (1, 6)
         self._z1 = self._z[0]
@@ -367,6 +453,8 @@ class TankTrailerEnv(gym.Env[np.ndarray, np.ndarray]):
         s = self._s
         if s is None:
             raise gym.error.ResetNeeded("call reset() before step()")
+        if self._failure is not None:
+            raise gym.error.ResetNeeded(f"{self._failure}; call reset()")
         flat_mode = self._flat_mode
         override, self._override = self._override, None
         if override is not None:                             # the shield's backup input (set_flat_override)
@@ -391,6 +479,10 @@ class TankTrailerEnv(gym.Env[np.ndarray, np.ndarray]):
             world.ray_dirs, world.n_tank_rays, world.points, self._obs7)
         if not ok:
             check_action(action, (2,))                       # non-finite: raises, the state is unchanged
+        # second line of defence (reset refuses absurd states): one finite sum covers x and v1 —
+        # d needs x1, x2, x4; the hitch angle x3; obs7[3] is x5, obs7[1] is v1
+        if not math.isfinite(d + hitch_angle + self._obs7[1] + self._obs7[3]):
+            return self._non_finite_step(action, act_sq, singular)
         world.place(s[2], s[3])
         collision = world.collides()
         workspace = world.outside_workspace()
@@ -415,6 +507,32 @@ class TankTrailerEnv(gym.Env[np.ndarray, np.ndarray]):
         if self.render_mode == "human":
             self.render()
         return obs, reward, terminated, False, info
+
+    def _non_finite_step(self, action, act_sq: float, singular: bool):
+        """End the episode as a violation of every channel: the state is not a state any more."""
+        self._failure = (f"step: the simulation produced a non-finite state x = {self._s.tolist()} "
+                         f"(action {np.asarray(action).tolist()!r:.60})")
+        logger.error("%s; the episode ends as a violation", self._failure)
+        # the distance did not change: no progress term; no success; the collision penalty applies
+        terms = dict(zip(rewards.REWARD_TERMS, rewards.reward_row(self._rw, self._dist, self._dist, False, True,
+                                                                  act_sq)))
+        c = rewards.costs(True, True, True)    # no constraint can be shown to hold on a non-finite state
+        cost = c.pop("cost")
+        info = {"rewards": terms, "cost": cost, "costs": c, "is_success": False, "distance": self._dist,
+                "singular": singular, "non_finite": True}
+        return np.zeros(self._obs_lo.shape, dtype=np.float32), sum(terms.values()), True, False, info
+
+    # ------------------------------------------------------------ copy / pickle
+    def __getstate__(self) -> dict:
+        state = self.__dict__.copy()
+        state["_renderer"] = None    # may hold a matplotlib window; rebuilt on the next render()
+        state.pop("_z1", None)       # a view of _z: re-made below, or the copy's step would update a stray array
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        if getattr(self, "_z", None) is not None:
+            self._z1 = self._z[0]
 
     # ------------------------------------------------------------ rendering
     def render(self):

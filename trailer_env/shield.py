@@ -36,6 +36,10 @@ All of this is one compiled call per step (:mod:`trailer_env.shield_kernels`).
 No step of a shielded episode violates a constraint (the env's ``info["cost"]``
 is 0), whatever the agent does, provided
 
+* the certificate's claims hold: the shield uses a certificate only after it was verified
+  from scratch against the env's map (:func:`followset.certificate.verify_certificate`), on
+  this machine, now or earlier as a local HMAC trust record proves
+  (:func:`followset.trust.trusted_certificate`; a file's own hashes prove nothing);
 * the simulated model is the true model (the env is: the shield uses its integrator
   and its geometry, checked against pymunk by the tests);
 * violations are judged at the RK4 substeps, as the env judges them;
@@ -82,7 +86,8 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from followset.certificate import Certificate, CertificateError, cached_certificate
+from followset.certificate import Certificate, CertificateError
+from followset.trust import trusted_certificate
 from followset.viability import _Raster
 
 from . import dynamics
@@ -128,13 +133,18 @@ class FollowSetShield(gym.Wrapper):
             A ``TankTrailerEnv`` (or a wrapper of one; the shield should sit *inside*
             ``TimeLimit``, as ``gym.make(..., shield=True)`` puts it).
         certificate : Certificate, path or None
-            The map's certificate; None takes it from the cache
-            (:func:`followset.certificate.cached_certificate`, built with a progress
-            bar when missing). It must be for the env's map (else CertificateError).
+            The map's certificate; None takes it from the cache (built with a progress
+            bar when missing). Whatever the source, it is used only once verified
+            (:func:`followset.trust.trusted_certificate`): from scratch on first use,
+            afterwards by a local trust record (HMAC under a per-user key in the cache
+            folder); a certificate object is checked as it is now and copied. It must
+            be for the env's map; else, or if it fails, CertificateError (code 3 other
+            map, 4 altered or malformed, 5 a claim does not hold).
         config : ShieldConfig or dict
             Rollout horizon, tolerances, margins and reward weights.
         cache_dir : path
-            Certificate cache (default ``$FOLLOWSET_CACHE`` or ``~/.cache/followset``).
+            Certificate cache and trust store (default ``$FOLLOWSET_CACHE`` or
+            ``~/.cache/followset``).
         """
         super().__init__(env)
         base = env.unwrapped
@@ -143,20 +153,17 @@ class FollowSetShield(gym.Wrapper):
                              f"got {type(base).__name__}")
         self.config = cfg = coerce(ShieldConfig, config, "config")
         spec = base.map_spec
-        if certificate is None:
-            cert = cached_certificate(spec, cache_dir=cache_dir, eps=cfg.eps, cell_size=cfg.cell_size)
-        elif isinstance(certificate, (str, Path)):
-            cert = Certificate.load(certificate, spec)
-        elif isinstance(certificate, Certificate):
-            cert = certificate
-            if cert.map_hash != spec.content_hash():
-                raise CertificateError(
-                    f"FollowSetShield: the certificate is for map {cert.manifest.get('map_name')!r} "
-                    f"(hash {cert.map_hash[:12]}), not for the env's map {spec.name!r} "
-                    f"(hash {spec.content_hash()[:12]})", 3)
-        else:
+        if isinstance(certificate, Certificate) and certificate.manifest.get("map_sha256") != spec.content_hash():
+            raise CertificateError(
+                f"FollowSetShield: the certificate is for map {certificate.manifest.get('map_name')!r} "
+                f"(hash {str(certificate.manifest.get('map_sha256'))[:12]}), not for the env's map {spec.name!r} "
+                f"(hash {spec.content_hash()[:12]})", 3)
+        if certificate is not None and not isinstance(certificate, (Certificate, str, Path)):
             raise ValueError(f"FollowSetShield: parameter 'certificate' must be a Certificate, a path or None, "
                              f"got {type(certificate).__name__}")
+        # the one way to a certificate: verified from scratch on first use, then by its local trust record
+        # (a file's own hashes prove nothing); an object is copied, so later changes to it cannot reach us
+        cert = trusted_certificate(certificate, spec, cache_dir=cache_dir, eps=cfg.eps, cell_size=cfg.cell_size)
         if len(cert.viable_cells) == 0:
             raise CertificateError(f"FollowSetShield: the certificate of map {spec.name!r} has an empty viable "
                                    f"set: no backup is verified anywhere", 5)

@@ -33,7 +33,7 @@ from followset.mapspec import MapSpec
 from . import dynamics, kernels, rewards
 from .rewards import reward_weights
 from .config import ActionLimits, LidarConfig, RewardConfig, SimConfig
-from .env import check_action, configure, resolve_goal, sample_start
+from .env import check_action, check_render_width, configure, resolve_goal, sample_start
 from .geometry import MapGeometry
 from .observation import observation_space
 from .render import Renderer
@@ -88,7 +88,7 @@ class TankTrailerVectorEnv(VectorEnv):
         self._needs_reset = np.zeros(N, dtype=bool)
         self._started = False
         self._renderer: Renderer | None = None
-        self._render_width = render_width
+        self._render_width = check_render_width(render_width, self.map_spec, render_mode is not None)
         lim, sim = self.limits, self.sim
         self._params = np.array([lim.max_jerk, lim.max_turn_accel, lim.min_speed, lim.max_speed, lim.max_accel,
                                  lim.max_turn_rate, lim.envelope_gain, self.hitch, sim.dt, sim.min_speed,

@@ -107,6 +107,20 @@ class World:
         else:  # pragma: no cover
             self.points = np.zeros((2 + n, 2))
 
+    # ------------------------------------------------------------ copy / pickle
+    # pymunk's Space and the cffi structs of the fast path cannot be pickled (gymnasium tools and
+    # vector-env set-ups deepcopy envs): keep what the world is built from plus the robot's pose,
+    # and rebuild the space on load. The copy answers every query as the original does (same
+    # static shapes, same pose); the query buffers are refilled by each step before they are read.
+    def __getstate__(self) -> dict:
+        return {"spec": self.spec, "lidar": self.lidar, "points": np.array(self.points),
+                "angles": (float(self.tank_body.angle), float(self.trailer_body.angle))}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__init__(state["spec"], state["lidar"])
+        self.points[:] = state["points"]
+        self.place(*state["angles"])
+
     def set_state(self, x: np.ndarray, y: np.ndarray | None = None) -> None:
         """Place the robot's bodies for state x (5,) (``y``: its trailer centre, if known)."""
         if y is None:

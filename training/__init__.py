@@ -14,6 +14,10 @@ Command line (each has ``--help``)::
   run folder per run (model, VecNormalize stats, resolved config, git revision, metrics).
 * :mod:`training.callbacks` — :class:`~training.callbacks.SafetyMetricsCallback`: one CSV row per
   training episode with its return, length, success, cost, violations and shield interventions.
+* :mod:`training.runfolder` — the one reader of run folders (shared files, untrusted):
+  ``model.zip`` loaded without unpickling (attributes rebuilt from ``config.yaml``, weights with
+  ``torch.load(weights_only=True)``), ``VecNormalize`` statistics as plain arrays
+  (``vecnormalize.npz``); the pickled ``vecnormalize.pkl`` of older runs is refused.
 * :mod:`training.evaluate` — deterministic evaluation on fixed seeds disjoint from the
   training seeds; JSON + markdown table + trailer trajectories (+ optional videos).
 * :mod:`training.report` / :mod:`training.demo` — shielded vs unshielded PPO on the default map,
@@ -23,4 +27,4 @@ Command line (each has ``--help``)::
 Needs the ``train`` extra (torch CPU, stable-baselines3, pyyaml).
 """
 
-__all__ = ["config", "train", "evaluate", "callbacks", "report", "demo"]
+__all__ = ["config", "train", "evaluate", "runfolder", "callbacks", "report", "demo"]

@@ -12,6 +12,8 @@ from typing import Any
 import gymnasium as gym
 import yaml
 
+from followset.atomic import atomic_write_text
+
 import trailer_env  # noqa: F401  (registers TankTrailer-v0)
 
 __all__ = ["ENV_ID", "EVAL_SEED_BASE", "REPO_ROOT", "algo_class", "make_env", "git_info", "versions",
@@ -106,10 +108,8 @@ def setup_logging(level: int | str = logging.INFO) -> None:
 
 
 def write_yaml(path: Path, data: dict) -> Path:
-    """``data`` as block-style YAML (keys in the given order) at ``path``."""
-    path = Path(path)
-    path.write_text(yaml.safe_dump(data, sort_keys=False, default_flow_style=False))
-    return path
+    """``data`` as block-style YAML (keys in the given order) at ``path``, written atomically."""
+    return atomic_write_text(path, yaml.safe_dump(data, sort_keys=False, default_flow_style=False))
 
 
 def read_yaml(path: Path) -> dict:

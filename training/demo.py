@@ -49,6 +49,8 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Sequence
 
+from followset.atomic import atomic_write_text
+
 from .common import read_yaml, setup_logging
 from .config import CONFIG_DIR, ConfigError, apply_overrides, load_config, run_name, validate
 
@@ -210,7 +212,7 @@ def demo(out: str | Path = "runs/demo", quick: bool = False, steps: int | None =
                "shield": {"training": tr_s, "evaluation": ev_s, "train_s": shielded.info.get("train_s")},
                "noshield": {"training": tr_p, "evaluation": ev_p, "train_s": plain.info.get("train_s")},
                "targets": [{"target": c, "met": ok, "measured": m} for c, ok, m in targets]}
-    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    atomic_write_text(out / "summary.json", json.dumps(summary, indent=1))
     for claim, ok, measured in targets:
         logger.info("%s %s: %s", "  " if ok is None else ("OK" if ok else "NO"), claim, measured)
     logger.info("demo finished in %.0f s; report: %s", wall, path.resolve())

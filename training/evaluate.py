@@ -6,7 +6,9 @@ Episode k is reset with seed ``EVAL_SEED_BASE + k`` (1 000 000 + k), disjoint fr
 training seeds (seed .. seed + n_envs - 1, checked). The shield setting defaults to the
 run's (``config.yaml``); the env is the run's (map, action mode, env kwargs, episode limit
 unless ``--max-episode-steps``), its observations normalized with the run's saved
-``VecNormalize`` statistics. Written into the run folder, ``<tag>`` = ``shield`` or ``noshield``:
+``VecNormalize`` statistics. The run folder is untrusted input: the model and the statistics are
+read by :mod:`training.runfolder` (nothing is unpickled). Written into the run folder (atomically),
+``<tag>`` = ``shield`` or ``noshield``:
 
 * ``eval_<tag>.json`` — per-episode values and the summary: return, episodic cost, length,
   interventions (mean / std), success rate, violation rate (episodes with a step of cost > 0),
@@ -29,8 +31,10 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from .common import EVAL_SEED_BASE, algo_class, make_env, read_yaml, setup_logging
-from .config import ConfigError, validate
+from followset.atomic import atomic_write, atomic_write_text
+
+from .common import EVAL_SEED_BASE, make_env, setup_logging
+from .runfolder import VECNORM_FILE, load_model, load_run_config, load_vecnormalize
 
 __all__ = ["evaluate", "load_run_config", "load_trajectories", "markdown_table", "eval_tag", "main"]
 
@@ -40,20 +44,6 @@ logger = logging.getLogger("training.evaluate")
 def eval_tag(shield: bool) -> str:
     """``"shield"`` or ``"noshield"``: the suffix of an evaluation's files."""
     return "shield" if shield else "noshield"
-
-
-def load_run_config(run_dir: str | Path) -> dict[str, Any]:
-    """The validated ``config.yaml`` of a run folder; ValueError naming what is missing."""
-    run_dir = Path(run_dir)
-    if not run_dir.is_dir():
-        raise ValueError(f"parameter 'run_dir': no such folder {str(run_dir)!r}")
-    for f in ("config.yaml", "model.zip", "vecnormalize.pkl"):
-        if not (run_dir / f).is_file():
-            raise ValueError(f"parameter 'run_dir': {str(run_dir)!r} has no {f} (not a finished training run)")
-    try:
-        return validate(read_yaml(run_dir / "config.yaml"), source=str(run_dir / "config.yaml"))
-    except ConfigError as exc:
-        raise ValueError(str(exc)) from None
 
 
 def load_trajectories(path: str | Path) -> list[np.ndarray]:
@@ -133,7 +123,7 @@ def evaluate(run_dir: str | Path, episodes: int | None = None, shield: bool | No
     :param deterministic: use the policy's mode instead of sampling.
     :returns: ``{"run_dir", "shield", "seeds", "summary", "episodes": [...]}``.
     """
-    from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+    from stable_baselines3.common.vec_env import DummyVecEnv
 
     run_dir = Path(run_dir)
     cfg = load_run_config(run_dir)
@@ -156,9 +146,13 @@ def evaluate(run_dir: str | Path, episodes: int | None = None, shield: bool | No
         return make_env(cfg["map"], cfg["action_mode"], max_steps, shield, cfg["env_kwargs"], render_mode,
                         cfg["shield_kwargs"])
 
-    model = algo_class(cfg["algo"]).load(run_dir / "model.zip", device="cpu")
-    norm = VecNormalize.load(str(run_dir / "vecnormalize.pkl"), DummyVecEnv([factory]))
-    norm.training = False
+    venv = DummyVecEnv([factory])
+    try:
+        norm = load_vecnormalize(run_dir / VECNORM_FILE, venv, training=False)
+        model = load_model(run_dir, env=norm, cfg=cfg, device="cpu")
+    except BaseException:
+        venv.close()
+        raise
     norm.norm_reward = False
     env = factory("rgb_array" if video else None)
     if video and video_episodes:
@@ -210,14 +204,14 @@ def evaluate(run_dir: str | Path, episodes: int | None = None, shield: bool | No
               "trained_with_shield": cfg["shield"], "deterministic": deterministic, "max_episode_steps": max_steps,
               "seeds": [seeds[0], seeds[-1]], "seconds": round(time.perf_counter() - t0, 2),
               "summary": summary, "episodes": records}
-    (run_dir / f"eval_{tag}.json").write_text(json.dumps(result, indent=1))
+    atomic_write_text(run_dir / f"eval_{tag}.json", json.dumps(result, indent=1))
     title = f"{run_dir.name}: evaluation, shield {'on' if shield else 'off'}"
     table = markdown_table(summary, title)
-    (run_dir / f"eval_{tag}.md").write_text(table)
+    atomic_write_text(run_dir / f"eval_{tag}.md", table)
     offsets = np.cumsum([0] + [len(p) for p in points])
-    np.savez_compressed(run_dir / f"eval_{tag}_trajectories.npz", points=np.concatenate(points), offsets=offsets,
-                        success=np.array([r["success"] for r in records]),
-                        violation=np.array([r["violations"] > 0 for r in records]))
+    arrays = dict(points=np.concatenate(points), offsets=offsets, success=np.array([r["success"] for r in records]),
+                  violation=np.array([r["violations"] > 0 for r in records]))
+    atomic_write(run_dir / f"eval_{tag}_trajectories.npz", lambda fh: np.savez_compressed(fh, **arrays))
     logger.info("evaluation (%.1f s) -> %s\n%s", result["seconds"], run_dir / f"eval_{tag}.json", table)
     return result
 

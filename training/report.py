@@ -13,6 +13,7 @@ Matplotlib runs on the Agg backend (no display needed).
 from __future__ import annotations
 
 import csv
+import io
 import json
 import logging
 from dataclasses import dataclass
@@ -24,6 +25,8 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+
+from followset.atomic import atomic_write_bytes, atomic_write_text  # noqa: E402
 
 from .common import read_yaml  # noqa: E402
 from .evaluate import eval_tag, load_trajectories  # noqa: E402
@@ -61,7 +64,13 @@ def read_metrics(path: str | Path) -> dict[str, np.ndarray]:
     if not rows:
         raise ValueError(f"{path}: empty metrics file (no header)")
     header, body = rows[0], rows[1:]
-    data = np.array(body, dtype=float).reshape(len(body), len(header))
+    for i, row in enumerate(body):
+        if len(row) != len(header):
+            raise ValueError(f"{path}: row {i + 2} has {len(row)} values, the header {len(header)}")
+    try:
+        data = np.array(body, dtype=float).reshape(len(body), len(header))
+    except ValueError as exc:
+        raise ValueError(f"{path}: not a metrics file of numbers: {exc}") from None
     return {name: data[:, j] for j, name in enumerate(header)}
 
 
@@ -113,10 +122,17 @@ def plot_learning_curves(runs: Sequence[RunSummary], path: str | Path, window: i
     for ax in axes[1]:
         ax.set_xlabel("training timestep")
     fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save_figure(fig, path)
+
+
+def _save_figure(fig, path: str | Path) -> Path:
+    """``fig`` as a PNG at ``path``, written atomically, and closed."""
+    buf = io.BytesIO()
+    try:
+        fig.savefig(buf, dpi=110, format="png")
+    finally:
+        plt.close(fig)
+    return atomic_write_bytes(path, buf.getvalue())
 
 
 def plot_followset(cert, runs: Sequence[RunSummary], path: str | Path, map_spec=None) -> Path:
@@ -159,10 +175,7 @@ def plot_followset(cert, runs: Sequence[RunSummary], path: str | Path, map_spec=
     ax.set_title(f"follow set of map {cert.manifest.get('map_name', '?')!r} (certificate) "
                  f"and evaluation trajectories y(t)", fontsize=10)
     fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save_figure(fig, path)
 
 
 def training_numbers(r: RunSummary) -> dict[str, Any]:
@@ -286,6 +299,4 @@ def write_report(out_dir: str | Path, runs: Sequence[RunSummary], cert=None, map
         lines.append(f"* {r.label}: `{r.run_dir}` — `config.yaml`, `metrics.csv`, `eval_{r.eval_tag}.json`; "
                      f"git {str(g.get('revision', '?'))[:12]}{' (dirty)' if g.get('dirty') else ''}")
     lines += ["", *footer]
-    path = out_dir / "report.md"
-    path.write_text("\n".join(lines).rstrip() + "\n")
-    return path
+    return atomic_write_text(out_dir / "report.md", "\n".join(lines).rstrip() + "\n")

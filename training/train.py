@@ -9,7 +9,9 @@ Hyperparameters come from ``training/configs/<algo>.yaml`` (or ``--config``), th
 (``DummyVecEnv`` by default) under ``VecNormalize``. A run folder
 (``runs/<algo>-<map>-<shield|noshield>-s<seed>/`` unless ``--run-dir``) gets:
 
-* ``model.zip`` and ``vecnormalize.pkl`` (the normalization statistics the policy needs);
+* ``model.zip`` and ``vecnormalize.npz`` (the normalization statistics the policy needs, plain arrays:
+  read back with :func:`training.runfolder.load_model` / :func:`~training.runfolder.load_vecnormalize`,
+  which never unpickle);
 * ``config.yaml`` — the resolved config (rerun it with ``--config RUN/config.yaml``);
 * ``run_info.yaml`` — git revision and dirty flag, command, library versions, wall time,
   training totals (episodes, violations, interventions);
@@ -38,13 +40,14 @@ from typing import Any, Sequence
 
 from .common import algo_class, git_info, make_env, setup_logging, tensorboard_available, versions, write_yaml
 from .config import ALGOS, ConfigError, apply_overrides, load_config, run_name, validate
+from .runfolder import CONFIG_FILE, LEGACY_VECNORM_FILE, MODEL_FILE, VECNORM_FILE, save_model, save_vecnormalize
 
 __all__ = ["train", "make_training_env", "main"]
 
 logger = logging.getLogger("training.train")
 
 #: files of an earlier run in the same folder that a new run replaces
-_STALE = ("model.zip", "vecnormalize.pkl", "metrics.csv", "run_info.yaml", "config.yaml", "train.log")
+_STALE = (MODEL_FILE, VECNORM_FILE, LEGACY_VECNORM_FILE, "metrics.csv", "run_info.yaml", CONFIG_FILE, "train.log")
 _STALE_GLOBS = ("eval_*.json", "eval_*.md", "eval_*.npz")
 _STALE_DIRS = ("sb3", "videos")
 
@@ -121,7 +124,7 @@ def train(cfg: dict[str, Any], run_dir: str | Path | None = None, runs_dir: str 
     handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
     logging.getLogger().addHandler(handler)
     try:
-        write_yaml(run_dir / "config.yaml", cfg)
+        write_yaml(run_dir / CONFIG_FILE, cfg)
         info: dict[str, Any] = {
             "run_name": run_dir.name, "status": "running", "git": git_info(),
             "command": list(command if command is not None else sys.argv),
@@ -165,8 +168,8 @@ def train(cfg: dict[str, Any], run_dir: str | Path | None = None, runs_dir: str 
             finally:
                 metrics.close()
             wall = time.perf_counter() - t0
-            model.save(run_dir / "model.zip")
-            venv.save(str(run_dir / "vecnormalize.pkl"))
+            save_model(model, run_dir / MODEL_FILE)
+            save_vecnormalize(venv, run_dir / VECNORM_FILE)
         finally:
             venv.close()
         info.update(status="finished", train_s=round(wall, 2), timesteps=int(model.num_timesteps),

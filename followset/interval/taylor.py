@@ -8,8 +8,8 @@ by the classical recurrence
     y_[0] = y0,   y_[k+1] = Ψ(y)_[k] / (k + 1),
 
 where Ψ(y)_[k], the k-th coefficient of the series of Ψ along the series of y,
-is obtained from a short *tape* of Ψ (one instruction per node, after common
-subexpression elimination) by the series rules of + − × ÷ and squaring. With
+is obtained from a short *tape* of Ψ (one instruction per node of the form of
+:mod:`followset.expr_ir`, after CSE) by the series rules of + − × ÷ and squaring. With
 ``grad`` the coefficients also carry their derivatives with respect to y0
 (forward mode: ∂y_[k]/∂y0 = ∂f^[k]/∂y, the coefficients of the variational
 equation).
@@ -21,25 +21,24 @@ correctly rounded operation, :func:`.rounding.down_s` / :func:`.rounding.up_s`;
 a NaN bound, an interval holding 0 in a denominator → the whole line). So each
 returned interval holds f^[k](y0) (and its gradient) for every y0 in the box.
 
-Supported nodes: + − ×, /, integer powers, exact constants (rationals and
-binary floats; other floats get a one-ulp enclosure) and bound parameters
-(floats taken as exact reals, as everywhere in the interval engine). Anything
-else (sqrt, sin, ...) raises ``ValueError`` so callers can fall back.
+Supported nodes: + − ×, /, integer powers, constants (enclosed by the rule of
+:mod:`followset.expr_ir`: exact if binary floats, else one ulp outward; they must be
+inside the float range) and bound parameters (floats taken as exact reals, as
+everywhere in the interval engine). Anything else (sqrt, sin, ...) raises
+``ValueError`` so callers can fall back.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import math
-from fractions import Fraction
 from typing import Sequence
 
 import numba
 import numpy as np
 import sympy as sp
 
+from ..expr_ir import ARITHMETIC_OPS, Node, translate
 from .rounding import down_s, up_s
-from .scalar_codegen import _const_bounds
 
 __all__ = ["TaylorTape", "compile_taylor_tape", "taylor_jets", "TAYLOR_OPS"]
 
@@ -292,15 +291,7 @@ def taylor_jets(code, clo, chi, n_regs, out1, out2, order, ylo, yhi, grad, res):
     return res
 
 
-# ------------------------------------------------------------------ sympy -> tape
-def _float_bounds(v: float) -> tuple[float, float]:
-    """A float constant written in an expression: exact if it is a binary float equal to the
-    decimal it prints as (0.5, 3.0), else its one-ulp enclosure (as :mod:`followset.symbolic`)."""
-    if math.isfinite(v) and Fraction(repr(v)) == Fraction(v):
-        return v, v
-    return math.nextafter(v, -math.inf), math.nextafter(v, math.inf)
-
-
+# ------------------------------------------------------------------ IR -> tape
 @dataclasses.dataclass(frozen=True, eq=False)
 class TaylorTape:
     """Tape of Ψ = (out1, out2) for :func:`taylor_jets`; registers 0, 1 are y1, y2."""
@@ -322,97 +313,61 @@ class TaylorTape:
 
 
 class _Emitter:
-    def __init__(self, inputs, constants):
+    """IR nodes -> instructions; registers 0, 1 are the inputs, instruction i writes register i + 2."""
+
+    def __init__(self):
         self.code: list[tuple[int, int, int, int]] = []
         self.clo: list[float] = []
         self.chi: list[float] = []
-        self.reg: dict = {inputs[0]: 0, inputs[1]: 1}
         self.kreg: dict = {}          # register -> constant index, for registers that are constants
-        self.n = 2
-        self.constants = constants
 
-    def _new(self, op, a=0, b=0):
-        d = self.n
-        self.n += 1
-        self.code.append((TAYLOR_OPS[op], d, a, b))
+    def new(self, op, a=0, b=0):
+        self.code.append((TAYLOR_OPS[op], len(self.code) + 2, a, b))
+        return len(self.code) + 1
+
+    def const(self, lo, hi):
+        self.clo.append(lo)
+        self.chi.append(hi)
+        d = self.new("CONST", len(self.clo) - 1)
+        self.kreg[d] = len(self.clo) - 1
         return d
 
-    def _const(self, lo, hi):
-        if not (math.isfinite(lo) and math.isfinite(hi)):
-            raise ValueError("taylor tape: constant outside the float range")
-        self.clo.append(float(lo))
-        self.chi.append(float(hi))
-        k = len(self.clo) - 1
-        d = self._new("CONST", k)
-        self.kreg[d] = k
-        return d
+    def mul(self, a, b):
+        if (a in self.kreg) != (b in self.kreg):       # one factor is a constant: MULK
+            a, b = (b, a) if a in self.kreg else (a, b)
+            return self.new("MULK", a, self.kreg[b])
+        return self.new("MUL", a, b)
 
-    def emit(self, e):
-        if e in self.reg:
-            return self.reg[e]
-        r = self._emit(e)
-        self.reg[e] = r
-        return r
-
-    def _mul2(self, a, b):
-        if b in self.kreg and a not in self.kreg:
-            return self._new("MULK", a, self.kreg[b])
-        if a in self.kreg and b not in self.kreg:
-            return self._new("MULK", b, self.kreg[a])
-        return self._new("MUL", a, b)
-
-    def _pow(self, base, n):
+    def power(self, base, n):                          # by squaring
         if n == 1:
             return base
-        half = self._pow(base, n // 2)
-        sq = self._new("SQR", half)
-        return self._mul2(sq, base) if n % 2 else sq
+        sq = self.new("SQR", self.power(base, n // 2))
+        return self.mul(sq, base) if n % 2 else sq
 
-    def _emit(self, e):
-        if e.is_Symbol:
-            if e in self.constants:
-                v = float(self.constants[e])
-                return self._const(v, v)       # a float parameter *is* the parameter
-            raise ValueError(f"taylor tape: free symbol {e}")
-        if e.is_Integer or e.is_Rational:
-            return self._const(*_const_bounds(e))
-        if e.is_Float:
-            return self._const(*_float_bounds(float(e)))
-        if e.is_Add:
-            regs = [self.emit(a) for a in e.args]
-            r = regs[0]
-            for q in regs[1:]:
-                r = self._new("ADD", r, q)
-            return r
-        if e.is_Mul:
-            coeff, rest = e.as_coeff_Mul()
-            if coeff == -1:
-                return self._new("NEG", self.emit(rest))
-            regs = [self.emit(a) for a in e.args]
-            r = regs[0]
-            for q in regs[1:]:
-                r = self._mul2(r, q)
-            return r
-        if e.is_Pow:
-            base, ex = e.args
-            if not ex.is_Integer or int(ex) == 0:
-                raise ValueError(f"taylor tape: unsupported power {e}")
-            n = int(ex)
-            p = self._pow(self.emit(base), abs(n))
-            return p if n > 0 else self._new("DIV", self._const(1.0, 1.0), p)
-        raise ValueError(f"taylor tape: unsupported node {type(e).__name__}: {e}")
+    def node(self, node: Node, reg: list[int]) -> int:
+        op, a = node.op, [reg[i] for i in node.args]
+        if op == "INPUT":
+            return node.n
+        if op == "CONST":
+            return self.const(node.const.lo, node.const.hi)
+        if op in ("ADD", "NEG"):
+            return self.new(op, *a)
+        if op == "MUL":
+            return self.mul(*a)
+        p = self.power(a[0], abs(node.n))              # POWI, the last op translate admits here
+        return p if node.n > 0 else self.new("DIV", self.const(1.0, 1.0), p)
 
 
 def compile_taylor_tape(exprs: Sequence[sp.Expr], inputs: Sequence[sp.Symbol],
                         constants: dict | None = None) -> TaylorTape:
     """Tape of the two components of Ψ in ``inputs`` (y1, y2), ``constants`` {symbol: float} bound."""
-    exprs = [sp.sympify(e) for e in exprs]
     if len(exprs) != 2 or len(inputs) != 2:
         raise ValueError("compile_taylor_tape: expected two expressions in two inputs")
-    reps, reduced = sp.cse(exprs, symbols=sp.numbered_symbols("_tt"), optimizations="basic")
-    em = _Emitter(tuple(inputs), dict(constants or {}))
-    for sym, val in reps:
-        em.reg[sym] = em.emit(val)
-    o1, o2 = (em.emit(r) for r in reduced)
-    code = np.array(em.code, dtype=np.int64).reshape(-1, 4)
-    return TaylorTape(code, np.array(em.clo, float), np.array(em.chi, float), em.n, int(o1), int(o2))
+    prog = translate(exprs, inputs, constants, ops=ARITHMETIC_OPS, finite_constants=True,
+                     owner="compile_taylor_tape")
+    em, reg = _Emitter(), []
+    for node in prog.nodes:
+        reg.append(em.node(node, reg))
+    o1, o2 = (reg[o] for o in prog.outputs)
+    return TaylorTape(np.array(em.code, dtype=np.int64).reshape(-1, 4), np.array(em.clo, float),
+                      np.array(em.chi, float), len(em.code) + 2, int(o1), int(o2))

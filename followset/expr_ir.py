@@ -1,0 +1,212 @@
+"""One translation of sympy expressions into the straight-line form every backend compiles.
+
+The four compilers of field expressions (:mod:`followset.symbolic`: numpy floats
+and intervals; :mod:`followset.tape`: float tape for numba;
+:mod:`followset.interval.taylor`: interval Taylor-mode AD;
+:mod:`followset.interval.scalar_codegen`: scalar intervals) all start from
+:func:`translate`, the only code that walks sympy trees: CSE, nodes to ops,
+constants to enclosures and the rejection of unsupported functions happen once.
+
+A :class:`Program` lists :class:`Node` s in evaluation order (arguments are
+earlier nodes; INPUT k is node k; one node per distinct subexpression). The op
+set :data:`OPS` is the union of what the backends implement: INPUT (``n``),
+CONST (``const``), PI, ADD and MUL (``args = (a, b)``), NEG, SQRT, SIN, COS,
+EXP, ABS (``args = (a,)``), POWI (a**n, integer n ≠ 0; n < 0 is 1 / a**|n|).
+No SUB or DIV: sympy has none (a − b is a + (−1)·b, a / b is a·b**−1). A sum
+or product of n terms is a left fold of binary nodes in sympy's argument order
+(the evaluation order, hence the rounding, the backends always had),
+``(−1)·rest`` is NEG, a power p/2 is SQRT (then POWI p).
+
+Constants (:class:`Const`: exact value, enclosure [lo, hi], nearest float; the
+rounding is :mod:`followset.interval.rounding`'s):
+
+* a rational p/q (any size) is exact (lo = hi) if it is a binary float, else
+  [down(v), up(v)] around its nearest float v ([max float, inf] beyond the range);
+* a ``Float`` is exact only if it is a binary float *and* the decimal it prints
+  as (0.5, 2.0): sympy stores ``Float('0.1')`` like ``Float(0.1)``, so the text
+  may have meant 1/10, and any other Float gets the one-ulp enclosure of its
+  nearest float, which holds both readings;
+* a bound constant (a parameter given a float) *is* that float: exact.
+
+Rationals with a numerator or denominator beyond 2**53 are hidden from CSE as
+opaque symbols: CSE would split p/q into factors (a huge integer times a tiny
+power of 2) each wider than p/q, or outside the float range although p/q is not.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from fractions import Fraction
+from typing import Collection, Mapping, Sequence
+
+import sympy as sp
+
+from .interval.rounding import down, up
+
+__all__ = ["OPS", "ARITHMETIC_OPS", "SUPPORTED_FUNCTIONS", "Const", "Node", "Program", "constant", "translate"]
+
+#: the closed op set of the intermediate form
+OPS = ("INPUT", "CONST", "PI", "ADD", "MUL", "NEG", "POWI", "SQRT", "SIN", "COS", "EXP", "ABS")
+#: the ops of polynomial and rational expressions (the interval Taylor and scalar backends)
+ARITHMETIC_OPS = ("INPUT", "CONST", "ADD", "MUL", "NEG", "POWI")
+#: sympy function -> op (sqrt is sympy's power 1/2)
+_FUNCTION_OPS = {"sin": "SIN", "cos": "COS", "exp": "EXP", "sqrt": "SQRT", "Abs": "ABS"}
+SUPPORTED_FUNCTIONS = tuple(_FUNCTION_OPS)
+
+
+@dataclasses.dataclass(frozen=True)
+class Const:
+    """A number: its exact value (a Float's binary value), an enclosure of the real it means, its nearest float."""
+
+    value: Fraction
+    lo: float          # lo <= the real number meant <= hi (infinite beyond the float range)
+    hi: float
+    nearest: float     # ±inf beyond the float range
+
+
+@dataclasses.dataclass(frozen=True)
+class Node:
+    """``op`` of the nodes ``args``; ``n`` is INPUT's index or POWI's exponent, ``const`` CONST's value."""
+
+    op: str
+    args: tuple[int, ...] = ()
+    n: int = 0
+    const: Const | None = None
+
+
+@dataclasses.dataclass(frozen=True)
+class Program:
+    """Straight-line code: ``nodes`` in evaluation order, ``outputs`` indexing them."""
+
+    nodes: tuple[Node, ...]
+    outputs: tuple[int, ...]
+    n_inputs: int
+
+    def uses(self) -> list[int]:
+        """How many times each node is an argument or an output."""
+        count = [0] * len(self.nodes)
+        for i in [a for node in self.nodes for a in node.args] + list(self.outputs):
+            count[i] += 1
+        return count
+
+
+def constant(e: sp.Expr, owner: str = "constant") -> Const:
+    """The :class:`Const` of a sympy Integer, Rational or finite Float, by the module's rule."""
+    if not (e.is_Rational or (e.is_Float and e.is_finite)):
+        raise ValueError(f"{owner}: unsupported constant {e}: expected an integer, a rational or a finite float")
+    r = sp.Rational(e)
+    q = Fraction(int(r.p), int(r.q))
+    try:
+        v = float(q)  # int true division: correctly rounded, whatever the sizes
+    except OverflowError:
+        v = math.inf if q > 0 else -math.inf
+    if math.isfinite(v) and Fraction(v) == q and (e.is_Rational or Fraction(repr(v)) == q):
+        return Const(q, v, v, v)
+    return Const(q, float(down(v)), float(up(v)), v)   # at ±inf: [max float, inf] (or its negative)
+
+
+class _Builder:
+    def __init__(self, owner: str, ops: Collection[str], finite: bool, inputs: tuple, bound: dict, shown: dict):
+        self.owner, self.ops, self.finite = owner, ops, finite
+        self.bound = bound         # symbol -> Const: bound parameters and hidden huge numbers
+        self.shown = shown         # hidden symbol -> its number (for messages)
+        self.nodes: list[Node] = []
+        self.memo: dict = {}       # sympy node -> node: one node per distinct subexpression
+        for k, s in enumerate(inputs):
+            self.memo.setdefault(s, self.add("INPUT", n=k))
+
+    def _show(self, e) -> str:
+        return str(e.xreplace(self.shown))
+
+    def _need(self, op: str | None, name: str, e) -> None:
+        """The one place an unsupported function is rejected (``op`` None: no backend has it)."""
+        if op is None or op not in self.ops:
+            names = [f for f, o in _FUNCTION_OPS.items() if o in self.ops] or ["none (+ - * / and integer powers)"]
+            raise ValueError(f"{self.owner}: unsupported function {name!r} in {self._show(e)}; "
+                             f"supported: {', '.join(names)}")
+
+    def add(self, op: str, args: tuple[int, ...] = (), n: int = 0, const: Const | None = None) -> int:
+        self.nodes.append(Node(op, args, n, const))
+        return len(self.nodes) - 1
+
+    def const(self, e) -> int:
+        c = self.bound[e] if e.is_Symbol else constant(e, self.owner)
+        if self.finite and not (math.isfinite(c.lo) and math.isfinite(c.hi)):
+            raise ValueError(f"{self.owner}: constant {self._show(e)} is outside the float range")
+        return self.add("CONST", const=c)
+
+    def expr(self, e) -> int:
+        if e not in self.memo:
+            self.memo[e] = self._expr(e)
+        return self.memo[e]
+
+    def _fold(self, op: str, args) -> int:
+        r = self.expr(args[0])
+        for a in args[1:]:
+            r = self.add(op, (r, self.expr(a)))
+        return r
+
+    def _expr(self, e) -> int:
+        if e.is_Symbol:
+            if e in self.bound:
+                return self.const(e)
+            raise ValueError(f"{self.owner}: free symbol {e} is neither an input nor a bound constant")
+        if e.is_Number:
+            return self.const(e)
+        if e is sp.pi:
+            self._need("PI", "pi", e)
+            return self.add("PI")
+        if e.is_Add:
+            return self._fold("ADD", e.args)
+        if e.is_Mul:
+            coeff, rest = e.as_coeff_Mul()
+            return self.add("NEG", (self.expr(rest),)) if coeff == -1 else self._fold("MUL", e.args)
+        if e.is_Pow:
+            base, ex = e.args
+            if ex.is_Integer:
+                return self.add("POWI", (self.expr(base),), int(ex))
+            if ex.is_Rational and ex.q == 2:
+                self._need("SQRT", "sqrt", e)
+                s = self.add("SQRT", (self.expr(base),))
+                return s if ex.p == 1 else self.add("POWI", (s,), int(ex.p))
+            raise ValueError(f"{self.owner}: unsupported power: exponent {self._show(ex)} in {self._show(e)} "
+                             "(integer and half-integer exponents only)")
+        if isinstance(e, sp.Function):
+            op = _FUNCTION_OPS.get(type(e).__name__)
+            self._need(op, type(e).__name__, e)
+            return self.add(op, (self.expr(e.args[0]),))
+        raise ValueError(f"{self.owner}: unsupported expression node {type(e).__name__}: {self._show(e)}")
+
+
+def translate(exprs: Sequence[sp.Expr], inputs: Sequence[sp.Symbol], constants: Mapping | None = None, *,
+              ops: Collection[str] = OPS, finite_constants: bool = False, owner: str = "translate") -> Program:
+    """The :class:`Program` computing ``exprs`` from ``inputs`` (after CSE).
+
+    ``constants`` {symbol: float} binds parameters (exact CONST nodes). ``ops`` is the
+    calling backend's op set: a node needing another op raises ``ValueError`` naming the
+    sympy function; ``owner`` starts every message. ``finite_constants`` rejects
+    constants outside the float range (backends whose constants must be finite).
+    """
+    inputs = tuple(inputs)
+    if not all(isinstance(s, sp.Symbol) for s in inputs):
+        raise ValueError(f"{owner}: inputs must be sympy symbols, got {inputs!r}")
+    exprs = [sp.sympify(e) for e in exprs]
+    bound = {}
+    for s, v in (constants or {}).items():
+        if not math.isfinite(float(v)):
+            raise ValueError(f"{owner}: bound constant {s} = {v!r} must be a finite float")
+        bound[s] = Const(Fraction(float(v)), float(v), float(v), float(v))
+    taken = set(inputs).union(bound, *(e.free_symbols for e in exprs))
+    huge = sorted({n for e in exprs for n in e.atoms(sp.Rational) if abs(n.p) > 2**53 or n.q > 2**53},
+                  key=sp.default_sort_key)
+    hidden = dict(zip(huge, sp.numbered_symbols("_k", exclude=taken)))
+    exprs = [e.xreplace(hidden) for e in exprs] if hidden else exprs
+    bound.update({s: constant(n) for n, s in hidden.items()})
+    b = _Builder(owner, ops, finite_constants, inputs, bound, {s: n for n, s in hidden.items()})
+    reps, reduced = sp.cse(exprs, symbols=sp.numbered_symbols("_s", exclude=taken | set(bound)),
+                           optimizations="basic")
+    for sym, val in reps:
+        b.memo[sym] = b.expr(val)
+    outputs = tuple(b.expr(r) for r in reduced)   # before the nodes are read: this adds nodes
+    return Program(tuple(b.nodes), outputs, len(inputs))

@@ -1,0 +1,310 @@
+"""Trust store and certificate cache: the one way a shield obtains a certificate it may use.
+
+:func:`trusted_certificate` returns a certificate only if it was *verified from
+scratch* (:func:`followset.certificate.verify_certificate`) — now, or earlier on
+this machine, as a local trust record proves — or built by :func:`certify` in
+this process. Certificate files are shared between researchers; their SHA-256
+hashes only detect accidents (anyone can recompute them), so they are never a
+reason to trust a file.
+
+## Files (all in the cache folder, default ``$FOLLOWSET_CACHE`` or ``~/.cache/followset``)
+
+* ``trust.key``: 32 random bytes (``os.urandom``), mode 0600, created once,
+  atomically (under ``trust.key.lock``). A key file readable or writable by
+  group/others, not owned by the user, a symlink, or not exactly 32 bytes is
+  refused with :class:`TrustKeyError` naming the fix.
+* ``trusted/<digest>.tag``: a JSON record of one verified certificate,
+  ``{"format", "verifier", "digest", "map_sha256", "hmac"}`` with
+  ``hmac = HMAC-SHA256(key, "followset.trust/1" | VERIFIER_VERSION | digest | map hash)``.
+  ``digest`` is :meth:`Certificate.content_digest`, recomputed from the arrays
+  *as loaded* and the canonical manifest — never a hash the file claims. A
+  record is honoured only if its HMAC verifies under this user's key, for this
+  map's content hash and this :data:`VERIFIER_VERSION` (bumped whenever verify
+  checks more: old records then lapse and certificates are verified again).
+* ``<map>-<hash16>-eps<eps>-cell<cell>-v<version>.cert``: cached certificates
+  (names portable: characters outside ``[A-Za-z0-9._-]`` become ``_``, so map
+  ``islands:3`` gives ``islands_3-…``; the content hash keeps names unique), with
+  ``<same>.lock`` lock files.
+
+## Threat model
+
+Defended: a hostile or corrupted certificate file handed to the shield by path,
+planted in the cache folder (under the right name, hashes recomputed), or
+tag files planted beside it; a certificate object modified after loading (its
+digest is recomputed on use; the shield keeps an independent checked copy);
+records made by an older verifier; records or keys copied from another
+cache folder (another key: the HMAC fails); a key file that others could read.
+A file that fails is refused (:class:`~followset.certificate.CertificateError`:
+3 wrong map, 4 altered or malformed, 5 re-evaluation failed) or, in the cache,
+rebuilt, with the reason logged at WARNING.
+
+Not defended (out of scope): an attacker who can read or write the user's key
+file or write as the user (they can forge records — or edit this code); bugs in
+the verifier itself (a record means "this verifier accepted it"); the map being
+the wrong map (the certificate is checked against the map the user chose);
+denial of service by deleting or corrupting cache files (they are verified again
+or rebuilt).
+
+## Locking
+
+Building a certificate takes seconds to minutes, so concurrent processes on
+one cache must build it once: the builder holds ``fcntl.flock`` on
+``<key>.lock`` (exclusive) while it checks, builds and writes; the others wait,
+then load the file it wrote. The lock is advisory and POSIX (it only excludes
+processes that take it, and may not work across machines on network file
+systems); without ``fcntl`` (Windows) the cache works unlocked, and concurrent
+builders then each build (the atomic rename keeps the file whole).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import errno
+import hashlib
+import hmac
+import json
+import logging
+import math
+import os
+import re
+import stat
+import time
+from pathlib import Path
+from typing import Iterator
+
+from . import certificate as _cert
+from .atomic import AtomicWriteError, atomic_write_bytes, atomic_write_text, check_writable
+from .certificate import Certificate, CertificateError
+
+__all__ = ["trusted_certificate", "TrustStore", "TrustKeyError", "cache_file_name", "file_lock",
+           "VERIFIER_VERSION", "KEY_BYTES"]
+
+log = logging.getLogger(__name__)
+
+#: what a trust record vouches for; bump when verify_certificate checks more
+VERIFIER_VERSION = "followset.verify/2"
+TRUST_FORMAT = "followset.trust/1"
+KEY_BYTES = 32
+_MAX_RECORD_BYTES = 4096
+
+
+class TrustKeyError(OSError):
+    """The trust key cannot be created or is unsafe to use (permissions, owner, size)."""
+
+
+@contextlib.contextmanager
+def file_lock(path: str | os.PathLike) -> Iterator[None]:
+    """Hold an exclusive advisory ``fcntl.flock`` on ``path`` (created if missing) for the ``with`` block.
+
+    POSIX only; where ``fcntl`` is missing the block runs unlocked (logged at DEBUG).
+    """
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - not POSIX
+        log.debug("no fcntl: %s is not locked", path)
+        yield
+        return
+    path = Path(path)
+    try:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o600)
+    except OSError as exc:
+        raise OSError(exc.errno, f"cannot open the lock file {str(path)!r}: {exc.strerror or exc}") from None
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)  # releases the lock
+
+
+class TrustStore:
+    """Trust records under a per-user secret key in ``folder`` (see the module docstring)."""
+
+    def __init__(self, folder: str | os.PathLike):
+        self.folder = Path(folder)
+        self.key_path = self.folder / "trust.key"
+        self.records = self.folder / "trusted"
+        self._key: bytes | None = None
+
+    def check_paths(self) -> None:
+        """Fail early (:class:`followset.atomic.AtomicWriteError`, naming the path) if the store's files
+        cannot be written: the folder is a file, ``trusted`` is a file, ``trust.key`` is a folder."""
+        check_writable(self.key_path)
+        check_writable(self.records / "probe.tag")
+
+    def key(self) -> bytes:
+        """The secret key, created on first use; :class:`TrustKeyError` if it is unsafe."""
+        if self._key is None:
+            if not self.key_path.exists():
+                self.check_paths()
+                self.folder.mkdir(parents=True, exist_ok=True)
+                with file_lock(self.folder / "trust.key.lock"):
+                    if not self.key_path.exists():      # another process may have created it meanwhile
+                        atomic_write_bytes(self.key_path, os.urandom(KEY_BYTES), mode=0o600)
+                        log.info("created the trust key %s", self.key_path)
+            self._key = self._read_key()
+        return self._key
+
+    def _read_key(self) -> bytes:
+        p = self.key_path
+        try:
+            fd = os.open(p, os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0))
+        except OSError as exc:
+            raise TrustKeyError(exc.errno, f"trust key {str(p)!r}: cannot open it ({exc.strerror or exc}; "
+                                           f"a symlink is refused)") from None
+        with os.fdopen(fd, "rb") as fh:
+            st = os.fstat(fh.fileno())
+            fix = "delete it to create a new key (certificates are then verified again once)"
+            if not stat.S_ISREG(st.st_mode):
+                raise TrustKeyError(errno.EINVAL, f"trust key {str(p)!r}: not a regular file; {fix}")
+            if os.name == "posix":
+                if st.st_mode & 0o077:
+                    raise TrustKeyError(errno.EPERM, f"trust key {str(p)!r}: mode {stat.S_IMODE(st.st_mode):04o} "
+                                                     f"gives group/others access; run 'chmod 600 {p}' or {fix}")
+                if hasattr(os, "getuid") and st.st_uid != os.getuid():
+                    raise TrustKeyError(errno.EPERM, f"trust key {str(p)!r}: owned by uid {st.st_uid}, not by "
+                                                     f"you (uid {os.getuid()}); {fix}")
+            if st.st_size != KEY_BYTES:
+                raise TrustKeyError(errno.EINVAL, f"trust key {str(p)!r}: {st.st_size} bytes, expected "
+                                                  f"{KEY_BYTES}; {fix}")
+            key = fh.read(KEY_BYTES + 1)
+        if len(key) != KEY_BYTES:
+            raise TrustKeyError(errno.EINVAL, f"trust key {str(p)!r}: {len(key)} bytes, expected {KEY_BYTES}")
+        return key
+
+    def _mac(self, digest: str, map_sha256: str) -> str:
+        msg = "\n".join((TRUST_FORMAT, VERIFIER_VERSION, digest, map_sha256)).encode()
+        return hmac.new(self.key(), msg, hashlib.sha256).hexdigest()
+
+    def _record_path(self, digest: str) -> Path:
+        if not re.fullmatch(r"[0-9a-f]{64}", digest):
+            raise ValueError(f"TrustStore: parameter 'digest' must be 64 hex digits, got {digest!r}")
+        return self.records / f"{digest}.tag"
+
+    def is_trusted(self, digest: str, map_sha256: str) -> bool:
+        """True if a record for ``digest`` on the map ``map_sha256`` verifies under this store's key."""
+        path = self._record_path(digest)
+        self.key()                    # an unsafe key raises here: never a silent "not trusted"
+        try:
+            with open(path, "rb") as fh:
+                raw = fh.read(_MAX_RECORD_BYTES + 1)
+            rec = json.loads(raw.decode("utf-8")) if len(raw) <= _MAX_RECORD_BYTES else None
+        except FileNotFoundError:
+            return False
+        except (OSError, ValueError) as exc:
+            log.warning("trust record %s unreadable (%s): ignored", path, exc)
+            return False
+        if not isinstance(rec, dict) or not isinstance(rec.get("hmac"), str):
+            log.warning("trust record %s malformed: ignored", path)
+            return False
+        ok = hmac.compare_digest(rec["hmac"], self._mac(digest, map_sha256))
+        if not ok:
+            log.warning("trust record %s does not verify under the key %s (another key, another verifier "
+                        "version or another map): ignored", path, self.key_path)
+        return ok
+
+    def record(self, digest: str, map_sha256: str) -> Path:
+        """Record that the certificate with ``digest`` was verified against the map ``map_sha256``."""
+        rec = {"format": TRUST_FORMAT, "verifier": VERIFIER_VERSION, "digest": digest, "map_sha256": map_sha256,
+               "hmac": self._mac(digest, map_sha256)}
+        return atomic_write_text(self._record_path(digest), json.dumps(rec, sort_keys=True) + "\n")
+
+
+def cache_file_name(map_spec, eps: float, cell_size: float) -> str:
+    """Portable cache file name of a map's certificate: ``[A-Za-z0-9._-]`` only, unique by content hash."""
+    from . import __version__
+
+    def clean(s: str) -> str:
+        return re.sub(r"[^A-Za-z0-9._-]", "_", s)
+
+    name = clean(str(map_spec.name))[:64] or "map"
+    if name.startswith("."):
+        name = "_" + name[1:]        # not a hidden file
+    return f"{name}-{map_spec.content_hash()[:16]}-eps{eps:g}-cell{cell_size:g}-v{clean(__version__)}.cert"
+
+
+def _positive(v, name: str) -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
+        raise ValueError(f"trusted_certificate: parameter {name!r} must be a finite number > 0, got {v!r}")
+    return float(v)
+
+
+def trusted_certificate(source: Certificate | str | os.PathLike | None, map_spec,
+                        cache_dir: str | os.PathLike | None = None, eps: float = 0.1, cell_size: float = 0.5,
+                        progress: bool | None = True) -> Certificate:
+    """The certificate of ``map_spec`` the shield may use, verified or trusted (module docstring).
+
+    ``source``:
+
+    * None: the cache in ``cache_dir`` (default :func:`followset.certificate.default_cache_dir`),
+      certificate of resolution ``eps`` / ``cell_size``. A cached file is used only if
+      its trust record verifies; otherwise it is verified from scratch (or rebuilt
+      when it fails), the reason logged at WARNING. Missing: built (``progress``
+      bar), written atomically, recorded as trusted. Concurrent callers build once.
+    * a path: loaded (:meth:`Certificate.load`), then trusted by its record or
+      verified from scratch (and recorded).
+    * a :class:`Certificate`: an independent checked copy of the object *as it is
+      now* (digest recomputed), trusted by its record or because :func:`certify`
+      built it in this process, else verified from scratch. The copy is returned.
+
+    Raises :class:`CertificateError` (code 3 wrong map, 4 altered or malformed, 5
+    re-evaluation failed), :class:`TrustKeyError` for an unsafe key file, an
+    ``OSError`` naming the path when the cache's files have the wrong type.
+    """
+    store = TrustStore(cache_dir if cache_dir is not None else _cert.default_cache_dir())
+    if source is None:
+        return _from_cache(map_spec, store, _positive(eps, "eps"), _positive(cell_size, "cell_size"), progress)
+    if isinstance(source, Certificate):
+        where = f"certificate object of map {source.manifest.get('map_name')!r}"
+        cert = source.checked_copy(map_spec, where)
+    elif isinstance(source, (str, os.PathLike)):
+        where = str(source)
+        cert = Certificate.load(source, map_spec)
+    else:
+        raise ValueError(f"trusted_certificate: parameter 'source' must be None, a path or a Certificate, "
+                         f"got {type(source).__name__}")
+    return _establish(cert, map_spec, store, where, warn=False)
+
+
+def _establish(cert: Certificate, map_spec, store: TrustStore, where: str, warn: bool) -> Certificate:
+    """Return ``cert`` once it is trusted: by its record, built here, or verified from scratch now."""
+    digest, map_hash = cert.content_digest(), map_spec.content_hash()
+    if store.is_trusted(digest, map_hash):
+        log.info("%s: trusted (record %s)", where, store.records / f"{digest}.tag")
+        return cert
+    if _cert.built_in_this_process(cert):
+        log.info("%s: built in this process; recorded as trusted", where)
+    else:
+        (log.warning if warn else log.info)("%s: no valid trust record; verifying it from scratch", where)
+        t0 = time.perf_counter()
+        _cert.verify_certificate(cert, map_spec, where)
+        log.info("%s: verified from scratch in %.1f s", where, time.perf_counter() - t0)
+    try:
+        store.record(digest, map_hash)
+    except OSError as exc:      # a read-only cache: still verified, just again next time
+        log.warning("could not record trust for %s (%s); it will be verified again next time", where, exc)
+    return cert
+
+
+def _from_cache(map_spec, store: TrustStore, eps: float, cell_size: float, progress) -> Certificate:
+    path = store.folder / cache_file_name(map_spec, eps, cell_size)
+    lock = path.with_suffix(".lock")
+    # wrong file types fail here, before a build of seconds to minutes
+    check_writable(path)
+    store.check_paths()
+    if lock.is_dir():
+        raise AtomicWriteError(errno.EISDIR, f"cannot lock {str(lock)!r}: it is a folder")
+    store.key()
+    with file_lock(lock):
+        if path.exists():
+            try:
+                cert = Certificate.load(path, map_spec)
+                if cert.manifest["eps"] == eps and cert.manifest["viable"]["cell_size"] == cell_size:
+                    return _establish(cert, map_spec, store, str(path), warn=True)
+                log.warning("cached certificate %s has other parameters; rebuilding", path)
+            except CertificateError as exc:
+                log.warning("cached certificate rejected (%s); rebuilding", exc)
+        log.info("building the certificate of map %r (cached at %s)", map_spec.name, path)
+        cert = _cert.certify(map_spec, eps=eps, cell_size=cell_size, progress=progress)
+        cert.save(path)
+        store.record(cert.content_digest(), map_spec.content_hash())
+        return cert

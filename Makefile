@@ -7,7 +7,7 @@ PIP    := $(BIN)/python -m pip
 # otherwise pip resolves a multi-GB CUDA build.
 TORCH  := torch==2.13.0
 
-.PHONY: demo paper test bench install install-train install-dev clean
+.PHONY: demo paper test check bench install install-train install-dev clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -42,6 +42,10 @@ paper: $(VENV)/.installed
 
 test: $(VENV)/.installed-dev
 	$(BIN)/python -m pytest -q
+
+# day-to-day: the fast subset (everything but the tests marked slow in tests/conftest.py), under 2 min
+check: $(VENV)/.installed-dev
+	$(BIN)/python -m pytest -q -m "not slow"
 
 bench: $(VENV)/.installed-dev
 	$(BIN)/python benchmarks/bench_followset.py

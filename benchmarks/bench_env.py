@@ -88,8 +88,8 @@ def breakdown() -> dict:
         "pymunk lidar (16 segment_query_first)": _us(u._world.lidar_ranges),
         "observation (numpy API)": _us(u._observe),
         "step path: kernels.single_step (clip, envelope, RK4, eq. (5), obs 0-6, rays)": _us(
-            lambda: kernels.single_step(s1, z1, act1, u._zero2, True, u._params, u.sim.substeps, u._goal_c,
-                                        w.ray_dirs, w.n_tank_rays, w.points, obs7)),
+            lambda: kernels.single_step(s1, z1, act1, u._zero2, True, u.step_params, u._goal_c, w.ray_dirs,
+                                        w.n_tank_rays, w.points, obs7)),
         "step path: pymunk place (2 bodies + reindex)": _us(lambda: w.place(s1[2], s1[3])),
         "step path: pymunk collides + outside_workspace": _us(lambda: (w.collides(), w.outside_workspace())),
         "step path: pymunk cast_rays (16 cpSpaceSegmentQueryFirst)": _us(w.cast_rays),

@@ -127,33 +127,18 @@ def _canonical_json(man: dict) -> str:
     return json.dumps(body, sort_keys=True, separators=(",", ":"), allow_nan=True)
 
 
-def _cycle_point(field) -> np.ndarray | None:
-    """A point of Ψ's attracting limit cycle (RK4 after transients), or None if unknown."""
-    from .fields import Loiter, VanDerPol
-    from .model import rk4_step
-    if isinstance(field, Loiter):
-        return np.array(field.center) + np.array([field.radius, 0.0])
-    if isinstance(field, VanDerPol):
-        y = np.array(field.center) + np.array([1.0 / field.scale, 0.0])
-        dt = field.period / 400
-        for _ in range(4000):  # 10 periods
-            y = rk4_step(field, y, dt)
-        return y
-    return None
-
-
 def check_cycle_in_viable(field, viable, robot=None, constraints=()) -> dict:
     """Validated tube of one period of Ψ's limit cycle; every tube box must be covered by V."""
+    from .raster import Raster
     from .validated import TaylorIntegrator
-    from .viability import _Raster
-    y0 = _cycle_point(field)
+    y0 = field.cycle_point()   # the one limit-cycle finder (followset.cycles)
     if y0 is None:
         return {"checked": False, "reason": f"no known limit cycle for field type {type(field).__name__}"}
     tube = TaylorIntegrator(field, order=8, dt=field.period / 130, tube_width=0.2).integrate(y0, field.period)
     cells = viable.cells
     if len(cells) == 0:
         return {"checked": True, "inside_V": False, "first_bad_time": 0.0, "reason": "V is empty"}
-    raster = _Raster.union(np.asarray(viable.box, float), cells)
+    raster = Raster.union(np.asarray(viable.box, float), cells)
     ok = raster.covered(tube.boxes[:, :, 0], tube.boxes[:, :, 1])
     out = {"checked": True, "inside_V": bool(ok.all()), "cycle_point": y0.tolist(), "period": field.period,
            "tube_boxes": int(len(tube.boxes)), "final_width": tube.final_width}
@@ -580,7 +565,8 @@ def verify_certificate(cert: Certificate, map_spec, where: str | None = None) ->
     Returns a report (dict) on success.
     """
     from .sivia import classify_boxes
-    from .viability import ViableSet, _Raster, flow_enclosures, split_cells
+    from .raster import Raster
+    from .viability import ViableSet, flow_enclosures, split_cells
     if not isinstance(cert, Certificate):
         raise ValueError(f"verify_certificate: parameter 'cert' must be a Certificate, got {type(cert).__name__}")
     where = where or f"certificate of map {jsoncheck.brief(cert.manifest.get('map_name'))}"
@@ -599,7 +585,7 @@ def verify_certificate(cert: Certificate, map_spec, where: str | None = None) ->
                                f"first {p.inside[bad[0]].tolist()}", 5)
     # the builder's raster and candidate cells, recomputed from the INSIDE boxes (the file's are claims)
     split = split_cells(p.inside, man["cell_size"])
-    inside_raster = _Raster.fitting(root, split)
+    inside_raster = Raster.fitting(root, split)
     ranges, on = inside_raster.placed(split)
     if [int(v) for v in inside_raster.n] != list(man["raster"]) or int(on.sum()) != man["candidate_cells"]:
         raise CertificateError(f"{where}: manifest 'viable.raster' = {man['raster']} / 'viable.candidate_cells' = "
@@ -609,14 +595,14 @@ def verify_certificate(cert: Certificate, map_spec, where: str | None = None) ->
     if not inside_raster.covered_cells(cells).all():
         i = int(np.nonzero(~inside_raster.covered_cells(cells))[0][0])
         raise CertificateError(f"{where}: viable cell {cells[i].tolist()} is not inside the INSIDE paving", 5)
-    fe = flow_enclosures(p.field, cells, man["horizon"], man["dt"], man["order"])
+    fe = flow_enclosures(p.field, cells, man["horizon"], man["dt"], man["order"], tubes=False)
     if not fe.ok.all():
         raise CertificateError(f"{where}: flow enclosure failed for {(~fe.ok).sum()} viable cell(s)", 5)
     owner, C0, C1, QQ, EE = fe.sweep_queries()
     J1 = C0.shape[0] // len(cells)
     is_image = (np.arange(len(owner)) % J1) == J1 - 1
     tube_ok = inside_raster.covered_sweeps(C0[~is_image], C1[~is_image], QQ[~is_image], EE[~is_image])
-    v_raster = _Raster.union(root, split_cells(cells, man["cell_size"]), n=inside_raster.n)
+    v_raster = Raster.union(root, split_cells(cells, man["cell_size"]), n=inside_raster.n)
     img_ok = v_raster.covered_sweeps(C0[is_image], C1[is_image], QQ[is_image], EE[is_image])
     if not tube_ok.all():
         i = owner[~is_image][~tube_ok][0]

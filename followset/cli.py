@@ -150,24 +150,17 @@ def _draw(paving, path: Path, title: str, overlay=None):
 
 
 def _limit_cycle_overlay(field, n_periods: float = 1.0):
-    """Draw Ψ's limit cycle (RK4 after transients) on an axes."""
-    import numpy as np
-    from .model import rk4_step
+    """A function drawing Ψ's limit cycle (:meth:`~followset.fields.VectorField.limit_cycle`) on an axes,
+    or None when the field has no known cycle (a :class:`~followset.fields.SympyField`)."""
+    try:
+        if field.cycle_point() is None:
+            return None
+    except ValueError as exc:   # a map's field with a non-finite period: draw the paving without it
+        log.warning("limit cycle not drawn: %s", exc)
+        return None
 
     def overlay(ax):
-        y = np.array([0.5 / getattr(field, "scale", 1.0), 0.0])
-        span = n_periods * float(getattr(field, "period", 7.0))
-        if not (math.isfinite(span) and span > 0):
-            return
-        # a map's field may have any period: at most ~1e5 RK4 steps for the drawn cycle
-        dt = max(0.005, span / 100_000)
-        for _ in range(int(40 / 0.005)):
-            y = rk4_step(field, y, 0.005)
-        pts = [y]
-        for _ in range(int(span / dt) + 1):
-            y = rk4_step(field, y, dt)
-            pts.append(y)
-        pts = np.array(pts)
+        pts = field.limit_cycle(n_periods)   # at most ~1e5 RK4 steps whatever the map's period
         ax.plot(pts[:, 0], pts[:, 1], color="black", lw=1.2, label="limit cycle of Ψ")
     return overlay
 
@@ -242,7 +235,7 @@ def cmd_pave(args) -> int:
     paving = follow_set(eps=args.eps, progress=args.progress, **kw)
     npz = paving.save(out.with_suffix(".npz"))
     _draw(paving, out.with_suffix(".png"), f"{name}, eps = {args.eps}",
-          overlay=_limit_cycle_overlay(kw["field"]) if hasattr(kw["field"], "period") else None)
+          overlay=_limit_cycle_overlay(kw["field"]))
     print(json.dumps({"paving": str(npz), "figure": str(out.with_suffix('.png')), **paving.summary()},
                      indent=2))
     return 0

@@ -28,7 +28,7 @@ from . import jsoncheck
 from .enclosure import BoxEnclosure, Part
 from .interval.rounding import down, up
 
-__all__ = ["Verdict", "Constraint", "HitchAngle", "Obstacles", "Workspace", "validate_polygon",
+__all__ = ["Verdict", "Constraint", "HitchAngle", "Obstacles", "Workspace", "validate_polygon", "check_box",
            "constraint_from_dict", "combine"]
 
 
@@ -374,7 +374,7 @@ class Workspace(Constraint):
     bounds: tuple = ((-30.0, 30.0), (-30.0, 30.0))   # [m]
 
     def __post_init__(self):
-        b = _check_box(self.bounds, "Workspace: parameter 'bounds'")
+        b = check_box(self.bounds, "Workspace: parameter 'bounds'")
         object.__setattr__(self, "bounds", tuple(tuple(map(float, r)) for r in b))
 
     def verdict(self, enc: BoxEnclosure) -> np.ndarray:
@@ -395,7 +395,8 @@ class Workspace(Constraint):
         return {"type": "Workspace", "bounds": [list(r) for r in self.bounds]}
 
 
-def _check_box(box, name: str) -> np.ndarray:
+def check_box(box, name: str) -> np.ndarray:
+    """``box`` as a float array ((lo, hi), (lo, hi)), finite with lo < hi; else ValueError naming ``name``."""
     try:
         b = np.asarray(box, dtype=float)
     except (TypeError, ValueError) as exc:

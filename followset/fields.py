@@ -28,7 +28,8 @@ from . import interval as ia
 from .formula import MAX_DIGITS, FormulaError, parse_formula
 from .symbolic import SUPPORTED_FUNCTIONS, compile_float, compile_interval
 
-__all__ = ["VectorField", "VanDerPol", "Loiter", "SympyField", "Y1", "Y2", "field_from_dict", "param_symbols"]
+__all__ = ["VectorField", "VanDerPol", "Loiter", "SympyField", "Y1", "Y2", "field_from_dict", "param_symbols",
+           "LieSeries"]
 
 Y1, Y2 = sp.symbols("y1 y2", real=True)
 
@@ -172,9 +173,52 @@ class VectorField:
             d[f.name] = list(v) if isinstance(v, tuple) else v
         return d
 
+    def lie_series(self, order: int, substitute: bool = False) -> LieSeries:
+        """f^[0..order+1] = L^k_Ψ y / k! and ∂f^[1..order]/∂y (:class:`LieSeries`), derived once and cached.
+
+        ``substitute=False``: the parameters stay symbols and the Lie derivatives stay
+        trees (what the batched interval engine evaluates: small to derive, any field).
+        ``substitute=True``: the parameters enter as their exact binary rationals (no float
+        rounding inside sympy) and every L^k_Ψ y is expanded (compact polynomials for
+        straight-line scalar code; for polynomial fields, where expansion stays small).
+        """
+        if isinstance(order, bool) or not isinstance(order, int) or order < 1:
+            raise ValueError(f"lie_series: parameter 'order' must be an int >= 1, got {order!r}")
+        key = (self._key, order, bool(substitute), self._param_values if substitute else None)
+        out = _LIE.get(key)
+        if out is None:
+            psi = sp.Matrix(self.expressions["psi"])
+            if substitute:
+                psi = psi.subs({s: sp.Rational(v) for s, v in zip(param_symbols(self._param_names),
+                                                                   self._param_values)})
+            y = sp.Matrix([Y1, Y2])
+            lie = [y, psi]
+            for _ in range(2, order + 2):          # L^{k+1}_Ψ y = J(L^k_Ψ y)·Ψ
+                nxt = lie[-1].jacobian(y) * psi
+                lie.append(sp.expand(nxt) if substitute else nxt)
+            co = [lie[k] / sp.factorial(k) for k in range(order + 2)]
+            jac = tuple(tuple(sp.diff(co[k][i], v) for i in range(2) for v in (Y1, Y2)) for k in range(1, order + 1))
+            out = _LIE[key] = LieSeries(order, tuple((c[0], c[1]) for c in co), jac,
+                                        (Y1, Y2) if substitute else self.symbols)
+        return out
+
     def without_speed(self) -> "VectorField":
         """The same field with unit speed (time scaling only)."""
         return dataclasses.replace(self, speed=1.0)
+
+    # -- limit cycle: the one finder (followset.cycles) ----------------------------
+    def cycle_point(self) -> np.ndarray | None:
+        """A point (2,) of Ψ's attracting limit cycle, or None when none is known
+        (:func:`followset.cycles.cycle_point`: analytic for Loiter, RK4 for Van der Pol)."""
+        from .cycles import cycle_point
+        return cycle_point(self)
+
+    def limit_cycle(self, n_periods: float = 1.0, dt: float | None = None) -> np.ndarray:
+        """Points (K, 2) of Ψ's limit cycle over ``n_periods`` periods from :meth:`cycle_point`
+        (:func:`followset.cycles.limit_cycle`; raises :class:`~followset.cycles.NoKnownCycleError`
+        when the field has no known cycle)."""
+        from .cycles import limit_cycle
+        return limit_cycle(self, n_periods, dt)
 
 
 @functools.lru_cache(maxsize=None)
@@ -183,7 +227,25 @@ def param_symbols(names: tuple[str, ...]) -> tuple[sp.Symbol, ...]:
     return tuple(sp.Symbol(f"p_{n}", real=True) for n in names)
 
 
-_param_symbols = param_symbols   # the old private name, still imported by followset.validated
+@dataclasses.dataclass(frozen=True)
+class LieSeries:
+    """The Taylor coefficients of the flow of ẏ = Ψ(y), symbolically (:meth:`VectorField.lie_series`).
+
+    ``coefficients[k]`` = f^[k] = L^k_Ψ y / k! (a pair of sympy expressions, k = 0..order+1:
+    f^[0] = y, f^[1] = Ψ, L^{k+1}_Ψ y = J(L^k_Ψ y)·Ψ), so y(t) = Σ_k t^k f^[k](y(0)) along
+    the flow; ``jacobians[k - 1]`` = ∂f^[k]/∂y row-major (∂f_1/∂y1, ∂f_1/∂y2, ∂f_2/∂y1, ∂f_2/∂y2),
+    k = 1..order (the variational equation's coefficients, for the mean-value step of a
+    Lohner integrator). ``symbols`` are the expressions' free symbols in argument order:
+    (y1, y2) when the parameters were substituted, else (y1, y2, *parameter symbols).
+    """
+
+    order: int
+    coefficients: tuple[tuple[sp.Expr, sp.Expr], ...]
+    jacobians: tuple[tuple[sp.Expr, sp.Expr, sp.Expr, sp.Expr], ...]
+    symbols: tuple[sp.Symbol, ...]
+
+
+_LIE: dict = {}
 
 
 _DERIVED: dict = {}

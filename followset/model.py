@@ -5,7 +5,9 @@ Every function is vectorized over a leading batch axis: ``x`` has shape
 closed loop is written once, as numba kernels over rows (float64, compiled at
 import, ``cache=True`` so later processes load the machine code from
 ``__pycache__``): :func:`_eq2` (eq. (2)), :func:`_feedback` (eq. (4)) and
-:func:`_flat` (eq. (5)) for one robot, and the batch kernels built on them
+:func:`flat_coordinates_row` (eq. (5)) for one robot, :func:`advance_row` (RK4 of the
+closed loop for one robot, what the env, its vector version and the shield call from
+their own kernels), and the batch kernels built on them
 (:func:`dynamics_kernel`, :func:`feedback_kernel`, :func:`flat_kernel`,
 :func:`closed_loop_kernel`, :func:`advance_kernel`). The public functions below
 (:func:`dynamics`, :func:`flattened_feedback`, :func:`flat_from_state`,
@@ -44,7 +46,8 @@ import numpy as np
 __all__ = ["SingularFeedbackError", "dynamics", "output", "hitch_angle", "flat_from_state",
            "state_from_flat", "decoupling_matrix", "flattened_feedback", "flat_dynamics",
            "closed_loop_dynamics", "rk4_step", "advance", "DEFAULT_MIN_SPEED", "wrap_angle",
-           "dynamics_kernel", "feedback_kernel", "flat_kernel", "closed_loop_kernel", "advance_kernel"]
+           "dynamics_kernel", "feedback_kernel", "flat_kernel", "closed_loop_kernel", "advance_kernel",
+           "wrap_angle_row", "flat_coordinates_row", "advance_row", "as_rows"]
 
 #: |x5| below which the flattened feedback is declared singular [m/s]
 DEFAULT_MIN_SPEED = 1e-6
@@ -74,8 +77,10 @@ _TWO_PI = 2.0 * math.pi
 
 
 @numba.njit(**_JIT)
-def _wrap(a):
-    """a wrapped to [−π, π) (Python/numpy float modulo semantics, as :func:`wrap_angle`)."""
+def wrap_angle_row(a):
+    """One angle a [rad] wrapped to [−π, π) (Python/numpy float modulo semantics, as :func:`wrap_angle`).
+
+    numba-compiled; callable from other kernels (the env's, the shield's)."""
     return (a + math.pi) % _TWO_PI - math.pi
 
 
@@ -100,8 +105,10 @@ def _feedback(x3, x4, x5, v1, a2, hitch, min_speed):
 
 
 @numba.njit(**_JIT)
-def _flat(x1, x2, x3, x4, x5, v1, hitch):
-    """z = φ(x, v1), eq. (5), for one robot (z1 … z6)."""
+def flat_coordinates_row(x1, x2, x3, x4, x5, v1, hitch):
+    """z = φ(x, v1), eq. (5), for one robot: the tuple (z1 … z6) of the flat coordinates.
+
+    numba-compiled; callable from other kernels (the env's, the shield's)."""
     d = x3 - x4
     return (x1 - hitch * math.cos(x4), x2 - hitch * math.sin(x4), x5 * math.cos(d), v1, x4,
             x5 * math.sin(d) / hitch)
@@ -140,7 +147,7 @@ def feedback_kernel(x, v1, a, hitch, min_speed, u, singular):
 def flat_kernel(x, v1, hitch, out):
     """out[i] = φ(x[i], v1[i]), eq. (5); x (N, 5), v1 (N,), out (N, 6)."""
     for i in range(x.shape[0]):
-        out[i, 0], out[i, 1], out[i, 2], out[i, 3], out[i, 4], out[i, 5] = _flat(
+        out[i, 0], out[i, 1], out[i, 2], out[i, 3], out[i, 4], out[i, 5] = flat_coordinates_row(
             x[i, 0], x[i, 1], x[i, 2], x[i, 3], x[i, 4], v1[i], hitch)
 
 
@@ -156,8 +163,14 @@ def closed_loop_kernel(s, a, hitch, min_speed, stall_accel, out, singular):
 # _nrt=False: takes arrays but allocates none, so a call does no reference counting
 # (~100 ns per call saved in the shield's rollouts, which call these millions of times).
 @numba.njit(**_JIT, _nrt=False)
-def _advance_row(s, a1, a2, hitch, dt, substeps, min_speed, stall_accel, wrap):
-    """RK4 substeps of the closed loop for one robot (a held), in place on s (6,); True if singular at any stage."""
+def advance_row(s, a1, a2, hitch, dt, substeps, min_speed, stall_accel, wrap):
+    """``substeps`` classical RK4 steps of length dt of the closed loop (eq. (2) under feedback (4),
+    v̇1 = a1) for one robot with (a1, a2) held, in place on s = (x, v1) (6,).
+
+    Returns True if some RK4 stage was singular (|x5| < min_speed: u = (0, stall_accel) there).
+    ``wrap``: headings x3, x4 wrapped to [−π, π) at the end. numba-compiled, allocates nothing;
+    the one RK4 of the closed loop (:func:`advance_kernel`, the env's step and the shield's rollouts).
+    """
     sing = False
     h2 = 0.5 * dt
     h6 = dt / 6.0
@@ -184,8 +197,8 @@ def _advance_row(s, a1, a2, hitch, dt, substeps, min_speed, stall_accel, wrap):
         s[4] = q4 + h6 * (k14 + 2 * k24 + 2 * k34 + k44)
         s[5] = q5 + h6 * (k15 + 2 * k25 + 2 * k35 + k45)
     if wrap:
-        s[2] = _wrap(s[2])
-        s[3] = _wrap(s[3])
+        s[2] = wrap_angle_row(s[2])
+        s[3] = wrap_angle_row(s[3])
     return sing
 
 
@@ -201,12 +214,16 @@ def advance_kernel(s, a, hitch, dt, substeps, min_speed, stall_accel, wrap, out,
         if out is not s:
             for j in range(6):
                 out[i, j] = s[i, j]
-        singular[i] = _advance_row(out[i], a[i, 0], a[i, 1], hitch, dt, substeps, min_speed, stall_accel, wrap)
+        singular[i] = advance_row(out[i], a[i, 0], a[i, 1], hitch, dt, substeps, min_speed, stall_accel, wrap)
 
 
-def _rows(arrays_widths):
-    """Broadcast the leading shapes of (array, width) pairs (width None: no trailing axis);
-    return (lead, [C-contiguous float64 2-D/1-D row arrays])."""
+def as_rows(arrays_widths) -> tuple[tuple[int, ...], list[np.ndarray]]:
+    """Broadcast arrays to one leading batch shape and flatten them to rows for the batch kernels.
+
+    ``arrays_widths``: (array, width) pairs; width is the trailing axis length, or None for an
+    array without a trailing axis. Returns (lead, rows): the broadcast leading shape and, per
+    array, a writeable C-contiguous float64 array of shape (n, width) (or (n,)), n = prod(lead).
+    """
     lead = np.broadcast_shapes(*[a.shape[:-1] if w else a.shape for a, w in arrays_widths])
     out = []
     for a, w in arrays_widths:
@@ -221,7 +238,7 @@ def dynamics(x, u, hitch: float = 1.0) -> np.ndarray:
     """ẋ = f(x) + g·u, eq. (2). x: (..., 5), u: (..., 2). (:func:`dynamics_kernel`.)"""
     x = _as_batch(x, 5, "x")
     u = _as_batch(u, 2, "u")
-    lead, (xr, ur) = _rows([(x, 5), (u, 2)])
+    lead, (xr, ur) = as_rows([(x, 5), (u, 2)])
     out = np.empty((xr.shape[0], 5))
     dynamics_kernel(xr, ur, float(hitch), out)
     return out.reshape(lead + (5,))
@@ -245,7 +262,7 @@ def flat_from_state(x, v1, hitch: float = 1.0) -> np.ndarray:
     x = _as_batch(x, 5, "x")
     v1 = np.asarray(v1, dtype=float)
     lead = x.shape[:-1]
-    _, (xr, vr) = _rows([(x, 5), (v1 if v1.shape == lead else np.broadcast_to(v1, lead), None)])
+    _, (xr, vr) = as_rows([(x, 5), (v1 if v1.shape == lead else np.broadcast_to(v1, lead), None)])
     out = np.empty((xr.shape[0], 6))
     flat_kernel(xr, vr, float(hitch), out)
     return out.reshape(lead + (6,))
@@ -292,7 +309,7 @@ def flattened_feedback(x, v1, a, hitch: float = 1.0, min_speed: float = DEFAULT_
     v1 = np.asarray(v1, dtype=float)
     if on_singular not in ("raise", "flag"):
         raise ValueError(f"on_singular must be 'raise' or 'flag', got {on_singular!r}")
-    lead, (xr, vr, ar) = _rows([(x, 5), (v1, None), (a, 2)])
+    lead, (xr, vr, ar) = as_rows([(x, 5), (v1, None), (a, 2)])
     u = np.empty((xr.shape[0], 2))
     singular = np.empty(xr.shape[0], dtype=bool)
     feedback_kernel(xr, vr, ar, float(hitch), float(min_speed), u, singular)
@@ -324,7 +341,7 @@ def closed_loop_dynamics(s, a, hitch: float = 1.0, min_speed: float = DEFAULT_MI
     a = _as_batch(a, 2, "a")
     if on_singular not in ("raise", "flag"):
         raise ValueError(f"on_singular must be 'raise' or 'flag', got {on_singular!r}")
-    lead, (sr, ar) = _rows([(s, 6), (a, 2)])
+    lead, (sr, ar) = as_rows([(s, 6), (a, 2)])
     out = np.empty((sr.shape[0], 6))
     singular = np.empty(sr.shape[0], dtype=bool)
     closed_loop_kernel(sr, ar, float(hitch), float(min_speed), 0.0, out, singular)
@@ -347,7 +364,7 @@ def advance(s, a, hitch: float, dt: float, substeps: int = 1, min_speed: float =
     """
     s = _as_batch(s, 6, "s")
     a = _as_batch(a, 2, "a")
-    lead, (sr, ar) = _rows([(s, 6), (a, 2)])
+    lead, (sr, ar) = as_rows([(s, 6), (a, 2)])
     out = np.empty_like(sr)
     singular = np.empty(sr.shape[0], dtype=bool)
     advance_kernel(sr, ar, float(hitch), float(dt), int(substeps), float(min_speed), float(stall_accel),

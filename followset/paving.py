@@ -20,6 +20,8 @@ from typing import Any
 
 import numpy as np
 
+from .raster import BoxIndex
+
 __all__ = ["Paving", "SampledCheck", "PAVING_FORMAT"]
 
 PAVING_FORMAT = "followset.paving/1"
@@ -105,14 +107,14 @@ class Paving:
     # ------------------------------------------------------------- queries
     def contains(self, points) -> np.ndarray:
         """True where a point lies in a (closed) INSIDE box: proven in the follow set."""
-        return _BoxIndex.of(self, "inside").contains(points)
+        return BoxIndex.of(self, "inside").contains(points)
 
     def classify(self, points) -> np.ndarray:
         """Verdict per point: 2 INSIDE, 0 OUTSIDE, 1 UNDECIDED or outside the search box."""
         pts = np.asarray(points, dtype=float)
         out = np.full(pts.shape[:-1], 1, dtype=np.int8)
-        out[_BoxIndex.of(self, "outside").contains(pts)] = 0
-        out[_BoxIndex.of(self, "inside").contains(pts)] = 2
+        out[BoxIndex.of(self, "outside").contains(pts)] = 0
+        out[BoxIndex.of(self, "inside").contains(pts)] = 2
         return out
 
     def validate(self, points, times=None) -> "SampledCheck":
@@ -255,65 +257,3 @@ class Paving:
         if legend:
             ax.legend(handles=handles, loc="upper right", fontsize=8, framealpha=0.9)
         return ax
-
-
-class _BoxIndex:
-    """Point-in-boxes lookup for the dyadic boxes of a paving.
-
-    Boxes of one size (one bisection level) sit on a grid anchored at the search
-    box: a point's candidate box at each level is found by ``floor`` and a sorted
-    key search, then *checked with exact comparisons* lo ≤ p ≤ hi (a rounding
-    slip in the floor can only miss a box, never invent one). Neighbouring
-    candidates are tried too, so boxes sharing an edge are all found.
-    """
-
-    def __init__(self, boxes: np.ndarray, root: np.ndarray):
-        self.root = root
-        self.levels = []
-        if len(boxes) == 0:
-            return
-        w = boxes[:, :, 1] - boxes[:, :, 0]
-        keys_w = np.round(np.log2((root[:, 1] - root[:, 0])[None, :] / w)).astype(np.int64)
-        lvl_key = keys_w[:, 0] * 4096 + keys_w[:, 1]
-        for k in np.unique(lvl_key):
-            sel = boxes[lvl_key == k]
-            cw = sel[0, :, 1] - sel[0, :, 0]
-            ij = np.floor((0.5 * (sel[:, :, 0] + sel[:, :, 1]) - root[:, 0]) / cw).astype(np.int64)
-            key = ij[:, 0] * (1 << 31) + ij[:, 1]
-            order = np.argsort(key)
-            self.levels.append((cw, key[order], sel[order]))
-
-    _cache_attr = "_box_index_cache"
-
-    @classmethod
-    def of(cls, paving: Paving, which: str) -> "_BoxIndex":
-        cache = paving.__dict__.setdefault(cls._cache_attr, {})
-        boxes = getattr(paving, which)
-        entry = cache.get(which)
-        if entry is None or entry[0] is not boxes:
-            entry = (boxes, cls(np.asarray(boxes, float), np.asarray(paving.box, float)))
-            cache[which] = entry
-        return entry[1]
-
-    def contains(self, points) -> np.ndarray:
-        pts = np.asarray(points, dtype=float)
-        if pts.shape[-1:] != (2,):
-            raise ValueError(f"points must have shape (..., 2), got {pts.shape}")
-        flat = pts.reshape(-1, 2)
-        finite = np.all(np.isfinite(flat), axis=1)
-        flat = np.where(finite[:, None], flat, self.root[:, 0])  # NaN/inf: never inside (masked below)
-        hit = np.zeros(len(flat), dtype=bool)
-        for cw, keys, boxes in self.levels:
-            base = np.floor((flat - self.root[:, 0]) / cw).astype(np.int64)
-            for di in (-1, 0, 1):
-                for dj in (-1, 0, 1):
-                    ij = base + np.array([di, dj])
-                    key = ij[:, 0] * (1 << 31) + ij[:, 1]
-                    pos = np.clip(np.searchsorted(keys, key), 0, len(keys) - 1)
-                    found = keys[pos] == key
-                    b = boxes[pos]
-                    ok = found & (b[:, 0, 0] <= flat[:, 0]) & (flat[:, 0] <= b[:, 0, 1]) \
-                        & (b[:, 1, 0] <= flat[:, 1]) & (flat[:, 1] <= b[:, 1, 1])
-                    hit |= ok
-        hit &= finite
-        return hit.reshape(pts.shape[:-1])

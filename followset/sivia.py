@@ -18,13 +18,13 @@ import numpy as np
 
 from . import interval as ia
 from .budget import box_limit, check_time, exceeded_boxes
-from .constraints import Constraint, Verdict, _check_box, combine
+from .constraints import Constraint, Verdict, check_box, combine
 from .enclosure import enclose
 from .fields import VectorField
 from .paving import Paving
 from .robot import TankTrailer
 
-__all__ = ["follow_set", "classify_boxes", "MAX_COORD", "MIN_REL_EPS"]
+__all__ = ["follow_set", "classify_boxes", "bisect", "MAX_COORD", "MIN_REL_EPS"]
 
 log = logging.getLogger(__name__)
 
@@ -64,7 +64,7 @@ def _validate(constraints, box, eps, robot, field):
         raise ValueError(f"follow_set: parameter 'eps' must be a number, got {eps!r}") from exc
     if not np.isfinite(eps_f) or eps_f <= 0:
         raise ValueError(f"follow_set: parameter 'eps' must be a finite number > 0, got {eps!r}")
-    b = _check_box(box, "follow_set: parameter 'box'")
+    b = check_box(box, "follow_set: parameter 'box'")
     if np.any(np.abs(b) > MAX_COORD):
         raise ValueError(f"follow_set: parameter 'box' has a coordinate beyond ±{MAX_COORD:g} m, got {b.tolist()}")
     scale = float(max(np.max(np.abs(b)), np.max(b[:, 1] - b[:, 0])))
@@ -170,7 +170,7 @@ def follow_set(field: VectorField, robot: TankTrailer | None = None,
             final = frontier[und & small]
             kept[Verdict.UNDECIDED].append(final)
             done_area += float(np.prod(final[:, :, 1] - final[:, :, 0], axis=1).sum())
-            frontier = _bisect(frontier[und & ~small])
+            frontier = bisect(frontier[und & ~small])
             resolved += done_area
             if bar is not None:
                 bar.update(done_area)
@@ -205,8 +205,9 @@ def _classify_sliced(field, robot, constraints, frontier: np.ndarray, so_far) ->
     return np.concatenate(parts)
 
 
-def _bisect(boxes: np.ndarray) -> np.ndarray:
-    """Split each box at the midpoint of its widest side: (N, 2, 2) -> (2N, 2, 2)."""
+def bisect(boxes: np.ndarray) -> np.ndarray:
+    """SIVIA's bisection: split each box at the midpoint of its widest side (the first axis on a tie),
+    (N, 2, 2) -> (2N, 2, 2): all left halves, then all right halves, in the input order."""
     if len(boxes) == 0:
         return boxes
     w = boxes[:, :, 1] - boxes[:, :, 0]

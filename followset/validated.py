@@ -1,25 +1,38 @@
-"""Validated trajectories of ẏ = Ψ(y): an interval Taylor method with QR-Lohner wrapping control.
+"""Validated trajectories of ẏ = Ψ(y): the one interval Taylor + QR-Lohner integrator.
 
-For one box [y0] of initial conditions this computes a *tube*: boxes [y](t) that
-provably contain y(t) for every t ∈ [0, t_end] and every y(0) ∈ [y0].
+For boxes [y0] of initial conditions this computes rigorous enclosures of the flow:
+for every t and every y(0) ∈ [y0], y(t) lies in the computed sets. The same
+integrator, batched over boxes, serves three callers: validated trajectories
+(:class:`TaylorIntegrator`, a batch of one box with adaptive steps and a tube),
+the viable set's flow enclosures (:func:`followset.viability.flow_enclosures`,
+thousands of cells, fixed steps) and the certificate's cycle check.
 
 Method (Nedialkov-Jackson-Corliss interval Taylor series, Lohner's QR variant):
 
-* Taylor coefficients f^[k] = L^k_Ψ y / k! come from the *symbolic Lie
-  derivatives* of Ψ (sympy), compiled to straight-line outward-rounded code
-  (:mod:`followset.interval.scalar_codegen`).
+* Taylor coefficients f^[k] = L^k_Ψ y / k! (:meth:`followset.fields.VectorField.lie_series`)
+  and their Jacobians ∂f^[k]/∂y, enclosed over boxes by one of three rigorous
+  evaluators behind one chooser (:func:`taylor_coefficients`): the symbolic Lie
+  derivatives on the batched numpy interval engine, the same (expanded) as
+  straight-line scalar code for one box at a time, or interval Taylor-mode AD of
+  the ODE for rational fields (:func:`rational_ad`).
 * A-priori enclosure over a step [t_j, t_j + h] (high-order enclosure): a box B
-  with  [y_j] + Σ_{k=1}^{K} [0,h]^k f^[k]([y_j]) + [0,h]^{K+1} f^[K+1](B) ⊆ B
-  proves existence and y(t) ∈ B on the step.
+  with  P + [0,h]^{K+1} f^[K+1](B) ⊂ int B,  P = [y_j] + Σ_{k=1}^{K} [0,h]^k f^[k]([y_j]),
+  proves existence and y(t) ∈ B on the step; then y(t) ∈ P + [0,h]^{K+1} f^[K+1](B) too.
 * Step: y_{j+1} ∈ T(ŷ_j) + h^{K+1} f^[K+1](B) + S([y_j])·(y_j − ŷ_j), with
-  T(ŷ) = Σ_{k≤K} h^k f^[k](ŷ) and S = I + Σ_k h^k ∂f^[k]/∂y over [y_j] (mean
-  value theorem). The set y_j − ŷ_j is kept as A_j·[r_j], A_j orthogonal from
-  the QR factorization of mid(S·A) (Lohner), which controls the wrapping effect.
-* Within a step the tube is refined on sub-intervals [s, s'] ⊂ [0, h] by the
-  Taylor polynomial with interval time, intersected with B.
+  T(ŷ) = ŷ + Σ_{k≤K} h^k f^[k](ŷ) and S = I + Σ_k h^k ∂f^[k]/∂y over [y_j] (mean
+  value theorem). The set y_j − ŷ_j is kept as A_j·[r_j], A_j orthogonal from the
+  QR factorization of mid(S·A) (Lohner, longest column first), which controls the
+  wrapping effect; the result is intersected with the direct Taylor enclosure
+  [y_j] + Σ h^k f^[k]([y_j]) + h^{K+1} f^[K+1](B).
+* Within a step the flow is refined on sub-intervals [s, s'] ⊂ [0, h] by the
+  Taylor polynomial with interval time, intersected with the a-priori enclosure.
 
-All soundness lies in interval operations; floats (midpoints, Q) are free
-choices whose inverses are enclosed rigorously.
+The step's interval arithmetic is compiled (numba) once, looping over the boxes
+of a batch, with directed rounding from :mod:`followset.interval.rounding` only
+(one ulp outward after every correctly rounded operation); it performs exactly the
+operations of the numpy interval engine (:mod:`followset.interval.arith`), so a batch
+gives the same bits either way. All soundness lies in interval operations; floats
+(midpoints, Q) are free choices whose inverses are enclosed rigorously.
 
 Hostile input: :meth:`TaylorIntegrator.integrate` refuses starts beyond
 ±:data:`MAX_COORD` and horizons of more than :data:`MAX_STEPS` nominal steps
@@ -40,168 +53,767 @@ import functools
 import logging
 import math
 import time
+import typing
 from typing import Sequence
 
+import numba
 import numpy as np
-import sympy as sp
 
+from . import interval as ia
 from .budget import box_limit, check_time, exceeded_boxes
-from .fields import VectorField, Y1, Y2, _param_symbols
+from .fields import VectorField, Y1, Y2
+from .interval.rounding import down, down_s, up, up_s
 from .interval.scalar_codegen import compile_scalar_interval
+from .interval.taylor import TAYLOR_OPS, compile_taylor_tape
 from .sivia import MAX_COORD  # one coordinate bound for search boxes, starts and tube boxes
+from .symbolic import compile_interval
 
 __all__ = ["TaylorIntegrator", "Tube", "TubeBlowUp", "TrajectoryStatus", "TrajectoryResult",
-           "validate_trajectory", "integrate_tube", "MAX_COORD", "MAX_TUBE_WIDTH", "MAX_STEPS"]
+           "validate_trajectory", "integrate_tube", "MAX_COORD", "MAX_TUBE_WIDTH", "MAX_STEPS",
+           "TaylorCoefficients", "SymbolicCoefficients", "ScalarSymbolicCoefficients", "TaylorADCoefficients",
+           "taylor_coefficients", "rational_ad", "COEFFICIENT_METHODS",
+           "LohnerState", "LohnerStep", "QRLohner", "time_powers", "sub_intervals"]
 
 #: a tube box wider than this [m] has blown up: it proves nothing and its arithmetic is near overflow
 MAX_TUBE_WIDTH = 1e12
 #: most nominal steps (t_end / dt) of one integration: beyond it the tube's memory is the problem
 MAX_STEPS = 10_000_000
+#: how :func:`taylor_coefficients` may enclose f^[k]
+COEFFICIENT_METHODS = ("auto", "ad", "symbolic")
 
 log = logging.getLogger(__name__)
 
-_NX = math.nextafter
-_NINF, _PINF = -math.inf, math.inf
+_WHOLE = (-math.inf, math.inf)
 
 
-# --------------------------------------------------------------- tiny scalar interval kit
-def _add(a, b):
-    return (_NX(a[0] + b[0], _NINF), _NX(a[1] + b[1], _PINF))
+# =============================================================== Taylor coefficients over boxes
+class TaylorCoefficients:
+    """Enclosures of the Taylor coefficients f^[k] = L^k_Ψ y / k! of the flow over a batch of boxes.
+
+    Boxes are given as ``lo``, ``hi`` float arrays (N, 2). Arrays returned (intervals as a last
+    axis (lo, hi)):
+
+    * :meth:`series`: ``C`` (N, K+1, 2, 2) with ``C[:, k, i]`` ∋ f^[k]_i([y]) for k = 1..K
+      (``C[:, 0]`` is the box itself; with ``top`` (N, K+2, 2, 2), k = K+1 too), and with
+      ``jacobian`` also ``J`` (N, K+1, 4, 2) with
+      ``J[:, k, e]`` ∋ ∂f^[k]_i/∂y_j, e = 2i + j (``J[:, 0]`` unused);
+    * :meth:`remainder`: (N, 2, 2) ∋ f^[K+1]([y]);
+    * :meth:`second`: (N, 2, 2) ∋ f^[2]([y]) = ÿ/2 along the flow.
+
+    :meth:`coefs_jac`, :meth:`coefs` and :meth:`top` are the same on
+    :class:`~followset.interval.Interval` pairs (lists of intervals, f^[k]_i at index 2(k−1)+i).
+    """
+
+    order: int
+
+    def series(self, lo: np.ndarray, hi: np.ndarray, jacobian: bool = True, top: bool = False):
+        raise NotImplementedError
+
+    def remainder(self, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+        raise NotImplementedError
+
+    def second(self, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+        raise NotImplementedError
+
+    # -- the same on Interval pairs -------------------------------------------------------
+    @staticmethod
+    def _bounds(y1: ia.Interval, y2: ia.Interval):
+        lo = np.stack(np.broadcast_arrays(y1.lo, y2.lo), 1)
+        hi = np.stack(np.broadcast_arrays(y1.hi, y2.hi), 1)
+        return lo, hi
+
+    def coefs_jac(self, y1: ia.Interval, y2: ia.Interval):
+        """([f^[1]_1, f^[1]_2, ..., f^[K]_2], [∂f^[1]_1/∂y1, ..., ∂f^[K]_2/∂y2]) as Intervals."""
+        C, J = self.series(*self._bounds(y1, y2), jacobian=True)
+        K = self.order
+        return ([ia.Interval(C[:, k, i, 0], C[:, k, i, 1]) for k in range(1, K + 1) for i in range(2)],
+                [ia.Interval(J[:, k, e, 0], J[:, k, e, 1]) for k in range(1, K + 1) for e in range(4)])
+
+    def coefs(self, y1: ia.Interval, y2: ia.Interval):
+        """[f^[1]_1, f^[1]_2, ..., f^[K]_2] as Intervals."""
+        C, _ = self.series(*self._bounds(y1, y2), jacobian=False)
+        return [ia.Interval(C[:, k, i, 0], C[:, k, i, 1]) for k in range(1, self.order + 1) for i in range(2)]
+
+    def top(self, y1: ia.Interval, y2: ia.Interval):
+        """(f^[K+1]_1, f^[K+1]_2) as Intervals."""
+        R = self.remainder(*self._bounds(y1, y2))
+        return ia.Interval(R[:, 0, 0], R[:, 0, 1]), ia.Interval(R[:, 1, 0], R[:, 1, 1])
 
 
-def _sub(a, b):
-    return (_NX(a[0] - b[1], _NINF), _NX(a[1] - b[0], _PINF))
+def _iv_columns(lo: np.ndarray, hi: np.ndarray):
+    """Boxes (N, 2) as two contiguous Intervals (the rounding fast path needs contiguous arrays)."""
+    return (ia.Interval(np.ascontiguousarray(lo[:, 0]), np.ascontiguousarray(hi[:, 0])),
+            ia.Interval(np.ascontiguousarray(lo[:, 1]), np.ascontiguousarray(hi[:, 1])))
 
 
-def _mul(a, b):
-    p = (a[0] * b[0], a[0] * b[1], a[1] * b[0], a[1] * b[1])
-    return (_NX(min(p), _NINF), _NX(max(p), _PINF))
-
-
-def _scale(c: float, a):
-    if c >= 0:
-        return (_NX(c * a[0], _NINF), _NX(c * a[1], _PINF))
-    return (_NX(c * a[1], _NINF), _NX(c * a[0], _PINF))
-
-
-def _point(v: float):
-    return (v, v)
-
-
-def _hull(a, b):
-    return (min(a[0], b[0]), max(a[1], b[1]))
-
-
-def _inside(a, b) -> bool:
-    """a ⊂ interior(b)."""
-    return b[0] < a[0] and a[1] < b[1]
-
-
-def _inflate(a, rel: float = 0.05, abs_: float = 1e-12):
-    w = a[1] - a[0]
-    d = rel * w + abs_ + 1e-15 * max(abs(a[0]), abs(a[1]))
-    return (_NX(a[0] - d, _NINF), _NX(a[1] + d, _PINF))
-
-
-def _tpow(t, k: int):
-    """[0, h]-type time interval (t ≥ 0) to the power k, rounded outward."""
-    lo, hi = 1.0, 1.0
-    for _ in range(k):
-        lo = _NX(lo * t[0], _NINF)
-        hi = _NX(hi * t[1], _PINF)
-    return (max(lo, 0.0), hi)
-
-
-def _taylor_sum(y, coeffs, t, K: int):
-    """y + Σ_{k=1..K} t^k · coeffs[k] for an interval 2-vector y and time interval t ≥ 0."""
-    out = [y[0], y[1]]
-    for k in range(1, K + 1):
-        tk = _tpow(t, k)
-        out[0] = _add(out[0], _mul(tk, coeffs[k][0]))
-        out[1] = _add(out[1], _mul(tk, coeffs[k][1]))
+def _to_array(ivs, n: int) -> np.ndarray:
+    """A list of Intervals (each (n,) or 0-d) -> (n, len, 2)."""
+    out = np.empty((n, len(ivs), 2))
+    for j, x in enumerate(ivs):
+        out[:, j, 0] = x.lo
+        out[:, j, 1] = x.hi
     return out
 
 
-def _mat_vec(M, v):
-    """Interval 2×2 matrix (tuple of 4 intervals, row major) times interval 2-vector."""
-    return (_add(_mul(M[0], v[0]), _mul(M[1], v[1])), _add(_mul(M[2], v[0]), _mul(M[3], v[1])))
+@functools.lru_cache(maxsize=16)
+def _batched_symbolic(field_key, order: int, field: VectorField):
+    """f^[1..K], their Jacobians and f^[K+1], compiled for the batched interval engine (parameters as
+    arguments: one compilation per field structure)."""
+    ls = field.lie_series(order)
+    co = ls.coefficients
+    coeffs = [e for k in range(1, order + 1) for e in co[k]]
+    jac = [e for row in ls.jacobians for e in row]
+    return (compile_interval(coeffs, ls.symbols), compile_interval(jac, ls.symbols),
+            compile_interval(list(co[order + 1]), ls.symbols))
 
 
-def _mat_mat(M, N):
-    return (_add(_mul(M[0], N[0]), _mul(M[1], N[2])), _add(_mul(M[0], N[1]), _mul(M[1], N[3])),
-            _add(_mul(M[2], N[0]), _mul(M[3], N[2])), _add(_mul(M[2], N[1]), _mul(M[3], N[3])))
+class SymbolicCoefficients(TaylorCoefficients):
+    """f^[k] from the symbolic Lie derivatives on the batched numpy interval engine: any field
+    the engine evaluates; the form for many boxes at once."""
+
+    def __init__(self, field: VectorField, order: int):
+        self.order = order
+        self.coef_fn, self.jac_fn, self.top_fn = _batched_symbolic(field._key, order, field)
+        self.pv = field._param_values
+
+    def series(self, lo, hi, jacobian=True, top=False):
+        y1, y2 = _iv_columns(lo, hi)
+        n, K = len(lo), self.order
+        C = np.empty((n, K + 1 + top, 2, 2))
+        C[:, 0] = np.stack([lo, hi], axis=2)
+        C[:, 1:K + 1] = _to_array(self.coef_fn(y1, y2, *self.pv), n).reshape(n, K, 2, 2)
+        if top:
+            C[:, K + 1] = _to_array(self.top_fn(y1, y2, *self.pv), n)
+        if not jacobian:
+            return C, None
+        J = np.zeros((n, K + 1, 4, 2))
+        J[:, 1:] = _to_array(self.jac_fn(y1, y2, *self.pv), n).reshape(n, K, 4, 2)
+        return C, J
+
+    def remainder(self, lo, hi):
+        return _to_array(self.top_fn(*_iv_columns(lo, hi), *self.pv), len(lo))
+
+    def second(self, lo, hi):
+        return _to_array(self.coef_fn(*_iv_columns(lo, hi), *self.pv)[2:4], len(lo))
 
 
-def _inverse_enclosure(A: np.ndarray):
-    """Interval enclosure of the inverse of a float 2×2 matrix."""
-    a, b, c, d = (_point(float(v)) for v in A.ravel())
-    det = _sub(_mul(a, d), _mul(b, c))
-    if det[0] <= 0.0 <= det[1]:
-        raise ArithmeticError("singular basis matrix")
-
-    def div(x):
-        p = (x[0] / det[0], x[0] / det[1], x[1] / det[0], x[1] / det[1])
-        return (_NX(min(p), _NINF), _NX(max(p), _PINF))
-    return (div(d), div((-b[1], -b[0])), div((-c[1], -c[0])), div(a))
-
-
-def _mid(a) -> float:
-    return 0.5 * a[0] + 0.5 * a[1]
-
-
-# --------------------------------------------------------------- compiled Taylor data
 @functools.lru_cache(maxsize=32)
-def _taylor_functions(field_key, param_values: tuple, order: int, field: VectorField):
-    """Compile f^[0..K+1] (coefficients), f^[K+1] alone, and ∂f^[k]/∂y for k = 1..K."""
-    # parameters enter as their exact binary rationals (no float rounding in sympy)
-    psyms = _param_symbols(field._param_names)
-    subs = {s: sp.Rational(v) for s, v in zip(psyms, param_values)}
-    psi = sp.Matrix(field.expressions["psi"]).subs(subs)
-    y = sp.Matrix([Y1, Y2])
-    lie = [y, psi]
-    for _ in range(2, order + 2):
-        lie.append(sp.expand(lie[-1].jacobian(y) * psi))
-    coeffs = [lie[k] / sp.factorial(k) for k in range(order + 2)]
-    flat = [e for c in coeffs for e in c]
-    jac = [sp.diff(coeffs[k][i], v) for k in range(1, order + 1) for i in range(2) for v in (Y1, Y2)]
-    args = (Y1, Y2)
-    return (compile_scalar_interval(flat, args), compile_scalar_interval(list(coeffs[-1]), args),
-            compile_scalar_interval(jac, args))
+def _scalar_symbolic(field_key, param_values: tuple, order: int, field: VectorField):
+    """f^[1..K+1], ∂f^[1..K]/∂y and f^[K+1] (parameters as exact rationals, expanded) as straight-line
+    scalar interval code (:mod:`followset.interval.scalar_codegen`)."""
+    ls = field.lie_series(order, substitute=True)
+    co = ls.coefficients
+    flat = [e for k in range(1, order + 2) for e in co[k]]      # with f^[K+1]: shares the CSE of f^[K]
+    jac = [e for row in ls.jacobians for e in row]
+    return (compile_scalar_interval(flat, ls.symbols), compile_scalar_interval(jac, ls.symbols),
+            compile_scalar_interval(list(co[order + 1]), ls.symbols))
 
 
-def _ad_functions(field: VectorField, order: int):
-    """The three functions of :func:`_taylor_functions` by interval Taylor-mode AD
-    (:mod:`followset.interval.taylor`), for rational fields (a division in Ψ's tape, e.g.
-    Loiter): their symbolic Lie derivatives up to order K + 1 take minutes of sympy
-    expansion. Same quantities, a different rigorous evaluation; None for other fields."""
-    from .viability import _rational_ad
-    ad = _rational_ad(field, order)         # polynomial: the symbolic form compiles fast and is tighter
-    if ad is None:
+class ScalarSymbolicCoefficients(TaylorCoefficients):
+    """f^[k] from the expanded symbolic Lie derivatives as plain-float interval code, one box at a time:
+    the fast form for a batch of one (no numpy call per operation). Polynomial fields (the code has
+    + − × and integer powers); others raise ``ValueError`` when compiled. An overflow inside the code
+    gives the whole line for that box (the caller's checks then fail for it)."""
+
+    def __init__(self, field: VectorField, order: int):
+        self.order = order
+        self.coef_fn, self.jac_fn, self.top_fn = _scalar_symbolic(field._key, field._param_values, order, field)
+
+    @staticmethod
+    def _eval(fn, lo, hi, width: int) -> np.ndarray:
+        out = np.empty((len(lo), width, 2))
+        for n in range(len(lo)):
+            try:
+                out[n] = np.asarray(fn(lo[n, 0], hi[n, 0], lo[n, 1], hi[n, 1])).reshape(width, 2)
+            except ArithmeticError:        # overflow in the straight-line code: nothing is known
+                out[n] = _WHOLE
+        return out
+
+    def series(self, lo, hi, jacobian=True, top=False):
+        n, K = len(lo), self.order
+        C = np.empty((n, K + 2, 2, 2))
+        C[:, 0] = np.stack([lo, hi], axis=2)
+        C[:, 1:] = self._eval(self.coef_fn, lo, hi, 2 * (K + 1)).reshape(n, K + 1, 2, 2)
+        if not top:
+            C = C[:, :K + 1]
+        if not jacobian:
+            return C, None
+        J = np.zeros((n, K + 1, 4, 2))
+        J[:, 1:] = self._eval(self.jac_fn, lo, hi, 4 * K).reshape(n, K, 4, 2)
+        return C, J
+
+    def remainder(self, lo, hi):
+        return self._eval(self.top_fn, lo, hi, 2)
+
+    def second(self, lo, hi):
+        return self._eval(self.coef_fn, lo, hi, 2 * (self.order + 1))[:, 2:4]
+
+
+@functools.lru_cache(maxsize=16)
+def _taylor_tape(field_key, param_values: tuple, field: VectorField):
+    consts = dict(zip(field.symbols[2:], param_values))
+    return compile_taylor_tape(field.expressions["psi"], (Y1, Y2), consts)
+
+
+class TaylorADCoefficients(TaylorCoefficients):
+    """f^[k] (and ∂f^[k]/∂y) by interval Taylor-mode AD of the ODE (numba, :mod:`followset.interval.taylor`):
+    the same quantities as the symbolic forms by a different rigorous evaluation, without building
+    the Lie derivatives (large for rational fields). ``ValueError`` for fields whose Ψ has nodes the
+    AD tape does not support (sin, sqrt, ...)."""
+
+    def __init__(self, field: VectorField, order: int):
+        self.order = order
+        self.tape = _taylor_tape(field._key, field._param_values, field)
+
+    def series(self, lo, hi, jacobian=True, top=False):
+        K = self.order
+        T = self.tape.jets(lo, hi, K + top, jacobian)          # (N, K + 1 (+1), 2, G, 2)
+        C = np.empty((len(lo), K + 1 + top, 2, 2))
+        C[:, 0] = np.stack([lo, hi], axis=2)
+        C[:, 1:] = T[:, 1:, :, 0]
+        if not jacobian:
+            return C, None
+        J = np.zeros((len(lo), K + 1, 4, 2))
+        J[:, 1:] = T[:, 1:K + 1, :, 1:].reshape(len(lo), K, 4, 2)   # e = 2i + v
+        return C, J
+
+    def remainder(self, lo, hi):
+        return self.tape.jets(lo, hi, self.order + 1, False)[:, self.order + 1, :, 0]
+
+    def second(self, lo, hi):
+        return self.tape.jets(lo, hi, 2, False)[:, 2, :, 0]
+
+
+def rational_ad(field: VectorField, order: int) -> TaylorADCoefficients | None:
+    """The "auto" rule: AD coefficients if Ψ is rational (its tape divides), else None (Ψ polynomial,
+    or with nodes the AD tape does not support: sin, sqrt, ...).
+
+    Rational fields (Loiter) have symbolic Lie derivatives that take ~30-45 s of sympy to compile and
+    are large to evaluate; for polynomial ones (VanDerPol) the symbolic form compiles in ~1 s and
+    encloses a little tighter.
+    """
+    try:
+        ad = TaylorADCoefficients(field, order)
+    except ValueError:
         return None
-    tape = ad.tape
-
-    def box(l1, h1, l2, h2):
-        return np.array([[l1, l2]], dtype=float), np.array([[h1, h2]], dtype=float)
-
-    def coef_fn(l1, h1, l2, h2):
-        J = tape.jets(*box(l1, h1, l2, h2), order + 1, False)[0]     # (K + 2, 2, 1, 2)
-        return tuple(float(J[k, i, 0, b]) for k in range(order + 2) for i in range(2) for b in range(2))
-
-    def top_fn(l1, h1, l2, h2):
-        J = tape.jets(*box(l1, h1, l2, h2), order + 1, False)[0]
-        return tuple(float(J[order + 1, i, 0, b]) for i in range(2) for b in range(2))
-
-    def jac_fn(l1, h1, l2, h2):
-        J = tape.jets(*box(l1, h1, l2, h2), order, True)[0]           # (K + 1, 2, 3, 2)
-        return tuple(float(J[k, i, 1 + v, b]) for k in range(1, order + 1) for i in range(2) for v in range(2)
-                     for b in range(2))
-
-    return coef_fn, top_fn, jac_fn
+    return ad if np.any(ad.tape.code[:, 0] == TAYLOR_OPS["DIV"]) else None
 
 
-def _pairs(flat):
-    return [(flat[i], flat[i + 1]) for i in range(0, len(flat), 2)]
+def taylor_coefficients(field: VectorField, order: int, method: str = "auto",
+                        single_box: bool = False) -> TaylorCoefficients:
+    """The one chooser of how f^[k] are enclosed (:data:`COEFFICIENT_METHODS`).
 
+    ``"auto"``: :func:`rational_ad` for rational fields, else the symbolic Lie derivatives;
+    ``"ad"``: Taylor-mode AD; ``"symbolic"``: the Lie derivatives. The symbolic form is the
+    batched numpy engine, or (``single_box``: a caller that integrates one box at a time)
+    the scalar straight-line code.
+    """
+    if method not in COEFFICIENT_METHODS:
+        raise ValueError(f"taylor_coefficients: parameter 'method' must be one of {COEFFICIENT_METHODS}, "
+                         f"got {method!r}")
+    if isinstance(order, bool) or not isinstance(order, int) or order < 1:
+        raise ValueError(f"taylor_coefficients: parameter 'order' must be an int >= 1, got {order!r}")
+    if method == "ad":
+        return TaylorADCoefficients(field, order)
+    ad = rational_ad(field, order) if method == "auto" else None
+    if ad is not None:
+        return ad
+    return ScalarSymbolicCoefficients(field, order) if single_box else SymbolicCoefficients(field, order)
+
+
+# =============================================================== the QR-Lohner step (numba)
+# Scalar interval operations on (lo, hi) floats, each exactly the numpy engine's operation
+# (followset.interval.arith) on one element: same products, same NaN rules, same rounding.
+# error_model="numpy": x / 0 is ±inf or NaN as in numpy (no ZeroDivisionError)
+_JIT = dict(cache=True, nogil=True, error_model="numpy")
+_MAXF = 1.7976931348623157e308
+
+
+@numba.njit(inline="always", **_JIT)
+def _nmax(a, b):
+    """np.maximum: NaN propagates from either side."""
+    return a if (a >= b or a != a) else b
+
+
+@numba.njit(inline="always", **_JIT)
+def _nmin(a, b):
+    """np.minimum: NaN propagates from either side."""
+    return a if (a <= b or a != a) else b
+
+
+@numba.njit(inline="always", **_JIT)
+def _fmin(a, b):
+    """np.fmin: a NaN operand is ignored."""
+    if a != a:
+        return b
+    if b != b:
+        return a
+    return a if a <= b else b
+
+
+@numba.njit(inline="always", **_JIT)
+def _fmax(a, b):
+    """np.fmax: a NaN operand is ignored."""
+    if a != a:
+        return b
+    if b != b:
+        return a
+    return a if a >= b else b
+
+
+@numba.njit(inline="always", **_JIT)
+def _iadd(al, ah, bl, bh):
+    return down_s(al + bl), up_s(ah + bh)
+
+
+@numba.njit(inline="always", **_JIT)
+def _isub(al, ah, bl, bh):
+    return down_s(al - bh), up_s(ah - bl)
+
+
+@numba.njit(inline="always", **_JIT)
+def _imul(al, ah, bl, bh):
+    p1 = al * bl
+    p2 = al * bh
+    p3 = ah * bl
+    p4 = ah * bh
+    lo = _fmin(_fmin(p1, p2), _fmin(p3, p4))
+    hi = _fmax(_fmax(p1, p2), _fmax(p3, p4))
+    if lo != lo:            # all four NaN: [0, 0] times an infinite interval is {0}
+        lo = 0.0
+    if hi != hi:
+        hi = 0.0
+    return down_s(lo), up_s(hi)
+
+
+@numba.njit(inline="always", **_JIT)
+def _idiv(al, ah, bl, bh):
+    q1 = al / bl
+    q2 = al / bh
+    q3 = ah / bl
+    q4 = ah / bh
+    lo = _nmin(_nmin(q1, q2), _nmin(q3, q4))
+    hi = _nmax(_nmax(q1, q2), _nmax(q3, q4))
+    if (bl <= 0.0 and bh >= 0.0) or lo != lo or hi != hi:
+        return -math.inf, math.inf
+    return down_s(lo), up_s(hi)
+
+
+@numba.njit(inline="always", **_JIT)
+def _imid(lo, hi):
+    """Interval.mid: 0.5·lo + 0.5·hi clipped into [lo, hi] (np.clip's NaN rule)."""
+    m = 0.5 * lo + 0.5 * hi
+    if m == m:
+        m = m if m > lo else lo
+    if m == m:
+        m = m if m < hi else hi
+    return m
+
+
+@numba.njit(inline="always", **_JIT)
+def _clip_lo(x, bound):
+    """Keep a blown-up lower bound finite-but-huge: np.clip(np.nan_to_num(x, nan=-inf), -inf, bound)
+    (NaN → −inf, ±inf → ±the largest float, then at most ``bound``)."""
+    if x != x:
+        return -math.inf
+    if x == math.inf:
+        x = _MAXF
+    elif x == -math.inf:
+        x = -_MAXF
+    return x if x <= bound else bound
+
+
+@numba.njit(inline="always", **_JIT)
+def _clip_hi(x, bound):
+    """The upper-bound twin of :func:`_clip_lo`: np.clip(np.nan_to_num(x, nan=inf), -bound, inf)."""
+    if x != x:
+        return math.inf
+    if x == math.inf:
+        x = _MAXF
+    elif x == -math.inf:
+        x = -_MAXF
+    return x if x >= -bound else -bound
+
+
+@numba.njit(inline="always", **_JIT)
+def _nan_to_num(x, nan, posinf, neginf):
+    if x != x:
+        return nan
+    if x == math.inf:
+        return posinf
+    if x == -math.inf:
+        return neginf
+    return x
+
+
+@numba.njit(**_JIT)
+def _taylor_sum(y, C, tp, K, rem, with_rem, out):
+    """out[n, i] ∋ y[n, i] + Σ_{k=1..K} tp[k]·C[n, k, i] (+ tp[K+1]·rem[n, i]): the Taylor polynomial
+    with interval time tp[k] = [t]^k, summed in order k = 1, 2, ... (eq. of the a-priori enclosure)."""
+    for n in range(y.shape[0]):
+        for i in range(2):
+            lo, hi = y[n, i, 0], y[n, i, 1]
+            for k in range(1, K + 1):
+                ml, mh = _imul(tp[k, 0], tp[k, 1], C[n, k, i, 0], C[n, k, i, 1])
+                lo, hi = _iadd(lo, hi, ml, mh)
+            if with_rem:
+                ml, mh = _imul(tp[K + 1, 0], tp[K + 1, 1], rem[n, i, 0], rem[n, i, 1])
+                lo, hi = _iadd(lo, hi, ml, mh)
+            out[n, i, 0] = lo
+            out[n, i, 1] = hi
+
+
+@numba.njit(**_JIT)
+def _plus_remainder(P, t, tK1, out):
+    """out = P + [0,h]^{K+1}·t: the Taylor polynomial over the step closed by a remainder t."""
+    for n in range(P.shape[0]):
+        for i in range(2):
+            ml, mh = _imul(tK1[0], tK1[1], t[n, i, 0], t[n, i, 1])
+            out[n, i, 0], out[n, i, 1] = _iadd(P[n, i, 0], P[n, i, 1], ml, mh)
+
+
+@numba.njit(inline="always", **_JIT)
+def _axis_pad(lo, hi):
+    """Per-axis growth of [lo, hi]: half its width + 1e-12 m + 1e-15 of its magnitude."""
+    return 0.5 * (hi - lo) + 1e-12 + 1e-15 * max(abs(lo), abs(hi))
+
+
+@numba.njit(**_JIT)
+def _apriori_start(c, B, tight):
+    """First candidate B ⊃ c: per axis, c grown by :func:`_axis_pad` (rounded outward), or on every
+    side by half the widest side of c + 1e-9 m."""
+    for n in range(c.shape[0]):
+        pad = 0.5 * _nmax(c[n, 0, 1] - c[n, 0, 0], c[n, 1, 1] - c[n, 1, 0]) + 1e-9
+        for i in range(2):
+            if tight:
+                d = _axis_pad(c[n, i, 0], c[n, i, 1])
+                B[n, i, 0] = down_s(c[n, i, 0] - d)
+                B[n, i, 1] = up_s(c[n, i, 1] + d)
+            else:
+                B[n, i, 0] = c[n, i, 0] - pad
+                B[n, i, 1] = c[n, i, 1] + pad
+
+
+@numba.njit(**_JIT)
+def _apriori_check(P, t, tK1, B, c, verified):
+    """c = P + [0,h]^{K+1}·t (t ∋ f^[K+1](B)); a box is verified once c ⊂ int B (then y(t) ∈ c ⊂ B)."""
+    _plus_remainder(P, t, tK1, c)
+    for n in range(P.shape[0]):
+        if c[n, 0, 0] > B[n, 0, 0] and c[n, 0, 1] < B[n, 0, 1] and c[n, 1, 0] > B[n, 1, 0] and c[n, 1, 1] < B[n, 1, 1]:
+            verified[n] = True
+
+
+@numba.njit(**_JIT)
+def _apriori_grow(B, c, verified, tight):
+    """Unverified boxes: B ← hull(B, c), grown per axis by :func:`_axis_pad` of the hull (rounded
+    outward), or on every side by half the widest side of c + 1e-9 m."""
+    for n in range(B.shape[0]):
+        if verified[n]:
+            continue
+        g = 0.5 * _nmax(c[n, 0, 1] - c[n, 0, 0], c[n, 1, 1] - c[n, 1, 0]) + 1e-9
+        for i in range(2):
+            lo = _nmin(B[n, i, 0], c[n, i, 0])
+            hi = _nmax(B[n, i, 1], c[n, i, 1])
+            if tight:
+                d = _axis_pad(lo, hi)
+                B[n, i, 0] = down_s(lo - d)
+                B[n, i, 1] = up_s(hi + d)
+            else:
+                B[n, i, 0] = lo - g
+                B[n, i, 1] = hi + g
+
+
+@numba.njit(**_JIT)
+def _lohner_update(y, yh, A, r, C, J, Cm, rem, hp, K, y_out, yh_out, Q_out, r_out, good):
+    """One QR-Lohner step for every box n (see the module docstring), with hp[k] = [h, h]^k:
+
+    v = ŷ + Σ h^k f^[k](ŷ) + h^{K+1} f^[K+1](B);  D = [y] + Σ h^k f^[k]([y]) + h^{K+1} f^[K+1](B);
+    M = (I + Σ h^k ∂f^[k]/∂y([y]))·A;  Q orthonormal from mid(M)'s longest (column · r width);
+    r' = (Q⁻¹M)·r + Q⁻¹·(v − ŷ'),  ŷ' = mid(v);  [y'] = (ŷ' + Q·r') ∩ D.
+    Blown-up bounds are kept finite-but-huge (1e150) or infinite, never NaN.
+    """
+    big = 1e150
+    for n in range(y.shape[0]):
+        yh0 = yh[n, 0]
+        yh1 = yh[n, 1]
+        v0l, v0h, v1l, v1h = yh0, yh0, yh1, yh1
+        d0l, d0h, d1l, d1h = y[n, 0, 0], y[n, 0, 1], y[n, 1, 0], y[n, 1, 1]
+        for k in range(1, K + 1):
+            ml, mh = _imul(hp[k, 0], hp[k, 1], Cm[n, k, 0, 0], Cm[n, k, 0, 1])
+            v0l, v0h = _iadd(v0l, v0h, ml, mh)
+            ml, mh = _imul(hp[k, 0], hp[k, 1], Cm[n, k, 1, 0], Cm[n, k, 1, 1])
+            v1l, v1h = _iadd(v1l, v1h, ml, mh)
+            ml, mh = _imul(hp[k, 0], hp[k, 1], C[n, k, 0, 0], C[n, k, 0, 1])
+            d0l, d0h = _iadd(d0l, d0h, ml, mh)
+            ml, mh = _imul(hp[k, 0], hp[k, 1], C[n, k, 1, 0], C[n, k, 1, 1])
+            d1l, d1h = _iadd(d1l, d1h, ml, mh)
+        r0l, r0h = _imul(hp[K + 1, 0], hp[K + 1, 1], rem[n, 0, 0], rem[n, 0, 1])
+        r1l, r1h = _imul(hp[K + 1, 0], hp[K + 1, 1], rem[n, 1, 0], rem[n, 1, 1])
+        v0l, v0h = _iadd(v0l, v0h, r0l, r0h)
+        v1l, v1h = _iadd(v1l, v1h, r1l, r1h)
+        d0l, d0h = _iadd(d0l, d0h, r0l, r0h)
+        d1l, d1h = _iadd(d1l, d1h, r1l, r1h)
+        # S = I + Σ h^k ∂f^[k]/∂y over [y]  (row major S0 S1 / S2 S3)
+        s = np.empty((4, 2))
+        s[0, 0], s[0, 1] = 1.0, 1.0
+        s[1, 0], s[1, 1] = 0.0, 0.0
+        s[2, 0], s[2, 1] = 0.0, 0.0
+        s[3, 0], s[3, 1] = 1.0, 1.0
+        for k in range(1, K + 1):
+            for e in range(4):
+                ml, mh = _imul(hp[k, 0], hp[k, 1], J[n, k, e, 0], J[n, k, e, 1])
+                s[e, 0], s[e, 1] = _iadd(s[e, 0], s[e, 1], ml, mh)
+        # M = S·A
+        a00, a01, a10, a11 = A[n, 0, 0], A[n, 0, 1], A[n, 1, 0], A[n, 1, 1]
+        m = np.empty((4, 2))
+        for row in range(2):
+            sal, sah = s[2 * row, 0], s[2 * row, 1]
+            sbl, sbh = s[2 * row + 1, 0], s[2 * row + 1, 1]
+            xl, xh = _imul(sal, sah, a00, a00)
+            zl, zh = _imul(sbl, sbh, a10, a10)
+            m[2 * row, 0], m[2 * row, 1] = _iadd(xl, xh, zl, zh)
+            xl, xh = _imul(sal, sah, a01, a01)
+            zl, zh = _imul(sbl, sbh, a11, a11)
+            m[2 * row + 1, 0], m[2 * row + 1, 1] = _iadd(xl, xh, zl, zh)
+        # new orthonormal basis from mid(M): longest (column · r width) first (QR-Lohner)
+        mm = np.empty(4)
+        for e in range(4):
+            mm[e] = _nan_to_num(_imid(m[e, 0], m[e, 1]), 0.0, 0.0, 0.0)
+        rw0 = _nan_to_num(r[n, 0, 1] - r[n, 0, 0], 0.0, 1e300, -1.7976931348623157e308)
+        rw1 = _nan_to_num(r[n, 1, 1] - r[n, 1, 0], 0.0, 1e300, -1.7976931348623157e308)
+        sc0 = math.sqrt(mm[0] * mm[0] + mm[2] * mm[2]) * rw0
+        sc1 = math.sqrt(mm[1] * mm[1] + mm[3] * mm[3]) * rw1
+        first = 0 if sc0 >= sc1 else 1
+        cx, cy = mm[first], mm[2 + first]
+        nrm = math.sqrt(cx * cx + cy * cy)
+        if nrm > 0:
+            q0, q1 = cx / nrm, cy / nrm
+        else:
+            q0, q1 = 1.0, 0.0
+        Q_out[n, 0, 0], Q_out[n, 0, 1], Q_out[n, 1, 0], Q_out[n, 1, 1] = q0, -q1, q1, q0
+        # rigorous inverse of the float matrix Q = [[a, b], [c, d]]: adj(Q) / det(Q) in intervals
+        xl, xh = _imul(q0, q0, q0, q0)
+        zl, zh = _imul(-q1, -q1, q1, q1)
+        dtl, dth = _isub(xl, xh, zl, zh)
+        qi = np.empty((4, 2))
+        qi[0, 0], qi[0, 1] = _idiv(q0, q0, dtl, dth)
+        qi[1, 0], qi[1, 1] = _idiv(q1, q1, dtl, dth)          # −b = q1
+        qi[2, 0], qi[2, 1] = _idiv(-q1, -q1, dtl, dth)        # −c
+        qi[3, 0], qi[3, 1] = _idiv(q0, q0, dtl, dth)
+        yn0 = _imid(v0l, v0h)
+        yn1 = _imid(v1l, v1h)
+        dv0l, dv0h = _isub(v0l, v0h, yn0, yn0)
+        dv1l, dv1h = _isub(v1l, v1h, yn1, yn1)
+        # Q⁻¹·M
+        qm = np.empty((4, 2))
+        for row in range(2):
+            for col in range(2):
+                xl, xh = _imul(qi[2 * row, 0], qi[2 * row, 1], m[col, 0], m[col, 1])
+                zl, zh = _imul(qi[2 * row + 1, 0], qi[2 * row + 1, 1], m[2 + col, 0], m[2 + col, 1])
+                qm[2 * row + col, 0], qm[2 * row + col, 1] = _iadd(xl, xh, zl, zh)
+        rn = np.empty((2, 2))
+        for row in range(2):
+            xl, xh = _imul(qm[2 * row, 0], qm[2 * row, 1], r[n, 0, 0], r[n, 0, 1])
+            zl, zh = _imul(qm[2 * row + 1, 0], qm[2 * row + 1, 1], r[n, 1, 0], r[n, 1, 1])
+            al, ah = _iadd(xl, xh, zl, zh)
+            xl, xh = _imul(qi[2 * row, 0], qi[2 * row, 1], dv0l, dv0h)
+            al, ah = _iadd(al, ah, xl, xh)
+            xl, xh = _imul(qi[2 * row + 1, 0], qi[2 * row + 1, 1], dv1l, dv1h)
+            rn[row, 0], rn[row, 1] = _iadd(al, ah, xl, xh)
+        # [y'] = (ŷ' + Q·r') ∩ D
+        for row in range(2):
+            qa = Q_out[n, row, 0]
+            qb = Q_out[n, row, 1]
+            xl, xh = _imul(rn[0, 0], rn[0, 1], qa, qa)
+            zl, zh = _imul(rn[1, 0], rn[1, 1], qb, qb)
+            al, ah = _iadd(xl, xh, zl, zh)
+            yc = yn0 if row == 0 else yn1
+            al, ah = _iadd(al, ah, yc, yc)
+            dl = d0l if row == 0 else d1l
+            dh = d0h if row == 0 else d1h
+            lo = _clip_lo(_nmax(al, dl), big)
+            hi = _clip_hi(_nmin(ah, dh), big)
+            y_out[n, row, 0] = lo
+            y_out[n, row, 1] = hi
+            r_out[n, row, 0] = _clip_lo(rn[row, 0], big)
+            r_out[n, row, 1] = _clip_hi(rn[row, 1], big)
+        good[n] = y_out[n, 0, 0] <= y_out[n, 0, 1] and y_out[n, 1, 0] <= y_out[n, 1, 1]
+        yh_out[n, 0] = _nan_to_num(yn0, 0.0, 1.7976931348623157e308, -1.7976931348623157e308)
+        yh_out[n, 1] = _nan_to_num(yn1, 0.0, 1.7976931348623157e308, -1.7976931348623157e308)
+
+
+@numba.njit(**_JIT)
+def _sub_boxes(y, C, sp_, K, rem, hull, out):
+    """out[n, s] ∋ y(t) for t in the s-th time sub-interval (sp_[s, k] = [s_lo, s_hi]^k): the Taylor
+    polynomial with interval time plus its remainder, ∩ the step's enclosure ``hull``."""
+    for n in range(y.shape[0]):
+        for s in range(sp_.shape[0]):
+            for i in range(2):
+                lo, hi = y[n, i, 0], y[n, i, 1]
+                for k in range(1, K + 1):
+                    ml, mh = _imul(sp_[s, k, 0], sp_[s, k, 1], C[n, k, i, 0], C[n, k, i, 1])
+                    lo, hi = _iadd(lo, hi, ml, mh)
+                ml, mh = _imul(sp_[s, K + 1, 0], sp_[s, K + 1, 1], rem[n, i, 0], rem[n, i, 1])
+                lo, hi = _iadd(lo, hi, ml, mh)
+                out[n, s, i, 0] = _nmax(lo, hull[n, i, 0])
+                out[n, s, i, 1] = _nmin(hi, hull[n, i, 1])
+
+
+# =============================================================== the integrator
+@functools.lru_cache(maxsize=256)
+def time_powers(lo: float, hi: float, order: int) -> np.ndarray:
+    """[lo, hi]^k for k = 0..order+1 as an (order+2, 2) array (read-only), by
+    :func:`followset.interval.power` (outward rounded; [1, 1] at k = 0)."""
+    t = ia.Interval(lo, hi)
+    out = np.empty((order + 2, 2))
+    out[0] = 1.0
+    for k in range(1, order + 2):
+        p = ia.power(t, k)
+        out[k] = float(p.lo), float(p.hi)
+    out.flags.writeable = False
+    return out
+
+
+@functools.lru_cache(maxsize=256)
+def sub_intervals(h: float, n_sub: int) -> tuple[tuple[float, float], ...]:
+    """The n_sub time intervals [s_i, s_{i+1}] ⊃ [h·i/n_sub, h·(i+1)/n_sub] of a step (outward rounded, s_0 = 0)."""
+    return tuple((max(float(down(h * i / n_sub)), 0.0), float(up(h * (i + 1) / n_sub))) for i in range(n_sub))
+
+
+@dataclasses.dataclass
+class LohnerState:
+    """The sets y ∈ ([box]) ∩ (center + basis·[r]) of N boxes at one time (the Lohner set and its hull).
+
+    ``box`` (N, 2, 2), ``center`` ŷ (N, 2), ``basis`` A (N, 2, 2) orthonormal, ``r`` (N, 2, 2) intervals.
+    """
+
+    box: np.ndarray
+    center: np.ndarray
+    basis: np.ndarray
+    r: np.ndarray
+
+    @classmethod
+    def from_boxes(cls, boxes: np.ndarray) -> "LohnerState":
+        """Start sets: the boxes themselves (ŷ their midpoints, A = I, r = box − ŷ rounded outward)."""
+        boxes = np.ascontiguousarray(boxes, dtype=float)
+        n = len(boxes)
+        y1 = ia.Interval(boxes[:, 0, 0].copy(), boxes[:, 0, 1].copy())
+        y2 = ia.Interval(boxes[:, 1, 0].copy(), boxes[:, 1, 1].copy())
+        center = np.stack([y1.mid, y2.mid], axis=1)
+        r1, r2 = y1 - center[:, 0], y2 - center[:, 1]
+        r = np.stack([np.stack([r1.lo, r1.hi], 1), np.stack([r2.lo, r2.hi], 1)], 1)
+        return cls(boxes.copy(), center, np.broadcast_to(np.eye(2), (n, 2, 2)).copy(), r)
+
+    def __len__(self) -> int:
+        return len(self.box)
+
+
+@dataclasses.dataclass
+class LohnerStep:
+    """One step of :meth:`QRLohner.step` for N boxes, over [t, t + h].
+
+    ``state``: the sets at t + h; ``verified`` (N,): the a-priori enclosure was proven
+    (where False nothing below means anything); ``apriori`` B (N, 2, 2): y(s) ∈ B for all s in
+    the step; ``enclosure`` (N, 2, 2) = P + [0,h]^{K+1} f^[K+1](B) ⊂ B, also holding y(s) on the
+    step; ``finite`` (N,): the new set is non-empty (lo ≤ hi after the intersection).
+    """
+
+    h: float
+    start: LohnerState
+    state: LohnerState
+    verified: np.ndarray
+    apriori: np.ndarray
+    enclosure: np.ndarray
+    finite: np.ndarray
+    coefficients: np.ndarray      # f^[k]([y_t]) (N, K+1, 2, 2)
+    remainder: np.ndarray         # f^[K+1](B) (N, 2, 2)
+    order: int
+
+    def sub_boxes(self, n_sub: int) -> np.ndarray:
+        """(N, n_sub, 2, 2) boxes: the s-th holds y(t') for all t' in the s-th of n_sub equal parts of
+        the step (:func:`sub_intervals`), each ∩ :attr:`enclosure`."""
+        K = self.order
+        sp_ = np.stack([time_powers(lo, hi, K) for lo, hi in sub_intervals(self.h, n_sub)])
+        out = np.empty((len(self.start), n_sub, 2, 2))
+        _sub_boxes(self.start.box, self.coefficients, sp_, K, self.remainder, self.enclosure, out)
+        return out
+
+
+class QRLohner:
+    """The interval Taylor + QR-Lohner integrator, batched over boxes (a one-box call is a batch of one).
+
+    ``coefficients``: how f^[k] are enclosed (:func:`taylor_coefficients`; its ``order`` is the
+    Taylor order K). ``apriori_iterations``: tries to verify the a-priori enclosure per step.
+    ``tight`` chooses how the a-priori candidate box is found (both are rigorous: only the
+    verification c ⊂ int B matters): ``True`` starts from f^[K+1] at the box and grows each axis
+    by half its own width (thin boxes stay thin: the smallest remainders, for validated
+    trajectories); ``False`` starts from f^[K+1] over the Taylor polynomial and grows every side by
+    half the widest one (the viable sets' rule, which the certified V counts depend on).
+    """
+
+    def __init__(self, coefficients: TaylorCoefficients, apriori_iterations: int = 4, tight: bool = False):
+        if isinstance(apriori_iterations, bool) or not isinstance(apriori_iterations, int) or apriori_iterations < 1:
+            raise ValueError(f"QRLohner: parameter 'apriori_iterations' must be an int >= 1, "
+                             f"got {apriori_iterations!r}")
+        self.coefficients = coefficients
+        self.order = coefficients.order
+        self.apriori_iterations = apriori_iterations
+        self.tight = bool(tight)
+
+    def series(self, state: LohnerState):
+        """f^[k] and ∂f^[k]/∂y over the sets' boxes: (C, J) of :meth:`TaylorCoefficients.series`
+        (with f^[K+1] in C when ``tight``)."""
+        return self.coefficients.series(np.ascontiguousarray(state.box[:, :, 0]),
+                                        np.ascontiguousarray(state.box[:, :, 1]), top=self.tight)
+
+    def apriori(self, C: np.ndarray, box: np.ndarray, h: float, active: np.ndarray | None = None):
+        """(B, enclosure c, f^[K+1](B), verified) over [0, h] from :meth:`series`'s C at the boxes.
+
+        P = [y] + Σ [0,h]^k f^[k]([y]); a candidate B is verified once c = P + [0,h]^{K+1} f^[K+1](B)
+        ⊂ int B. Iterates until every ``active`` box (default: all) is verified or the tries are
+        used up; where ``verified`` is False nothing is proven."""
+        K = self.order
+        cf = self.coefficients
+        n = len(box)
+        tp = time_powers(0.0, h, K)
+        P = np.empty((n, 2, 2))
+        _taylor_sum(box, C, tp, K, P, False, P)          # (the remainder argument is unused here)
+        c = np.empty((n, 2, 2))
+        guess = C[:, K + 1] if self.tight else cf.remainder(P[:, :, 0], P[:, :, 1])
+        _plus_remainder(P, guess, tp[K + 1], c)
+        B = np.empty((n, 2, 2))
+        _apriori_start(c, B, self.tight)
+        verified = np.zeros(n, dtype=np.bool_)
+        t = None
+        for _ in range(self.apriori_iterations):
+            t = cf.remainder(np.ascontiguousarray(B[:, :, 0]), np.ascontiguousarray(B[:, :, 1]))
+            _apriori_check(P, t, tp[K + 1], B, c, verified)
+            if verified[active].all() if active is not None else verified.all():
+                break
+            _apriori_grow(B, c, verified, self.tight)
+        # a verified box's B did not change after its check: t is f^[K+1](B) there
+        return B, c, t, verified
+
+    def step(self, state: LohnerState, h: float, active: np.ndarray | None = None) -> LohnerStep:
+        """Advance every set by h (one Taylor step; see the module docstring): :meth:`series`,
+        :meth:`apriori`, :meth:`advance`."""
+        C, J = self.series(state)
+        return self.advance(state, h, C, J, self.apriori(C, state.box, h, active))
+
+    def advance(self, state: LohnerState, h: float, C: np.ndarray, J: np.ndarray, apriori) -> LohnerStep:
+        """The Lohner step over [t, t + h] from the series (C, J) at the boxes and :meth:`apriori`'s result."""
+        K = self.order
+        n = len(state)
+        B, c, rem, verified = apriori
+        Cm, _ = self.coefficients.series(state.center, state.center, jacobian=False)
+        new = LohnerState(np.empty((n, 2, 2)), np.empty((n, 2)), np.empty((n, 2, 2)), np.empty((n, 2, 2)))
+        finite = np.empty(n, dtype=np.bool_)
+        _lohner_update(state.box, state.center, state.basis, state.r, C, J, Cm, rem, time_powers(h, h, K), K,
+                       new.box, new.center, new.basis, new.r, finite)
+        return LohnerStep(h, state, new, verified, B, c, finite, C, rem, K)
+
+
+# =============================================================== validated trajectories
 
 @dataclasses.dataclass
 class Tube:
@@ -267,7 +879,7 @@ def _box_ok(box) -> bool:
 
 @dataclasses.dataclass(frozen=True)
 class TaylorIntegrator:
-    """Interval Taylor (order ``order``) + QR-Lohner integrator for ẏ = Ψ(y).
+    """Validated trajectories: :class:`QRLohner` (Taylor order ``order``) on one box, adaptive steps.
 
     Works for fields whose Lie derivatives are rational functions (VanDerPol,
     Loiter, polynomial/rational SympyField); others raise ``ValueError``.
@@ -279,6 +891,11 @@ class TaylorIntegrator:
     min_dt: float = 1e-6     # [s]
     tube_width: float = 0.5  # [m] target width of tube sub-boxes (refinement inside a step)
 
+    #: a-priori tries per step before the step is halved
+    APRIORI_ITERATIONS: typing.ClassVar[int] = 6
+    #: most tube sub-boxes per step
+    MAX_SUB_BOXES: typing.ClassVar[int] = 64
+
     def __post_init__(self):
         if not isinstance(self.order, int) or not (1 <= self.order <= 30):
             raise ValueError(f"TaylorIntegrator: parameter 'order' must be an int in 1..30, got {self.order!r}")
@@ -288,31 +905,10 @@ class TaylorIntegrator:
                 raise ValueError(f"TaylorIntegrator: parameter {name!r} must be > 0, got {v!r}")
 
     @property
-    def _fns(self):
-        ad = _ad_functions(self.field, self.order)
-        if ad is not None:
-            return ad
-        return _taylor_functions(self.field._key, self.field._param_values, self.order, self.field)
-
-    def _apriori(self, yb, h, coeffs):
-        """High-order a-priori enclosure over [0, h]; None if not verified."""
-        coef_fn, top_fn, _ = self._fns
-        K = self.order
-        th = (0.0, h)
-        P = _taylor_sum(yb, coeffs, th, K)  # Σ_{k=0..K} [0,h]^k f^[k]([y])
-        tK = _tpow(th, K + 1)
-        top = coeffs[K + 1]
-        B = [_inflate(_add(P[0], _mul(tK, top[0])), 0.5), _inflate(_add(P[1], _mul(tK, top[1])), 0.5)]
-        for _ in range(6):
-            try:
-                t2 = _pairs(top_fn(B[0][0], B[0][1], B[1][0], B[1][1]))
-            except ArithmeticError:  # the candidate box grew out of the float range
-                return None
-            cand = [_add(P[0], _mul(tK, t2[0])), _add(P[1], _mul(tK, t2[1]))]
-            if _inside(cand[0], B[0]) and _inside(cand[1], B[1]):
-                return cand, t2
-            B = [_inflate(_hull(cand[0], B[0]), 0.5), _inflate(_hull(cand[1], B[1]), 0.5)]
-        return None
+    def lohner(self) -> QRLohner:
+        """The integrator (coefficients by :func:`taylor_coefficients`, one box at a time)."""
+        return QRLohner(taylor_coefficients(self.field, self.order, single_box=True), self.APRIORI_ITERATIONS,
+                        tight=True)
 
     def integrate(self, y0, t_end: float) -> Tube:
         """Tube from the box (or point) y0 over [0, t_end]."""
@@ -334,15 +930,10 @@ class TaylorIntegrator:
         if t_end / self.dt > MAX_STEPS:
             raise ValueError(f"validate: parameter 't_end' = {t_end!r} s needs {t_end / self.dt:.3g} steps of "
                              f"dt = {self.dt:g} s, more than {MAX_STEPS}")
-        coef_fn, top_fn, jac_fn = self._fns
-        K = self.order
-        yhat = [float(np.mean(y0[0])), float(np.mean(y0[1]))]
-        yhat = [min(max(yhat[0], y0[0, 0]), y0[0, 1]), min(max(yhat[1], y0[1, 0]), y0[1, 1])]
-        A = np.eye(2)
-        r = (_sub((y0[0, 0], y0[0, 1]), _point(yhat[0])), _sub((y0[1, 0], y0[1, 1]), _point(yhat[1])))
-        yb = [(y0[0, 0], y0[0, 1]), (y0[1, 0], y0[1, 1])]
+        lohner = self.lohner
+        state = LohnerState.from_boxes(y0[None])
         t = 0.0
-        step_t, step_b = [0.0], [np.array(yb)]
+        step_t, step_b = [0.0], [y0.copy()]
         sub_t, sub_b = [0.0], []
         h = self.dt
 
@@ -357,90 +948,39 @@ class TaylorIntegrator:
                 raise exceeded_boxes("validate", limit, source, f"{len(sub_b)} tube boxes up to t = {t:.6g} of "
                                                                 f"{t_end:g} s", hint="shorten t_end")
             try:
-                t, h, state = self._step(t, t_end, h, yhat, A, r, yb, sub_t, sub_b)
-            except (ArithmeticError, np.linalg.LinAlgError) as exc:  # overflow, singular basis, no a-priori
+                t, h, state = self._step(lohner, state, t, t_end, h, sub_t, sub_b)
+            except (ArithmeticError, FloatingPointError) as exc:  # overflow, no a-priori enclosure
                 raise TubeBlowUp(f"validated integration failed at t = {t:.6g} s: {exc}", t,
                                  tube_so_far()) from exc
-            yhat, A, r, yb = state
             step_t.append(t)
-            step_b.append(np.array(yb))
+            step_b.append(state.box[0].copy())
         return tube_so_far()
 
-    def _step(self, t, t_end, h, yhat, A, r, yb, sub_t, sub_b):
-        """One step from t: appends its sub-boxes; returns (t + h, next nominal h, (ŷ, A, r, [y]))."""
-        coef_fn, top_fn, jac_fn = self._fns
-        K = self.order
+    def _step(self, lohner: QRLohner, state: LohnerState, t, t_end, h, sub_t, sub_b):
+        """One step from t: appends its sub-boxes; returns (t + h, next nominal h, the new state)."""
         h = min(h, t_end - t)
-        coeffs = _pairs(coef_fn(yb[0][0], yb[0][1], yb[1][0], yb[1][1]))
-        coeffs = [(coeffs[2 * k], coeffs[2 * k + 1]) for k in range(K + 2)]
-        res = self._apriori(yb, h, coeffs)
-        while res is None:
+        C, J = lohner.series(state)
+        apriori = lohner.apriori(C, state.box, h)
+        while not apriori[3][0]:
             h *= 0.5
             if h < self.min_dt:
                 raise ArithmeticError(f"no a-priori enclosure even with dt = {h:.3g} s (the tube blew up)")
-            res = self._apriori(yb, h, coeffs)
-        Btube, top_B = res
+            apriori = lohner.apriori(C, state.box, h)
+        st = lohner.advance(state, h, C, J, apriori)
+        Btube = st.enclosure[0]
         if not _box_ok(Btube):
-            raise ArithmeticError(f"the a-priori enclosure is non-finite or huge: {Btube}")
-        # point Taylor polynomial at ŷ + remainder
-        cp = _pairs(coef_fn(yhat[0], yhat[0], yhat[1], yhat[1]))
-        cp = [(cp[2 * k], cp[2 * k + 1]) for k in range(K + 2)]
-        hh = (h, h)
-        v = _taylor_sum(cp[0], cp, hh, K)
-        hK = _tpow(hh, K + 1)
-        v[0] = _add(v[0], _mul(hK, top_B[0]))
-        v[1] = _add(v[1], _mul(hK, top_B[1]))
-        # S = I + Σ h^k ∂f^[k]/∂y over [y]
-        jf = _pairs(jac_fn(yb[0][0], yb[0][1], yb[1][0], yb[1][1]))
-        S = [(1.0, 1.0), (0.0, 0.0), (0.0, 0.0), (1.0, 1.0)]
-        for k in range(1, K + 1):
-            hk = _tpow(hh, k)
-            for e in range(4):
-                S[e] = _add(S[e], _mul(hk, jf[4 * (k - 1) + e]))
-        Ai = tuple(_point(float(a)) for a in A.ravel())
-        M = _mat_mat(S, Ai)
-        # QR-Lohner: new orthogonal basis from mid(M), longest column first
-        Mm = np.array([[_mid(M[0]), _mid(M[1])], [_mid(M[2]), _mid(M[3])]])
-        rw = np.array([r[0][1] - r[0][0], r[1][1] - r[1][0]])
-        order_cols = np.argsort(-np.linalg.norm(Mm, axis=0) * rw)
-        Q, _ = np.linalg.qr(Mm[:, order_cols])
-        if not np.all(np.isfinite(Q)):
-            Q = np.eye(2)
-        Qi = _inverse_enclosure(Q)
-        yhat_new = [_mid(v[0]), _mid(v[1])]
-        dv = (_sub(v[0], _point(yhat_new[0])), _sub(v[1], _point(yhat_new[1])))
-        r_new = _add_vec(_mat_vec(_mat_mat(Qi, M), r), _mat_vec(Qi, dv))
-        Qp = tuple(_point(float(a)) for a in Q.ravel())
-        ar = _mat_vec(Qp, r_new)
-        yb_new = [_add(_point(yhat_new[0]), ar[0]), _add(_point(yhat_new[1]), ar[1])]
-        # intersect with the direct (mean-value-free) Taylor enclosure of the set
-        direct = _taylor_sum(yb, coeffs, hh, K)
-        direct = [_add(direct[0], _mul(hK, top_B[0])), _add(direct[1], _mul(hK, top_B[1]))]
-        yb_new = [(max(yb_new[i][0], direct[i][0]), min(yb_new[i][1], direct[i][1])) for i in range(2)]
-        if not _box_ok(yb_new):
-            raise ArithmeticError(f"the enclosure of y(t + h) is non-finite or huge: {yb_new}")
-        # tube refinement on sub-intervals of [0, h]
-        width = max(Btube[0][1] - Btube[0][0], Btube[1][1] - Btube[1][0])
-        n_sub = max(1, min(64, int(math.ceil(width / self.tube_width))))
-        boxes = []
-        for i in range(n_sub):
-            s0, s1 = h * i / n_sub, h * (i + 1) / n_sub
-            ts = (_NX(s0, _NINF) if s0 > 0 else 0.0, _NX(s1, _PINF))
-            box = _taylor_sum(yb, coeffs, ts, K)
-            tK = _tpow(ts, K + 1)
-            box = [_add(box[0], _mul(tK, top_B[0])), _add(box[1], _mul(tK, top_B[1]))]
-            box = [(max(box[j][0], Btube[j][0]), min(box[j][1], Btube[j][1])) for j in range(2)]
-            boxes.append(box)
+            raise ArithmeticError(f"the a-priori enclosure is non-finite or huge: {Btube.tolist()}")
+        if not (st.finite[0] and _box_ok(st.state.box[0])):
+            raise ArithmeticError(f"the enclosure of y(t + h) is non-finite or huge: {st.state.box[0].tolist()}")
+        # tube refinement on sub-intervals of [0, h]: about tube_width wide
+        width = float(np.max(Btube[:, 1] - Btube[:, 0]))
+        n_sub = max(1, min(self.MAX_SUB_BOXES, int(math.ceil(width / self.tube_width))))
+        boxes = st.sub_boxes(n_sub)[0]
         # appended only once the whole step succeeded: a blow-up leaves whole steps behind
-        for i, box in enumerate(boxes):
-            sub_b.append(box)
+        for i in range(n_sub):
+            sub_b.append(boxes[i])
             sub_t.append(t + h * (i + 1) / n_sub if i < n_sub - 1 else t + h)
-        t = t + h
-        return t, min(self.dt, 2 * h), (yhat_new, Q, r_new, yb_new)
-
-
-def _add_vec(a, b):
-    return (_add(a[0], b[0]), _add(a[1], b[1]))
+        return t + h, min(self.dt, 2 * h), st.state
 
 
 def integrate_tube(field: VectorField, y0, t_end: float, **kwargs) -> Tube:

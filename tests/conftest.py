@@ -18,6 +18,35 @@ if os.environ.get("CI"):
 
 from followset import TrackingController, VanDerPol
 
+#: test modules that take tens of seconds each (campaigns, training, certificate builds in
+#: subprocesses, the paper end to end): ``pytest -m "not slow"`` (``make check``) leaves them out;
+#: ``make test`` and CI run everything
+SLOW_MODULES = {
+    "test_shield_campaign.py",      # 3 maps x random + adversarial campaigns, ~1 min per map
+    "test_training.py",             # PPO/SAC smoke runs, demo --quick
+    "test_training_untrusted.py",   # trains small models to load
+    "test_certificate_trust.py",    # builds certificates in separate processes, forgeries
+    "test_paper_cli.py",            # the paper end to end (--fast)
+    "test_soundness.py",            # dense float checks of INSIDE/OUTSIDE boxes through Φ
+}
+#: single slow tests in otherwise fast modules
+SLOW_TESTS = {
+    "test_cache_builds_once_and_never_uses_a_stale_file",
+    "test_tube_encloses_fine_rk4_solutions",
+    "test_image_rectangles_hold_rk4_images_and_lie_in_v",
+}
+
+
+def pytest_configure(config):
+    config.addinivalue_line("markers", "slow: tens of seconds; deselect with -m 'not slow' (make check)")
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        name = getattr(item, "originalname", None) or item.name
+        if item.path.name in SLOW_MODULES or name in SLOW_TESTS:
+            item.add_marker(pytest.mark.slow)
+
 #: Fig. 7 start states s = (x1, x2, x3, x4, x5, v1), all off the limit cycle, with
 #: the trailer misaligned with the field and the tank at various speeds
 FIG7_STARTS = np.array([

@@ -14,7 +14,7 @@ from followset.certificate import CertificateError, cached_certificate
 from followset.controller import TrackingController, beta_row
 from followset.fields import Loiter, SympyField, VanDerPol
 from followset.mapspec import load_map
-from trailer_env import shield_kernels as sk
+from trailer_env import kernels, shield_kernels as sk
 from trailer_env.env import TankTrailerEnv
 from trailer_env.geometry import MapGeometry
 from trailer_env.policies import AdversarialPolicy, RandomPolicy
@@ -87,8 +87,10 @@ def test_rollout_geometry_matches_pymunk(name):
     geo = MapGeometry(spec)
     world = World(spec)
     rng = np.random.default_rng(1)
-    pts, nrm, start, _ = geo._flat_pieces
-    sp = np.array([2.0, 1.0, 1e-6, 10.0, 0.05, 0.05, 0, 0, 1, 1, 0.05, 2.0, 1.0])   # hitch limit 10 rad: never
+    geom = kernels.robot_geometry(geo)                                              # no margins
+    sp = sk.shield_params(k1=2.0, k0=1.0, min_z3=1e-6, hitch_limit=10.0, e_tol=0.05, ed_tol=0.05, v_x0=0, v_y0=0,
+                          v_gx=1, v_gy=1, margin_base=0.05, margin_gain=2.0, pole=1.0, collision_margin=0.0,
+                          max_steps=0, min_steps=0)[0]                               # hitch limit 10 rad: never
     P, Pn = np.empty((10, 2)), np.empty((10, 2))
     (x0, x1), (y0, y1) = spec.workspace
     verts = np.concatenate([np.asarray(p) for p in spec.obstacles])
@@ -100,8 +102,7 @@ def test_rollout_geometry_matches_pymunk(name):
             c = rng.uniform([x0 - 1, y0 - 1], [x1 + 1, y1 + 1])
         x = np.array([c[0], c[1], rng.uniform(-np.pi, np.pi), 0.0, 1.0, 0.0])
         x[3] = x[2] + rng.uniform(-1.2, 1.2)
-        code = sk.violation_code(x, sp, geo._robot, geo._reach, pts, nrm, start, geo._piece_bbox, geo._ws, 0.0,
-                                 P, Pn)
+        code = sk.violation_code(x, sp, geom, P, Pn)
         world.set_state(x[:5])
         coll, out = world.collides(), world.outside_workspace()
         if coll:
@@ -158,7 +159,9 @@ def test_chebyshev_depth_matches_brute_force():
 
 
 def test_required_margin_grows_with_the_error():
-    sp = np.array([2.0, 1.0, 1e-6, 1.2, 0.05, 0.05, 0, 0, 0.1, 0.1, 0.05, 2.0, 1.0])
+    sp = sk.shield_params(k1=2.0, k0=1.0, min_z3=1e-6, hitch_limit=1.2, e_tol=0.05, ed_tol=0.05, v_x0=0, v_y0=0,
+                          v_gx=0.1, v_gy=0.1, margin_base=0.05, margin_gain=2.0, pole=1.0, collision_margin=0.0,
+                          max_steps=0, min_steps=0)[0]
     assert sk.required_margin(0.0, 0.0, sp) == pytest.approx(0.05)
     assert sk.required_margin(0.05, 0.05, sp) == pytest.approx(0.05 + 2.0 * 0.15)
 

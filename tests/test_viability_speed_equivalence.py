@@ -9,7 +9,9 @@ from followset.fields import Loiter, VanDerPol, Y1, Y2
 from followset.interval.rounding import down, up
 from followset.model import rk4_step
 from followset.symbolic import compile_interval
-from followset.viability import _coefficients, _TaylorADCoefficients, flow_enclosures
+from followset.validated import TaylorADCoefficients as _TaylorADCoefficients
+from followset.validated import taylor_coefficients as _coefficients
+from followset.viability import flow_enclosures
 
 
 # ------------------------------------------------------------------ rounding

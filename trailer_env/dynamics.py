@@ -70,7 +70,7 @@ def _envelope(z: np.ndarray, a: np.ndarray, limits: ActionLimits) -> np.ndarray:
     band [acc_lo(z3), acc_hi(z3)], which shrinks to a restoring acceleration
     k·(limit − z3) outside the speed band (k = g/2, g = envelope_gain).
     """
-    lead, (zr, ar) = model._rows([(np.asarray(z, dtype=float), 6), (np.asarray(a, dtype=float), 2)])
+    lead, (zr, ar) = model.as_rows([(np.asarray(z, dtype=float), 6), (np.asarray(a, dtype=float), 2)])
     out = np.empty((zr.shape[0], 2))
     kernels.envelope_kernel(zr, ar, float(limits.min_speed), float(limits.max_speed), float(limits.max_accel),
                             float(limits.max_turn_rate), float(limits.envelope_gain), out)          # kernels.envelope_row per robot
@@ -111,7 +111,7 @@ def closed_loop_rhs(s: np.ndarray, a: np.ndarray, hitch: float, sim: SimConfig, 
     """
     s = np.asarray(s, dtype=float)
     a = np.asarray(a, dtype=float)
-    lead, (sr, ar) = model._rows([(s, 6), (a, 2)])
+    lead, (sr, ar) = model.as_rows([(s, 6), (a, 2)])
     out = np.empty_like(sr)
     singular = np.empty(sr.shape[0], dtype=bool)
     model.closed_loop_kernel(sr, ar, float(hitch), float(sim.min_speed), float(sim.stall_accel), out, singular)

@@ -346,14 +346,13 @@ class TankTrailerEnv(gym.Env[np.ndarray, np.ndarray]):
         self._renderer: Renderer | None = None
         self._render_width = check_render_width(render_width, self.map_spec, render_mode is not None)
         self._failure: str | None = None     # set when a step produced a non-finite state
-        lim, sim = self.limits, self.sim
-        self._params = np.array([lim.max_jerk, lim.max_turn_accel, lim.min_speed, lim.max_speed, lim.max_accel,
-                                 lim.max_turn_rate, lim.envelope_gain, self.hitch, sim.dt, sim.min_speed,
-                                 sim.stall_accel, self.lidar.max_range], dtype=float)   # kernels.STEP_PARAMS
+        self._hitch_bound = float(self.map_spec.hitch_bound)
+        self._params = kernels.step_params(self.limits, self.sim, self.hitch, self.lidar.max_range,
+                                           self._hitch_bound, self.terminate_on_violation)
+        self._lidar_range = float(self.lidar.max_range)
         self._flat_mode = action_mode == "flat"
         self._obs7 = np.zeros(len(OBS_STATE))
         self._zero2 = np.zeros(2)
-        self._hitch_bound = float(self.map_spec.hitch_bound)
         self._rw = reward_weights(self.reward_config)
         self._override: np.ndarray | None = None
         self._overlays: list[tuple[np.ndarray, tuple]] = []
@@ -371,7 +370,38 @@ class TankTrailerEnv(gym.Env[np.ndarray, np.ndarray]):
     @property
     def full_state(self) -> np.ndarray:
         """s = (x, v1) (copy), the integrator's state."""
+        if self._s is None:
+            raise gym.error.ResetNeeded("call reset() before reading the state")
         return self._s.copy()
+
+    @property
+    def has_state(self) -> bool:
+        """True once ``reset`` has placed the robot (before that there is no state to read or step)."""
+        return self._s is not None
+
+    @property
+    def flat_state(self) -> np.ndarray:
+        """z = φ(s) (6,) (copy), the flat coordinates of eq. (5): z1, z2 = the trailer centre y."""
+        if self._s is None:
+            raise gym.error.ResetNeeded("call reset() before reading the state")
+        return self._z1.copy()
+
+    @property
+    def hitch_bound(self) -> float:
+        """[rad] the map's largest hitch angle |x3 − x4| (the ``hitch`` cost channel beyond it)."""
+        return self._hitch_bound
+
+    @property
+    def flat_mode(self) -> bool:
+        """``action_mode == "flat"``: actions are scaled flat inputs through the envelope."""
+        return self._flat_mode
+
+    @property
+    def step_params(self) -> np.ndarray:
+        """The :data:`trailer_env.kernels.STEP_PARAMS` record of this env (:func:`trailer_env.kernels.step_params`):
+        the numbers its compiled step uses, for kernels that simulate it (the shield). The env's own
+        array, fixed for its lifetime: read it, do not modify it."""
+        return self._params
 
     @property
     def goal_index(self) -> int:
@@ -390,7 +420,8 @@ class TankTrailerEnv(gym.Env[np.ndarray, np.ndarray]):
         checked, and counts in the ``effort`` term. Used once, then cleared.
         """
         a = np.asarray(a, dtype=float)
-        if a.shape != (2,) or not np.all(np.isfinite(a)):
+        # math.isfinite on the two entries: the shield calls this on every intervention (np.isfinite costs µs)
+        if a.shape != (2,) or not (math.isfinite(a[0]) and math.isfinite(a[1])):
             raise ValueError(f"set_flat_override: parameter 'a' must be a finite (2,) flat input, got {a!r}")
         self._override = a.copy()
 
@@ -473,10 +504,10 @@ class TankTrailerEnv(gym.Env[np.ndarray, np.ndarray]):
             a_in = dynamics.flat_input(s[None], act[None], self.action_mode, self.limits, self.hitch,
                                        z=self._z)[0]
         world = self._world
-        # action clip, flat input, RK4 (followset.model._advance_row), eq. (5), observation 0-6, rays
+        # action clip, flat input, RK4 (followset.model.advance_row), eq. (5), observation 0-6, rays
         ok, singular, d, hitch_angle, act_sq = kernels.single_step(
-            s, self._z1, act, a_in, flat_mode, self._params, self.sim.substeps, self._goal_c,
-            world.ray_dirs, world.n_tank_rays, world.points, self._obs7)
+            s, self._z1, act, a_in, flat_mode, self._params, self._goal_c, world.ray_dirs, world.n_tank_rays,
+            world.points, self._obs7)
         if not ok:
             check_action(action, (2,))                       # non-finite: raises, the state is unchanged
         # second line of defence (reset refuses absurd states): one finite sum covers x and v1 —
@@ -489,7 +520,7 @@ class TankTrailerEnv(gym.Env[np.ndarray, np.ndarray]):
         hitch = abs(hitch_angle) > self._hitch_bound
         world.cast_rays()
         obs = np.empty(self._obs_lo.shape, dtype=np.float32)
-        kernels.finish_observation(self._obs7, world.query_info, world.alpha_col, self._params[11],
+        kernels.finish_observation(self._obs7, world.query_info, world.alpha_col, self._lidar_range,
                                    self._obs_lo, self._obs_hi, self._ranges, obs)
         z = self._z1
         self._trace.append((z[0], z[1]))

@@ -13,7 +13,7 @@ viable subset V the certificate proves (:mod:`followset.certificate`). For each
 proposed action the shield
 
 1. simulates the step with the env's own integrator (the same compiled RK4 of
-   :func:`followset.model._advance_row`, the same flat input as the env);
+   :func:`followset.model.advance_row`, the same flat input as the env);
 2. rolls the backup out from the resulting state, again with the env's
    integrator, for at most ``horizon`` seconds;
 3. accepts the action only if no RK4 substep of the step and of the rollout
@@ -87,10 +87,10 @@ import gymnasium as gym
 import numpy as np
 
 from followset.certificate import Certificate, CertificateError
+from followset.raster import depth_raster   # re-exported: the raster of V and INSIDE the shield reads
 from followset.trust import trusted_certificate
-from followset.viability import _Raster
 
-from . import dynamics
+from . import dynamics, kernels
 from . import shield_kernels as sk
 from .config import ShieldConfig, coerce
 from .env import TankTrailerEnv, check_action
@@ -102,23 +102,6 @@ logger = logging.getLogger(__name__)
 
 #: the reward terms the shield adds to ``info["rewards"]`` (weights in :class:`ShieldConfig`)
 SHIELD_REWARD_TERMS = ("intervention", "follow_set")
-
-
-def depth_raster(boxes: np.ndarray, root: np.ndarray):
-    """(depth, x0, y0, gx, gy): depth[i, j] = the largest k such that the (2k+1)² block of raster pixels
-    centred on (i, j) lies in the union of the dyadic ``boxes`` (K, 2, 2) of the search box ``root``
-    (2, 2); −1 where pixel (i, j) itself is not covered (:func:`trailer_env.shield_kernels.chebyshev_depth`).
-
-    Sound for clearance: a point of pixel (i, j) is at least depth·min(gx, gy) [m] inside the union
-    (boxes that do not sit on the raster are left out, which only shrinks it).
-    """
-    root = np.asarray(root, dtype=float)
-    boxes = np.asarray(boxes, dtype=float).reshape(-1, 2, 2)
-    r = _Raster.union(root, boxes)
-    bad = np.ascontiguousarray(r.bad, dtype=np.int64)
-    depth = np.empty(bad.shape, dtype=np.int16)
-    sk.chebyshev_depth(bad, depth)
-    return depth, float(root[0, 0]), float(root[1, 0]), float(r.g[0]), float(r.g[1])
 
 
 class FollowSetShield(gym.Wrapper):
@@ -170,24 +153,23 @@ class FollowSetShield(gym.Wrapper):
         self.certificate = cert
         self.field = cert.paving.field
         self._base = base
-        geo = MapGeometry(spec)
-        pts, nrm, start, _ = geo._flat_pieces
-        ws = geo._ws + np.array([1, -1, 1, -1]) * cfg.workspace_margin
-        self._geom = (geo._robot, geo._reach + cfg.collision_margin, pts, nrm, start, geo._piece_bbox, ws,
-                      float(cfg.collision_margin))
-        tape = self.field.tape(("psi", "jacobian", "hessian"))
-        self._tape = (tape.code, tape.consts, tape.outs, int(tape.n_regs))
+        self._params = base.step_params                     # the env's own integrator and flat input
+        self._geom = kernels.robot_geometry(MapGeometry(spec), collision_margin=cfg.collision_margin,
+                                            workspace_margin=cfg.workspace_margin)
+        self._tape = sk.field_tape(self.field.tape(("psi", "jacobian", "hessian")))
         root = np.asarray(cert.paving.box, dtype=float)
         lim = base.limits
-        pole = math.sqrt(lim.tracking_k0)
-        self._vok, *vgrid = depth_raster(cert.viable_cells, root)
+        self._vok, v_x0, v_y0, v_gx, v_gy = depth_raster(cert.viable_cells, root)
         self._inside_ok, *self._inside_grid = depth_raster(cert.paving.inside, root)
-        self._sp = np.array([lim.tracking_k1, lim.tracking_k0, 1e-6, base._hitch_bound - cfg.hitch_margin,
-                             cfg.tracking_tolerance, cfg.tracking_rate_tolerance, *vgrid, cfg.viable_margin,
-                             cfg.viable_margin_gain, pole], dtype=float)
         dt = base.sim.control_period
         self._max_steps = int(math.ceil(cfg.horizon / dt))
         self._min_steps = int(math.ceil(cfg.min_horizon / dt - 1e-9))
+        self._sp = sk.shield_params(
+            k1=lim.tracking_k1, k0=lim.tracking_k0, min_z3=1e-6, hitch_limit=base.hitch_bound - cfg.hitch_margin,
+            e_tol=cfg.tracking_tolerance, ed_tol=cfg.tracking_rate_tolerance, v_x0=v_x0, v_y0=v_y0, v_gx=v_gx,
+            v_gy=v_gy, margin_base=cfg.viable_margin, margin_gain=cfg.viable_margin_gain,
+            pole=math.sqrt(lim.tracking_k0), collision_margin=cfg.collision_margin, max_steps=self._max_steps,
+            min_steps=self._min_steps)
         self._out = np.empty(6)
         self._zero2 = np.zeros(2)
         self._plan_left = 0
@@ -210,9 +192,7 @@ class FollowSetShield(gym.Wrapper):
 
     def _rollout(self, s: np.ndarray) -> tuple[int, int]:
         q = np.array(s, dtype=float)
-        b = self._base
-        return sk.backup_rollout(q, b._params, b.sim.substeps, self._sp, self._max_steps, self._min_steps,
-                                 *self._tape, self._vok, *self._geom)
+        return sk.backup_rollout(q, self._params, self._sp, self._tape, self._vok, self._geom)
 
     def verify_backup(self, s) -> tuple[str, int]:
         """(status, periods) of the backup rollout from state s (6,): status 'verified' or what failed."""
@@ -224,10 +204,9 @@ class FollowSetShield(gym.Wrapper):
 
     def backup_trajectory(self, s, seconds: float) -> np.ndarray:
         """States (n + 1, 6) of the backup from s every control period for ``seconds`` (no checks)."""
-        b = self._base
-        n = int(math.ceil(seconds / b.sim.control_period))
+        n = int(math.ceil(seconds / self._base.sim.control_period))
         out = np.empty((n + 1, 6))
-        sk.rollout_states(np.asarray(s, dtype=float), b._params, b.sim.substeps, self._sp, n, *self._tape, out)
+        sk.rollout_states(np.asarray(s, dtype=float), self._params, self._sp, n, self._tape, out)
         return out
 
     def in_follow_set(self, y) -> bool:
@@ -244,13 +223,14 @@ class FollowSetShield(gym.Wrapper):
         obs, info = self.env.reset(seed=seed, options=options)
         b = self._base
         for tries in range(1, self.config.max_start_tries + 1):
-            st, k = self._rollout(b._s)
+            s = b.full_state
+            st, k = self._rollout(s)
             if st == sk.OK:
                 break
             if options and "state" in options:
-                raise ValueError(f"reset: option 'state' = {b._s.tolist()} is not a safe start for the shield: "
+                raise ValueError(f"reset: option 'state' = {s.tolist()} is not a safe start for the shield: "
                                  f"the backup from it fails ({sk.STATUS[st]} after {k * b.sim.control_period:.1f} s)")
-            logger.debug("shield reset: start %s rejected (%s); redrawing", b._s[:5], sk.STATUS[st])
+            logger.debug("shield reset: start %s rejected (%s); redrawing", s[:5], sk.STATUS[st])
             obs, info = self.env.reset(options=options)       # the env's generator continues: deterministic
         else:
             raise RuntimeError(f"FollowSetShield: no start of map {b.map_spec.name!r} verified safe for the "
@@ -268,17 +248,19 @@ class FollowSetShield(gym.Wrapper):
     def step(self, action):
         t0 = time.perf_counter()
         b = self._base
-        s = b._s
-        if s is None:
+        if not b.has_state:
             raise gym.error.ResetNeeded("call reset() before step()")
+        s = b.full_state
         act = check_action(action, (2,))                    # ValueError on NaN/inf or a wrong shape
-        if b._flat_mode:
+        flat_mode = b.flat_mode
+        if flat_mode:
             a_in = self._zero2
         else:
-            a_in = dynamics.flat_input(s[None], act[None], b.action_mode, b.limits, b.hitch, z=b._z)[0]
+            a_in = dynamics.flat_input(s[None], act[None], b.action_mode, b.limits, b.hitch,
+                                       z=b.flat_state[None])[0]
         out = self._out
-        st, phase, k = sk.shield_check(s, act, a_in, b._flat_mode, b._params, b.sim.substeps, self._sp,
-                                       self._max_steps, self._min_steps, *self._tape, self._vok, *self._geom, out)
+        st, phase, k = sk.shield_check(s, act, a_in, flat_mode, self._params, self._sp, self._tape, self._vok,
+                                       self._geom, out)
         intervened = st != sk.OK
         agent_a = out[0:2].copy()
         if intervened:
@@ -286,8 +268,9 @@ class FollowSetShield(gym.Wrapper):
             reason = f"{sk.PHASES[phase]}: {sk.STATUS[st]}"
             if phase == 1:
                 reason += f" at t=+{(k + 1) * b.sim.control_period:.1f} s"
-            b._override = applied                           # = set_flat_override (β is finite: checked in-kernel)
-            b.render_marks.append((float(b._z1[0]), float(b._z1[1])))    # z1, z2 = the trailer centre y
+            b.set_flat_override(applied)                    # the backup's flat input, applied on env.step
+            y = b.flat_state                                # z1, z2 = the trailer centre y
+            b.render_marks.append((float(y[0]), float(y[1])))
             self._plan_left -= 1
         else:
             applied, reason = agent_a, ""
@@ -300,15 +283,16 @@ class FollowSetShield(gym.Wrapper):
             # Past its end the plan needs no extension: its end point was deep enough in V with small
             # tracking error, which V's invariance covers. Re-verifying (now and then, not every step)
             # restores a model-checked look-ahead; it may fail while y is between two visits of V.
-            st2, k2 = self._rollout(b._s)
+            s2 = b.full_state
+            st2, k2 = self._rollout(s2)
             if st2 == sk.OK:
                 self._plan_left = int(k2)
             else:
                 logger.debug("shield: following the backup past its verified plan (in V's certificate); "
-                             "re-verification from %s: %s", b._s[:5], sk.STATUS[st2])
+                             "re-verification from %s: %s", s2[:5], sk.STATUS[st2])
         cfg = self.config
         terms = {"intervention": -cfg.intervention_penalty if intervened else 0.0,
-                 "follow_set": 0.0 if self.in_follow_set(b._z1) else -cfg.follow_set_penalty}
+                 "follow_set": 0.0 if self.in_follow_set(b.flat_state) else -cfg.follow_set_penalty}
         info["rewards"] = {**info["rewards"], **terms}
         reward = float(reward) + terms["intervention"] + terms["follow_set"]
         self._n_steps += 1

@@ -2,7 +2,7 @@
 
 The step is one compiled call, :func:`trailer_env.kernels.vector_step`, over an
 (N, 6) state array: the same per-robot kernels as the single env (flat-mode
-envelope, :func:`followset.model._advance_row` RK4, eq. (5), observation,
+envelope, :func:`followset.model.advance_row` RK4, eq. (5), observation,
 :func:`trailer_env.rewards.reward_row`); collisions, workspace and lidar come from
 the compiled rows of :class:`~trailer_env.geometry.MapGeometry` (kept consistent
 with pymunk by the tests) instead of one pymunk space per sub-env.
@@ -39,6 +39,18 @@ from .observation import observation_space
 from .render import Renderer
 
 __all__ = ["TankTrailerVectorEnv"]
+
+#: rows of the step's "_key" mask array (one allocation per step, one row per mask): the reward
+#: terms', "_rewards", "_cost", the cost channels' (keyed "_<channel>_cost" here: two names are shared
+#: with the reward terms), "_costs", "_is_success", "_singular", all the live rows; "_distance": all True
+_MASK_ROWS = (*("_" + k for k in rewards.REWARD_TERMS), "_rewards", "_cost",
+              *("_" + k + "_cost" for k in rewards.COST_CHANNELS), "_costs", "_is_success", "_singular", "_distance")
+_MASK = {k: i for i, k in enumerate(_MASK_ROWS)}
+_COST = {k: i for i, k in enumerate(kernels.COST_ROWS)}
+_FLAG = {k: i for i, k in enumerate(kernels.FLAG_ROWS)}
+#: (mask key, mask row) of the reward terms; (channel, mask key, mask row, costs row) of the cost channels
+_TERM_KEYS = tuple(("_" + k, _MASK["_" + k]) for k in rewards.REWARD_TERMS)
+_CHANNEL_KEYS = tuple((k, "_" + k, _MASK["_" + k + "_cost"], _COST[k]) for k in rewards.COST_CHANNELS)
 
 
 class TankTrailerVectorEnv(VectorEnv):
@@ -89,10 +101,10 @@ class TankTrailerVectorEnv(VectorEnv):
         self._started = False
         self._renderer: Renderer | None = None
         self._render_width = check_render_width(render_width, self.map_spec, render_mode is not None)
-        lim, sim = self.limits, self.sim
-        self._params = np.array([lim.max_jerk, lim.max_turn_accel, lim.min_speed, lim.max_speed, lim.max_accel,
-                                 lim.max_turn_rate, lim.envelope_gain, self.hitch, sim.dt, sim.min_speed,
-                                 sim.stall_accel, self.lidar.max_range], dtype=float)   # kernels.STEP_PARAMS
+        self._params = kernels.step_params(self.limits, self.sim, self.hitch, self.lidar.max_range,
+                                           float(self.map_spec.hitch_bound), self.terminate_on_violation)
+        self._robot_geometry = kernels.robot_geometry(self.geometry)
+        self._lidar_geometry = kernels.lidar_geometry(self.geometry)
         self._rw = reward_weights(self.reward_config)
         self._zero_a = np.zeros((N, 2))
 
@@ -172,39 +184,36 @@ class TankTrailerVectorEnv(VectorEnv):
         else:
             a_in = dynamics.flat_input(self._s, np.clip(act, -1.0, 1.0), self.action_mode, self.limits, self.hitch,
                                        z=self._z)
-        g = self.geometry
-        pts, nrm, start, noff = g._flat_pieces
-        terms, costs = np.empty((4, N)), np.empty((4, N))       # fresh: their rows go into info
-        flags = np.empty((4, N), dtype=bool)
+        terms = np.empty((len(rewards.REWARD_TERMS), N))       # fresh: their rows go into info
+        costs = np.empty((len(kernels.COST_ROWS), N))
+        flags = np.empty((len(kernels.FLAG_ROWS), N), dtype=bool)
         # commits the live rows of s, z, ranges, dist in place (kernels.vector_step: the single env's
         # arithmetic per robot, with the numpy geometry's compiled rows instead of pymunk)
         ok, reward = kernels.vector_step(
-            self._s, self._z, act, a_in, self.action_mode == "flat", self._params, self.sim.substeps,
-            self._gc, self._gr, live, self._dist, self._ranges, self._rw,
-            self.terminate_on_violation, float(self.map_spec.hitch_bound), g._robot, g._reach, pts, nrm, start,
-            g._piece_bbox, g._ws, g._segs, g._seg_len, noff, g._dirs, self.lidar.tank_rays, terms, costs, flags)
+            self._s, self._z, act, a_in, self.action_mode == "flat", self._params, self._gc, self._gr, live,
+            self._dist, self._ranges, self._rw, self._robot_geometry, self._lidar_geometry, terms, costs, flags)
         if not ok:
             check_action(actions, (N, 2))                 # non-finite: raises, nothing was changed
         steps = self._steps + 1
         truncated = ((steps >= self.max_episode_steps) & live) if self.max_episode_steps else np.zeros(N, dtype=bool)
         self._steps = np.where(live, steps, self._steps)
-        terminated = flags[2]
+        terminated = flags[_FLAG["terminated"]]
         rows = np.nonzero(done)[0]
         if rows.size:
             self._reset_rows(rows, self.goal_choice)
         self._needs_reset = terminated | truncated
 
-        m = np.empty((13, N), dtype=bool)                        # the "_key" masks (one allocation)
-        m[:12] = live
-        m[12] = True
+        m = np.empty((len(_MASK_ROWS), N), dtype=bool)           # the "_key" masks (_MASK_ROWS)
+        m[:-1] = live
+        m[_MASK["_distance"]] = True                             # every row has a distance
         info = {"rewards": {**{k: terms[j] for j, k in enumerate(rewards.REWARD_TERMS)},
-                            **{"_" + k: m[j] for j, k in enumerate(rewards.REWARD_TERMS)}}, "_rewards": m[4],
-                "cost": costs[3], "_cost": m[5],
-                "costs": {**{k: costs[j] for j, k in enumerate(rewards.COST_CHANNELS)},
-                          **{"_" + k: m[6 + j] for j, k in enumerate(rewards.COST_CHANNELS)}}, "_costs": m[9],
-                "is_success": flags[0], "_is_success": m[10],
-                "distance": self._dist.copy(), "_distance": m[12],
-                "singular": flags[1], "_singular": m[11]}
+                            **{key: m[row] for key, row in _TERM_KEYS}}, "_rewards": m[_MASK["_rewards"]],
+                "cost": costs[_COST["cost"]], "_cost": m[_MASK["_cost"]],
+                "costs": {**{k: costs[c] for k, _, _, c in _CHANNEL_KEYS},
+                          **{key: m[row] for _, key, row, _ in _CHANNEL_KEYS}}, "_costs": m[_MASK["_costs"]],
+                "is_success": flags[_FLAG["is_success"]], "_is_success": m[_MASK["_is_success"]],
+                "distance": self._dist.copy(), "_distance": m[_MASK["_distance"]],
+                "singular": flags[_FLAG["singular"]], "_singular": m[_MASK["_singular"]]}
         if rows.size:
             info["goal_index"] = self._goal.copy()
             info["_goal_index"] = done.copy()

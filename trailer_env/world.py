@@ -12,18 +12,22 @@ Shapes (sizes from :class:`followset.robot.TankTrailer`):
 * trailer box and the hitch segment (trailer centre -> tank centre, length ℓ,
   along x4) on the trailer body at y with angle x4.
 
-Per-step calls go straight to pymunk's compiled Chipmunk functions
-(``pymunk._chipmunk_cffi.lib``: ``cpSpaceSegmentQueryFirst``, the function behind
+Per-step queries take a fast path when pymunk's compiled Chipmunk bindings are there:
+:func:`chipmunk_fast_path` (the only code that touches pymunk's private parts) calls the C
+functions behind the public API (``cpSpaceSegmentQueryFirst`` behind
 ``Space.segment_query_first``, ``cpSpaceShapeQuery`` behind ``Space.shape_query``,
-``cpBodySetPosition`` / ``cpBodySetAngle`` behind ``Body.position`` / ``Body.angle``)
-with preallocated C structs: the public wrappers build a tuple, a ShapeFilter
-struct, a Vec2d, a query-info object per call (about 3 µs of Python each, 16
-rays per step). The results are identical (``tests/test_env_geometry.py``).
-The poses and ray end points live in :attr:`World.points`, a numpy view of a C
-``cpVect`` array that :func:`trailer_env.kernels.single_step` fills.
+``cpBodySetPosition`` / ``cpBodySetAngle`` behind ``Body.position`` / ``Body.angle``) with
+preallocated C structs: the public wrappers build a tuple, a ShapeFilter struct, a Vec2d, a
+query-info object per call (about 3 µs of Python each, 16 rays per step). The results are
+identical (``tests/test_env_geometry.py`` compares both). Without the bindings (another pymunk),
+:class:`World`'s own methods answer through the public API.
+The poses and ray end points live in :attr:`World.points` (on the fast path a numpy view of a C
+``cpVect`` array) that :func:`trailer_env.kernels.single_step` fills.
 """
 
 from __future__ import annotations
+
+from typing import Callable, NamedTuple
 
 import numpy as np
 import pymunk
@@ -35,12 +39,7 @@ from . import kernels
 from .geometry import ray_directions
 from .config import LidarConfig
 
-try:   # pymunk's compiled Chipmunk bindings (stable across pymunk 6-7); the public API is the fallback
-    from pymunk._chipmunk_cffi import ffi as _ffi, lib as _lib
-except ImportError:  # pragma: no cover
-    _ffi = _lib = None
-
-__all__ = ["World", "OBSTACLE", "WALL", "ROBOT", "LIDAR"]
+__all__ = ["World", "OBSTACLE", "WALL", "ROBOT", "LIDAR", "ChipmunkFastPath", "chipmunk_fast_path"]
 
 OBSTACLE, WALL, ROBOT, LIDAR = 0b0001, 0b0010, 0b0100, 0b1000
 
@@ -48,10 +47,88 @@ _ROBOT_FILTER = pymunk.ShapeFilter(categories=ROBOT, mask=OBSTACLE)
 _LIDAR_FILTER = pymunk.ShapeFilter(categories=LIDAR, mask=OBSTACLE | WALL)
 
 
-class World:
-    """pymunk space of one map with the robot in it."""
+class ChipmunkFastPath(NamedTuple):
+    """What :func:`chipmunk_fast_path` gives a :class:`World`: its buffers and its per-step queries."""
 
-    def __init__(self, spec: MapSpec, lidar: LidarConfig = LidarConfig()):
+    points: np.ndarray                        #: (2 + R, 2) view of the C cpVect array (poses, ray ends)
+    query_info: np.ndarray                    #: (max(R, 1), k) float64 view of the cpSegmentQueryInfo array
+    alpha_col: int                            #: column of query_info holding the hit fraction
+    place: Callable[[float, float], None]     #: :meth:`World.place`
+    collides: Callable[[], bool]              #: :meth:`World.collides`
+    outside_workspace: Callable[[], bool]     #: :meth:`World.outside_workspace`
+    cast_rays: Callable[[], None]             #: :meth:`World.cast_rays`
+
+
+def chipmunk_fast_path(world: "World") -> ChipmunkFastPath | None:
+    """The world's queries as direct calls of pymunk's compiled Chipmunk functions, or None.
+
+    The one place that uses pymunk's private parts: its cffi bindings
+    ``pymunk._chipmunk_cffi`` (stable across pymunk 6-7) and the C handles of the
+    space, bodies and shapes (``Space._space``, ``Body._body``, ``Shape._shape``). It
+    returns closures that do what :class:`World`'s public-API methods do, with
+    preallocated C structs (same results, ``tests/test_env_geometry.py``); None when
+    the bindings are missing, and the world then uses its public-API methods.
+    """
+    try:
+        from pymunk._chipmunk_cffi import ffi, lib
+    except ImportError:  # pragma: no cover
+        return None
+    n, n_t = world.lidar.n_rays, world.lidar.tank_rays
+    vec = ffi.new("cpVect[]", 2 + n)
+    points = np.frombuffer(ffi.buffer(vec), dtype=np.float64).reshape(2 + n, 2)
+    size, off = ffi.sizeof("cpSegmentQueryInfo"), ffi.offsetof("cpSegmentQueryInfo", "alpha")
+    if size % 8 or off % 8:  # pragma: no cover - a layout the float64 view cannot read
+        return None
+    info = ffi.new("cpSegmentQueryInfo[]", max(n, 1))
+    query_info = np.frombuffer(ffi.buffer(info), dtype=np.float64).reshape(max(n, 1), size // 8)
+    cs = world.space._space
+    flt = ffi.new("cpShapeFilter *", tuple(_LIDAR_FILTER))[0]
+    ray_args = [(cs, vec[0 if k < n_t else 1], vec[2 + k], 0.0, flt, info + k) for k in range(n)]
+    tank_c, trailer_c = world.tank_body._body, world.trailer_body._body
+    robot_c = [s._shape for s in world.robot_shapes]
+    box_c = [world.tank_shape._shape, world.trailer_shape._shape]
+    (x0, x1), (y0, y1) = world.spec.workspace
+    set_pos, set_angle, reindex = lib.cpBodySetPosition, lib.cpBodySetAngle, lib.cpSpaceReindexShapesForBody
+    shape_query, get_bb, seg_query, NULL = lib.cpSpaceShapeQuery, lib.cpShapeGetBB, lib.cpSpaceSegmentQueryFirst, \
+        ffi.NULL
+
+    def place(x3: float, x4: float) -> None:
+        set_pos(tank_c, vec[0])
+        set_angle(tank_c, x3)
+        set_pos(trailer_c, vec[1])
+        set_angle(trailer_c, x4)
+        reindex(cs, tank_c)
+        reindex(cs, trailer_c)
+
+    def collides() -> bool:
+        for s in robot_c:
+            if shape_query(cs, s, NULL, NULL):       # cpBool: any overlap
+                return True
+        return False
+
+    def outside_workspace() -> bool:
+        for s in box_c:
+            bb = get_bb(s)
+            if bb.l < x0 or bb.r > x1 or bb.b < y0 or bb.t > y1:
+                return True
+        return False
+
+    def cast_rays() -> None:
+        for args in ray_args:
+            seg_query(*args)
+
+    # the closures hold vec, info and flt: the C buffers live as long as the world uses them
+    return ChipmunkFastPath(points, query_info, off // 8, place, collides, outside_workspace, cast_rays)
+
+
+class World:
+    """pymunk space of one map with the robot in it.
+
+    ``fast``: take :func:`chipmunk_fast_path` when pymunk's bindings allow (default); False
+    answers every query through pymunk's public API (same results, slower).
+    """
+
+    def __init__(self, spec: MapSpec, lidar: LidarConfig = LidarConfig(), fast: bool = True):
         self.spec = spec
         self.lidar = lidar
         self.space = space = pymunk.Space()
@@ -86,26 +163,21 @@ class World:
         self.ray_dirs = ray_directions(self.ray_offsets)                                   # (R, 2)
         n = lidar.n_rays
         (self._x0, self._x1), (self._y0, self._y1) = spec.workspace
-        self.fast = _lib is not None
-        if self.fast:
-            #: (2 + R, 2): tank centre, trailer centre, lidar ray ends (numpy view of C cpVect[2 + R])
-            self._vec = _ffi.new("cpVect[]", 2 + n)
-            self.points = np.frombuffer(_ffi.buffer(self._vec), dtype=np.float64).reshape(2 + n, 2)
-            size, off = _ffi.sizeof("cpSegmentQueryInfo"), _ffi.offsetof("cpSegmentQueryInfo", "alpha")
-            assert size % 8 == 0 and off % 8 == 0
-            self._info = _ffi.new("cpSegmentQueryInfo[]", max(n, 1))
-            #: (R, size/8) float64 view of the query results; column :attr:`alpha_col` is the hit fraction
-            self.query_info = np.frombuffer(_ffi.buffer(self._info), dtype=np.float64).reshape(max(n, 1), size // 8)
-            self.alpha_col = off // 8
-            cs = self._cspace = space._space
-            flt = _ffi.new("cpShapeFilter *", tuple(_LIDAR_FILTER))[0]
-            vec, info = self._vec, self._info
-            self._ray_args = [(cs, vec[0 if k < n_t else 1], vec[2 + k], 0.0, flt, info + k) for k in range(n)]
-            self._tank_c, self._trailer_c = self.tank_body._body, self.trailer_body._body
-            self._robot_c = [s._shape for s in self.robot_shapes]
-            self._box_c = [self.tank_shape._shape, self.trailer_shape._shape]
-        else:  # pragma: no cover
+        fp = chipmunk_fast_path(self) if fast else None
+        self.fast = fp is not None
+        if fp is not None:
+            #: (2 + R, 2): tank centre, trailer centre, lidar ray ends
+            self.points = fp.points
+            #: (R, k) float64 query results; column :attr:`alpha_col` is the hit fraction (1: no hit)
+            self.query_info = fp.query_info
+            self.alpha_col = fp.alpha_col
+            # the per-step queries: the fast path's closures stand in for the public-API methods below
+            self.place, self.collides = fp.place, fp.collides
+            self.outside_workspace, self.cast_rays = fp.outside_workspace, fp.cast_rays
+        else:
             self.points = np.zeros((2 + n, 2))
+            self.query_info = np.ones((max(n, 1), 1))
+            self.alpha_col = 0
 
     # ------------------------------------------------------------ copy / pickle
     # pymunk's Space and the cffi structs of the fast path cannot be pickled (gymnasium tools and
@@ -113,11 +185,11 @@ class World:
     # and rebuild the space on load. The copy answers every query as the original does (same
     # static shapes, same pose); the query buffers are refilled by each step before they are read.
     def __getstate__(self) -> dict:
-        return {"spec": self.spec, "lidar": self.lidar, "points": np.array(self.points),
+        return {"spec": self.spec, "lidar": self.lidar, "fast": self.fast, "points": np.array(self.points),
                 "angles": (float(self.tank_body.angle), float(self.trailer_body.angle))}
 
     def __setstate__(self, state: dict) -> None:
-        self.__init__(state["spec"], state["lidar"])
+        self.__init__(state["spec"], state["lidar"], state.get("fast", True))
         self.points[:] = state["points"]
         self.place(*state["angles"])
 
@@ -130,18 +202,10 @@ class World:
         P[1, 0], P[1, 1] = float(y[0]), float(y[1])
         self.place(float(x[2]), float(x[3]))
 
+    # The four per-step queries through pymunk's public API (the fast path replaces them per instance).
     def place(self, x3: float, x4: float) -> None:
         """Place the tank at :attr:`points` [0] with angle x3, the trailer at :attr:`points` [1] with angle x4."""
-        if self.fast:
-            lib, vec = _lib, self._vec
-            lib.cpBodySetPosition(self._tank_c, vec[0])
-            lib.cpBodySetAngle(self._tank_c, x3)
-            lib.cpBodySetPosition(self._trailer_c, vec[1])
-            lib.cpBodySetAngle(self._trailer_c, x4)
-            lib.cpSpaceReindexShapesForBody(self._cspace, self._tank_c)
-            lib.cpSpaceReindexShapesForBody(self._cspace, self._trailer_c)
-            return
-        P = self.points  # pragma: no cover
+        P = self.points
         self.tank_body.position = (float(P[0, 0]), float(P[0, 1]))
         self.tank_body.angle = x3
         self.trailer_body.position = (float(P[1, 0]), float(P[1, 1]))
@@ -149,31 +213,14 @@ class World:
         self.space.reindex_shapes_for_body(self.tank_body)
         self.space.reindex_shapes_for_body(self.trailer_body)
 
-    def colliding_parts(self) -> list[str]:
-        """Names of the robot parts that overlap an obstacle (pymunk ``shape_query``)."""
-        names = ("tank", "trailer", "hitch")
-        return [n for n, s in zip(names, self.robot_shapes) if self.space.shape_query(s)]
-
     def collides(self) -> bool:
         """Some robot shape overlaps an obstacle (``shape_query`` non-empty)."""
-        if self.fast:
-            q, cs, NULL = _lib.cpSpaceShapeQuery, self._cspace, _ffi.NULL
-            for s in self._robot_c:
-                if q(cs, s, NULL, NULL):       # cpBool: any overlap
-                    return True
-            return False
-        return any(self.space.shape_query(s) for s in self.robot_shapes)  # pragma: no cover
+        return any(self.space.shape_query(s) for s in self.robot_shapes)
 
     def outside_workspace(self) -> bool:
         """A corner of the tank or the trailer box leaves the workspace (the boxes' pymunk BBs)."""
         x0, x1, y0, y1 = self._x0, self._x1, self._y0, self._y1
-        if self.fast:
-            for s in self._box_c:
-                bb = _lib.cpShapeGetBB(s)
-                if bb.l < x0 or bb.r > x1 or bb.b < y0 or bb.t > y1:
-                    return True
-            return False
-        for shape in (self.tank_shape, self.trailer_shape):  # pragma: no cover
+        for shape in (self.tank_shape, self.trailer_shape):
             bb = shape.bb
             if bb.left < x0 or bb.right > x1 or bb.bottom < y0 or bb.top > y1:
                 return True
@@ -182,36 +229,26 @@ class World:
     def cast_rays(self) -> None:
         """pymunk ``segment_query_first`` along every ray of :attr:`points` into :attr:`query_info`
         (fraction 1 where nothing is hit); :attr:`points` must hold the current ray ends."""
-        q = _lib.cpSpaceSegmentQueryFirst
-        for args in self._ray_args:
-            q(*args)
+        P, q, col = self.points, self.space.segment_query_first, self.alpha_col
+        for k in range(self.lidar.n_rays):
+            start = tuple(P[0] if k < self.n_tank_rays else P[1])
+            hit = q(start, tuple(P[2 + k]), 0.0, _LIDAR_FILTER)
+            self.query_info[k, col] = 1.0 if hit is None else hit.alpha
+
+    def colliding_parts(self) -> list[str]:
+        """Names of the robot parts that overlap an obstacle (pymunk ``shape_query``)."""
+        names = ("tank", "trailer", "hitch")
+        return [n for n, s in zip(names, self.robot_shapes) if self.space.shape_query(s)]
 
     def lidar_ranges(self) -> np.ndarray:
         """(R,) distance [m] to the first obstacle or wall along each ray (``segment_query_first``)."""
         R = self.lidar.max_range
-        if self.fast:
-            P = self.points
-            P[0] = tuple(self.tank_body.position)
-            P[1] = tuple(self.trailer_body.position)
-            kernels.ray_ends(P, self.tank_body.angle, self.trailer_body.angle, self.ray_dirs,
-                             self.n_tank_rays, float(R))
-            self.cast_rays()
-            return self.query_info[:self.lidar.n_rays, self.alpha_col] * R
-        out = np.full(self.lidar.n_rays, R)  # pragma: no cover
-        q = self.space.segment_query_first
-        i = 0
-        for body, offsets in ((self.tank_body, self._offsets_tank), (self.trailer_body, self._offsets_trailer)):
-            if not len(offsets):
-                continue
-            px, py = body.position
-            ang = body.angle + offsets
-            ends = np.stack([px + R * np.cos(ang), py + R * np.sin(ang)], axis=1).tolist()
-            for end in ends:
-                hit = q((px, py), end, 0.0, _LIDAR_FILTER)
-                if hit is not None:
-                    out[i] = hit.alpha * R
-                i += 1
-        return out
+        P = self.points
+        P[0] = tuple(self.tank_body.position)
+        P[1] = tuple(self.trailer_body.position)
+        kernels.ray_ends(P, self.tank_body.angle, self.trailer_body.angle, self.ray_dirs, self.n_tank_rays, float(R))
+        self.cast_rays()
+        return self.query_info[:self.lidar.n_rays, self.alpha_col] * R
 
     def ray_endpoints(self, ranges: np.ndarray) -> np.ndarray:
         """(R, 2, 2) segments origin -> hit point, for rendering."""

@@ -73,54 +73,37 @@ def _problem(name: str, hitch: bool):
     raise ValueError(f"--problem: unknown problem {name!r}")
 
 
-def _float_arg(name: str, allow_zero: bool = False, upper: float = MAX_LENGTH):
-    """argparse type: a finite float > 0 (>= 0 with ``allow_zero``) and <= ``upper``; errors name the option."""
-    bound = (">= 0" if allow_zero else "> 0") + (f" and <= {upper:g}" if math.isfinite(upper) else "")
-
+def _number_arg(name: str, ok, wants: str, convert=float):
+    """argparse type: a number for which ``ok(v)`` holds (finite is always required); the error names
+    the option, what it wants and the text given."""
     def parse(text):
         try:
             v = float(text)
         except ValueError:
-            raise argparse.ArgumentTypeError(f"{name} must be a number, got {text!r}") from None
-        if not ((v >= 0 if allow_zero else v > 0) and math.isfinite(v) and v <= upper):
-            raise argparse.ArgumentTypeError(f"{name} must be a finite number {bound}, got {text!r}")
-        return v
+            raise argparse.ArgumentTypeError(f"{name} must be {wants}, got {text!r}") from None
+        if not (math.isfinite(v) and ok(v)):
+            raise argparse.ArgumentTypeError(f"{name} must be {wants}, got {text!r}")
+        return convert(v)
     return parse
 
 
 def _positive_float(name, upper: float = MAX_LENGTH):
-    return _float_arg(name, upper=upper)
+    bound = f" and <= {upper:g}" if math.isfinite(upper) else ""
+    return _number_arg(name, lambda v: 0 < v <= upper, f"a finite number > 0{bound}")
 
 
 def _nonneg_float(name):
-    return _float_arg(name, allow_zero=True)
+    return _number_arg(name, lambda v: 0 <= v <= MAX_LENGTH, f"a finite number >= 0 and <= {MAX_LENGTH:g}")
 
 
 def _coordinate(name: str):
-    """argparse type: a finite coordinate within ±MAX_LENGTH [m]."""
-    def parse(text):
-        try:
-            v = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{name} must be a number, got {text!r}") from None
-        if not (math.isfinite(v) and abs(v) <= MAX_LENGTH):
-            raise argparse.ArgumentTypeError(f"{name} must be a finite coordinate within ±{MAX_LENGTH:g} m, "
-                                             f"got {text!r}")
-        return v
-    return parse
+    """A finite coordinate within ±MAX_LENGTH [m]."""
+    return _number_arg(name, lambda v: abs(v) <= MAX_LENGTH, f"a finite coordinate within ±{MAX_LENGTH:g} m")
 
 
 def _count(name: str):
-    """argparse type: a whole number >= 1 (``5e6`` accepted)."""
-    def parse(text):
-        try:
-            v = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{name} must be a whole number >= 1, got {text!r}") from None
-        if not (math.isfinite(v) and v >= 1 and v == int(v)):
-            raise argparse.ArgumentTypeError(f"{name} must be a whole number >= 1, got {text!r}")
-        return int(v)
-    return parse
+    """A whole number >= 1 (``5e6`` accepted)."""
+    return _number_arg(name, lambda v: v >= 1 and v == int(v), "a whole number >= 1", convert=int)
 
 
 def _draw(paving, path: Path, title: str, overlay=None):

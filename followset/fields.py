@@ -55,12 +55,18 @@ class VectorField:
 
     # -- derived symbolic quantities (cached per class and parameter names) ---
     @property
-    def _param_values(self) -> tuple[float, ...]:
+    def param_values(self) -> tuple[float, ...]:
+        """The parameter values, in the order compiled functions take them (after y1, y2)."""
         return tuple(float(getattr(self, n)) for n in self._param_names)
 
     @property
-    def _key(self):
+    def structure_key(self):
+        """Hashable key of the field's symbolic structure (type, parameter names, formulas), not of its
+        parameter values: fields with equal keys share derivations and compiled code."""
         return (type(self), self._param_names, self._structure_key())
+
+    _param_values = param_values
+    _key = structure_key
 
     def _structure_key(self):
         return None
@@ -364,6 +370,34 @@ def _short(v, n: int = 80) -> str:
     return r if len(r) <= n else r[:n] + "..."
 
 
+@functools.lru_cache(maxsize=64)
+def _vdp_unit_period(mu: float) -> float:
+    """Period [s] of ẍ − mu(1 − x²)ẋ + x = 0's limit cycle (float RK4, mu ≥ 2): the mean time between
+    the last upward crossings of x = 0 after the transient. Float, not proven: it only sets horizons
+    (viable set, cycle check), whose proofs do not depend on its accuracy."""
+    T0 = (3 - 2 * math.log(2)) * mu + 2 * math.pi          # rough upper estimate, sets the step
+    dt = T0 / 4000.0
+    x, v, t = 2.0, 0.0, 0.0
+
+    def f(x, v):
+        return v, mu * (1 - x * x) * v - x
+
+    crossings = []
+    while len(crossings) < 6 and t < 60 * T0:
+        k1 = f(x, v)
+        k2 = f(x + 0.5 * dt * k1[0], v + 0.5 * dt * k1[1])
+        k3 = f(x + 0.5 * dt * k2[0], v + 0.5 * dt * k2[1])
+        k4 = f(x + dt * k3[0], v + dt * k3[1])
+        xn = x + dt / 6 * (k1[0] + 2 * k2[0] + 2 * k3[0] + k4[0])
+        vn = v + dt / 6 * (k1[1] + 2 * k2[1] + 2 * k3[1] + k4[1])
+        if x < 0.0 <= xn and t > 5 * T0:                   # upward crossing, interpolated
+            crossings.append(t + dt * (-x) / (xn - x))
+        x, v, t = xn, vn, t + dt
+    if len(crossings) < 2:
+        return T0
+    return (crossings[-1] - crossings[0]) / (len(crossings) - 1)
+
+
 @dataclasses.dataclass(frozen=True)
 class VanDerPol(VectorField):
     """Van der Pol field around ``center``: with p = y - center,
@@ -405,7 +439,10 @@ class VanDerPol(VectorField):
         mu = self.mu
         if mu < 2:  # regular perturbation series around the harmonic oscillator
             return 2 * math.pi * (1 + mu**2 / 16 - 5 * mu**4 / 3072) / self.speed
-        return (3 - 2 * math.log(2)) * mu / self.speed  # relaxation limit
+        # The relaxation limit (3 − 2 ln 2)·mu is only asymptotic (at mu = 2 it gives 3.2 s for a
+        # true 7.6 s): measure the period of the unit oscillator instead (it does not depend on
+        # scale or center; speed scales time).
+        return _vdp_unit_period(float(mu)) / self.speed
 
     def _symbolic(self, p):
         q1, q2 = Y1 - p["cx"], Y2 - p["cy"]

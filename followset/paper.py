@@ -216,7 +216,7 @@ def validate_in_chunks(field, y0, t_end: float, robot, constraints, chunk: float
     """:func:`followset.validated.validate_trajectory` over [0, t_end].
 
     One tube if the integration gets through; if the interval tube blows up
-    (``ArithmeticError``), the horizon is redone in chunks of ``chunk`` seconds,
+    (the result's ``blowup`` is set), the horizon is redone in chunks of ``chunk`` seconds,
     each restarting from the previous chunk's final box (still a sound enclosure
     of the whole set of trajectories). ``integrator_kwargs`` go to
     :class:`~followset.validated.TaylorIntegrator` (order, dt, tube_width). Returns (summary dict, list of tubes,
@@ -226,20 +226,21 @@ def validate_in_chunks(field, y0, t_end: float, robot, constraints, chunk: float
     t0 = time.perf_counter()
     pieces: list[tuple[float, object]] = []
     error = None
-    try:
-        pieces.append((0.0, validate_trajectory(field, y0, t_end, robot, constraints,
-                                                      **integrator_kwargs)))
-    except ArithmeticError as exc:
-        log.info("validation over %.3g s blew up (%s); redoing in %.3g s chunks", t_end, exc, chunk)
+    whole = validate_trajectory(field, y0, t_end, robot, constraints, **integrator_kwargs)
+    if whole.blowup is None or whole.status is TrajectoryStatus.VIOLATED:   # a violation is final
+        pieces.append((0.0, whole))
+    else:   # the tube blew up (validate_trajectory then says UNKNOWN): redo the horizon in chunks
+        log.info("validation over %.3g s blew up (%s); redoing in %.3g s chunks", t_end, whole.blowup, chunk)
         start, box = 0.0, np.asarray(y0, float)
         while start < t_end - 1e-12:
             span = min(chunk, t_end - start)
-            try:
-                res = validate_trajectory(field, box, span, robot, constraints, **integrator_kwargs)
-            except ArithmeticError as exc2:
-                error = f"tube blew up after t = {start:.3g} s: {exc2}"
+            res = validate_trajectory(field, box, span, robot, constraints, **integrator_kwargs)
+            if res.blowup is not None and res.status is not TrajectoryStatus.VIOLATED:
+                error = f"tube blew up after t = {start + res.t_reached:.3g} s: {res.blowup}"
                 break
             pieces.append((start, res))
+            if res.status is TrajectoryStatus.VIOLATED:
+                break
             box = res.tube.final_box
             start += span
     statuses = [r.status for _, r in pieces]

@@ -173,8 +173,8 @@ class SymbolicCoefficients(TaylorCoefficients):
 
     def __init__(self, field: VectorField, order: int):
         self.order = order
-        self.coef_fn, self.jac_fn, self.top_fn = _batched_symbolic(field._key, order, field)
-        self.pv = field._param_values
+        self.coef_fn, self.jac_fn, self.top_fn = _batched_symbolic(field.structure_key, order, field)
+        self.pv = field.param_values
 
     def series(self, lo, hi, jacobian=True, top=False):
         y1, y2 = _iv_columns(lo, hi)
@@ -217,7 +217,7 @@ class ScalarSymbolicCoefficients(TaylorCoefficients):
 
     def __init__(self, field: VectorField, order: int):
         self.order = order
-        self.coef_fn, self.jac_fn, self.top_fn = _scalar_symbolic(field._key, field._param_values, order, field)
+        self.coef_fn, self.jac_fn, self.top_fn = _scalar_symbolic(field.structure_key, field.param_values, order, field)
 
     @staticmethod
     def _eval(fn, lo, hi, width: int) -> np.ndarray:
@@ -263,7 +263,7 @@ class TaylorADCoefficients(TaylorCoefficients):
 
     def __init__(self, field: VectorField, order: int):
         self.order = order
-        self.tape = _taylor_tape(field._key, field._param_values, field)
+        self.tape = _taylor_tape(field.structure_key, field.param_values, field)
 
     def series(self, lo, hi, jacobian=True, top=False):
         K = self.order

@@ -34,6 +34,7 @@ SLOW_TESTS = {
     "test_cache_builds_once_and_never_uses_a_stale_file",
     "test_tube_encloses_fine_rk4_solutions",
     "test_image_rectangles_hold_rk4_images_and_lie_in_v",
+    "test_steps_enclose_fine_rk4",                  # test_lohner: fine RK4 references
 }
 
 

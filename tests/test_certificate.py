@@ -5,10 +5,11 @@ import json
 import numpy as np
 import pytest
 
-from followset.certificate import Certificate, CertificateError, _manifest_digest, certify, verify
+from followset.certificate import Certificate, CertificateError, certify, verify
 from followset.cli import main
 from followset.mapspec import load_map
-from followset.paving import arrays_digest
+
+from forgery import forge
 
 
 @pytest.fixture(scope="module")
@@ -18,22 +19,6 @@ def paper_cert(tmp_path_factory):
     path = tmp_path_factory.mktemp("cert") / "paper.cert"
     cert.save(path)
     return spec, cert, path
-
-
-def _rewrite(src, dst, edit, rehash: bool):
-    """Copy a certificate with edited arrays/manifest; optionally recompute both hashes
-    (an attacker who knows the format)."""
-    with np.load(src, allow_pickle=False) as data:
-        d = {k: data[k].copy() for k in data.files}
-    man = json.loads(bytes(d["manifest"]).decode())
-    edit(d, man)
-    if rehash:
-        man["arrays_sha256"] = arrays_digest({k: d[k] for k in ("inside", "undecided", "outside", "viable")})
-        man["manifest_sha256"] = _manifest_digest(man)
-    d["manifest"] = np.frombuffer(json.dumps(man, sort_keys=True).encode(), np.uint8)
-    with open(dst, "wb") as fh:
-        np.savez(fh, **d)
-    return dst
 
 
 def test_certificate_contents_and_verification(paper_cert):
@@ -55,7 +40,7 @@ def test_widened_box_is_rejected(paper_cert, tmp_path):
 
     def widen(d, man):
         d["inside"][0, 0, 1] += 0.01
-    bad = _rewrite(path, tmp_path / "widened.cert", widen, rehash=False)
+    bad = forge(path, tmp_path / "widened.cert", widen, rehash=False)
     with pytest.raises(CertificateError, match="arrays were altered") as e:
         verify(bad, spec)
     assert e.value.code == 4
@@ -95,7 +80,7 @@ def test_rehashed_forgeries_fail_the_re_evaluation(paper_cert, tmp_path):
         k = int(np.nonzero(at)[0][0])
         d["inside"] = np.concatenate([d["inside"], out[k:k + 1]])
         d["outside"] = np.delete(out, k, axis=0)
-    bad = _rewrite(path, tmp_path / "forged_inside.cert", inside_over_obstacle, rehash=True)
+    bad = forge(path, tmp_path / "forged_inside.cert", inside_over_obstacle, rehash=True)
     with pytest.raises(CertificateError, match="not proven safe") as e:
         verify(bad, spec)
     assert e.value.code == 5
@@ -107,7 +92,7 @@ def test_rehashed_forgeries_fail_the_re_evaluation(paper_cert, tmp_path):
         d["viable"] = np.concatenate([cells, [top + np.array([[0.0, 0.0], [0.5, 0.5]])]])
         man["viable"]["kept_cells"] += 1            # the metadata kept consistent, as a forger would
         man["viable"]["area"] += float(np.prod(top[:, 1] - top[:, 0]))
-    bad = _rewrite(path, tmp_path / "forged_viable.cert", viable_next_to_wall, rehash=True)
+    bad = forge(path, tmp_path / "forged_viable.cert", viable_next_to_wall, rehash=True)
     with pytest.raises(CertificateError) as e:
         verify(bad, spec)
     assert e.value.code == 5
@@ -154,7 +139,7 @@ def test_cache_builds_once_and_never_uses_a_stale_file(tmp_path, monkeypatch):
     (path,) = list(tmp_path.glob("*.cert"))
     assert spec.content_hash()[:16] in path.name
     # an altered cache file is rejected and rebuilt, not used
-    _rewrite(path, path, lambda d, man: d["inside"].__setitem__((0, 0, 1), d["inside"][0, 0, 1] + 1),
+    forge(path, path, lambda d, man: d["inside"].__setitem__((0, 0, 1), d["inside"][0, 0, 1] + 1),
              rehash=False)
     c3 = fc.cached_certificate(spec, tmp_path, progress=False)
     assert calls == ["paper", "paper"]

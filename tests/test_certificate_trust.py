@@ -6,7 +6,6 @@ small maps: ``tiny:1`` (a Loiter field: the limit-cycle check runs) and
 ``tiny-sympy`` (the same field as formulas: no known cycle, the check says so).
 """
 
-import hashlib
 import json
 import multiprocessing
 import os
@@ -27,9 +26,10 @@ import trailer_env  # noqa: F401
 from followset.atomic import AtomicWriteError
 from followset.certificate import Certificate, CertificateError, certify, verify, verify_certificate
 from followset.mapspec import MapSpec
-from followset.paving import arrays_digest
 from followset.trust import TrustKeyError, TrustStore, cache_file_name, trusted_certificate
 from trailer_env.env import TankTrailerEnv
+
+from forgery import forge
 from trailer_env.shield import FollowSetShield
 
 EPS, CELL = 0.4, 0.5
@@ -77,23 +77,6 @@ def tiny(genuine):
     return genuine["tiny:1"]
 
 
-def _forge(src, dst, edit, rehash: bool = True):
-    """Copy a certificate with edited arrays / manifest; with ``rehash``, recompute both hashes the way
-    anyone who reads the format can (so the hashes match and prove nothing)."""
-    with np.load(src, allow_pickle=False) as data:
-        d = {k: data[k].copy() for k in data.files}
-    man = json.loads(bytes(d["manifest"]).decode())
-    edit(d, man)
-    if rehash:
-        man["arrays_sha256"] = arrays_digest({k: d[k] for k in ("inside", "undecided", "outside", "viable")})
-        body = {k: v for k, v in man.items() if k != "manifest_sha256"}
-        man["manifest_sha256"] = hashlib.sha256(json.dumps(body, sort_keys=True).encode()).hexdigest()
-    d["manifest"] = np.frombuffer(json.dumps(man, sort_keys=True).encode(), np.uint8)
-    with open(dst, "wb") as fh:
-        np.savez(fh, **d)
-    return dst
-
-
 def _whole_workspace_v(d, man):
     """The forgery of the issue: V replaced by the whole workspace, the metadata made consistent."""
     box = np.asarray(man["box"], float)
@@ -129,7 +112,7 @@ def no_heavy_work(monkeypatch):
 # ----------------------------------------------------------------- the three forgeries against the shield
 def test_forged_file_by_path_is_refused_by_the_shield(tiny, tmp_path):
     spec, path = tiny
-    forged = _forge(path, tmp_path / "forged.cert", _whole_workspace_v)
+    forged = forge(path, tmp_path / "forged.cert", _whole_workspace_v)
     Certificate.load(forged, spec)                      # the hashes match: loading alone cannot tell
     with pytest.raises(CertificateError, match="not inside the INSIDE paving") as e:
         gym.make("TankTrailer-v0", map=spec, shield=SHIELD_CFG, certificate=str(forged),
@@ -146,7 +129,7 @@ def test_forged_file_planted_in_the_cache_is_not_used(tiny, tmp_path, monkeypatc
     spec, path = tiny
     cache = tmp_path / "cache"
     cache.mkdir()
-    planted = _forge(path, cache / cache_file_name(spec, EPS, CELL), _whole_workspace_v)
+    planted = forge(path, cache / cache_file_name(spec, EPS, CELL), _whole_workspace_v)
     forged_digest = Certificate.load(planted, spec).content_digest()
     builds = []
     real = fc.certify
@@ -220,7 +203,7 @@ def test_inverted_box_over_the_obstacle_is_refused(tiny, tmp_path):
 
     def inverted(d, man):     # lo > hi, spanning the rock [2, 5]² (the old re-evaluation said INSIDE)
         d["inside"] = np.concatenate([d["inside"], [[[5.5, 1.5], [5.5, 1.5]]]])
-    bad = _forge(path, tmp_path / "inverted.cert", inverted)
+    bad = forge(path, tmp_path / "inverted.cert", inverted)
     with pytest.raises(CertificateError, match=r"inside\[\d+\] = \[\[5.5, 1.5\], \[5.5, 1.5\]\] has lo >= hi") as e:
         verify(bad, spec)
     assert e.value.code == 4
@@ -231,14 +214,14 @@ def test_inverted_box_over_the_obstacle_is_refused(tiny, tmp_path):
 def test_forged_cycle_claims_are_refused(genuine, tmp_path):
     spec, path = genuine["tiny-sympy"]
     assert Certificate.load(path, spec).manifest["cycle"]["checked"] is False      # no known cycle: honest
-    forged = _forge(path, tmp_path / "cycle.cert",
+    forged = forge(path, tmp_path / "cycle.cert",
                     lambda d, man: man.update(cycle={"checked": True, "inside_V": True}))
     with pytest.raises(CertificateError, match="limit cycle check") as e:
         verify(forged, spec)
     assert e.value.code == 5
     spec, path = genuine["tiny:1"]
     assert Certificate.load(path, spec).manifest["cycle"]["inside_V"] is True
-    forged = _forge(path, tmp_path / "cycle2.cert", lambda d, man: man["cycle"].update(inside_V=False))
+    forged = forge(path, tmp_path / "cycle2.cert", lambda d, man: man["cycle"].update(inside_V=False))
     with pytest.raises(CertificateError, match="limit cycle check") as e:
         verify(forged, spec)
     assert e.value.code == 5
@@ -251,7 +234,7 @@ def test_empty_viable_set_is_refused(tiny, tmp_path):
         d["viable"] = np.zeros((0, 2, 2))
         man["viable"].update(kept_cells=0, area=0.0)
     with pytest.raises(CertificateError, match="V is empty") as e:
-        verify(_forge(path, tmp_path / "empty.cert", empty), spec)
+        verify(forge(path, tmp_path / "empty.cert", empty), spec)
     assert e.value.code == 5
 
 
@@ -272,7 +255,7 @@ def test_empty_viable_set_is_refused(tiny, tmp_path):
 def test_inconsistent_metadata_is_refused(tiny, tmp_path, edit, code, named):
     spec, path = tiny
     with pytest.raises(CertificateError) as e:
-        verify(_forge(path, tmp_path / "meta.cert", edit), spec)
+        verify(forge(path, tmp_path / "meta.cert", edit), spec)
     assert e.value.code == code and named in str(e.value)
 
 
@@ -297,7 +280,7 @@ def _set(key, value):
     ("viable", [])])
 def test_manifest_bounds_are_checked_before_any_work(tiny, tmp_path, no_heavy_work, key, value):
     spec, path = tiny
-    bad = _forge(path, tmp_path / "bounds.cert", _set(key, value))
+    bad = forge(path, tmp_path / "bounds.cert", _set(key, value))
     with pytest.raises(CertificateError) as e:
         verify(bad, spec)
     assert e.value.code == 4
@@ -382,7 +365,7 @@ def test_editing_a_trusted_file_invalidates_its_trust(tiny, tmp_path, count_veri
         trusted_certificate(tmp_path / "byte.cert", spec, cache)
     assert e.value.code == 4
     # an edit with hashes recomputed (here: a harmless field) is new content: verified again, not trusted
-    edited = _forge(path, tmp_path / "edited.cert", lambda d, man: man.update(seconds=man["seconds"] + 1))
+    edited = forge(path, tmp_path / "edited.cert", lambda d, man: man.update(seconds=man["seconds"] + 1))
     trusted_certificate(edited, spec, cache)
     assert len(count_verify) == 2
 

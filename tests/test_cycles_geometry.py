@@ -161,3 +161,13 @@ def test_env_geometry_reexports_the_one_implementation():
         assert getattr(env_geometry, name) is getattr(geometry, name)
     sq = np.array([[0, 0], [1, 0], [1, 1], [0, 1]], float)
     np.testing.assert_allclose(geometry.separation(np.stack([sq + 2.5, sq + 0.5]), sq), [1.5, -0.5])
+
+
+@pytest.mark.parametrize("mu, period", [(2.0, 7.62987), (3.0, 8.85909), (10.0, 19.07837)])
+def test_vanderpol_period_for_large_mu_is_the_cycle_period(mu, period):
+    """Known periods of the Van der Pol cycle (the relaxation formula alone gave 3.2 s at mu = 2):
+    the certificate's cycle check and the viable-set horizon take their length from it."""
+    f = VanDerPol(mu=mu, scale=0.5, center=(1.0, -2.0), speed=2.0)
+    assert f.period == pytest.approx(period / 2.0, rel=2e-4)
+    cyc = f.limit_cycle(n_periods=1.0)
+    assert np.linalg.norm(cyc[-1] - cyc[0]) < 0.05 * np.ptp(cyc[:, 0])   # one period closes the orbit

@@ -11,7 +11,7 @@ import pytest
 import sympy as sp
 
 from followset import interval as ia
-from followset.fields import Loiter, VanDerPol, Y1, Y2
+from followset.fields import Loiter, VanDerPol
 from followset.model import rk4_step
 from followset.validated import (LohnerState, QRLohner, ScalarSymbolicCoefficients, SymbolicCoefficients,
                                  TaylorADCoefficients, rational_ad, taylor_coefficients)

@@ -1,5 +1,6 @@
 """`followset paper`: the paper's figures and report, end to end (coarse --fast settings)."""
 
+import dataclasses
 import json
 import math
 import subprocess
@@ -142,8 +143,10 @@ def test_validate_in_chunks_falls_back_when_the_tube_blows_up(monkeypatch):
 
     def fake(field, y0, t_end, *args, **kwargs):
         calls.append(t_end)
-        if t_end > 3.0:
-            raise ArithmeticError("simulated blow-up")
+        if t_end > 3.0:      # a blow-up: validate_trajectory reports it as UNKNOWN with the reason
+            part = real(field, y0, 1.0, *args, **kwargs)
+            return dataclasses.replace(part, status=validated.TrajectoryStatus.UNKNOWN, first_unknown_time=1.0,
+                                       blowup="simulated blow-up")
         return real(field, y0, t_end, *args, **kwargs)
     monkeypatch.setattr(validated, "validate_trajectory", fake)
     p = paper_problem()

@@ -336,3 +336,21 @@ def test_velocity_mode_is_shielded_too(paper_cert):
             if term:
                 break
     assert interventions > 0
+
+
+def test_a_shielded_env_can_be_deepcopied_and_pickled(shielded):
+    """gymnasium tools and some vector-env setups copy envs: a copy (and a pickle round trip) of a
+    shielded env after reset takes the same decisions on the same actions as the original."""
+    import copy
+    import pickle
+    shielded.reset(seed=3)
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        shielded.step(rng.uniform(-1, 1, 2))
+    twins = [copy.deepcopy(shielded), pickle.loads(pickle.dumps(shielded))]
+    actions = rng.uniform(-1, 1, (40, 2))
+    ref = [shielded.step(a) for a in actions]
+    for twin in twins:
+        out = [twin.step(a) for a in actions]
+        assert np.array_equal(np.array([o[0] for o in out]), np.array([r[0] for r in ref]))
+        assert [o[4]["shield"]["intervened"] for o in out] == [r[4]["shield"]["intervened"] for r in ref]

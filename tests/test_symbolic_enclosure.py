@@ -25,7 +25,6 @@ import sympy as sp
 from hypothesis import HealthCheck, assume, example, given, settings
 from hypothesis import strategies as st
 
-from followset import interval as ia
 from followset.enclosure import cos_sin_of_atan, unit_vector_range
 from followset.fields import VanDerPol
 from followset.interval import Interval

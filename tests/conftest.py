@@ -28,6 +28,8 @@ SLOW_MODULES = {
     "test_certificate_trust.py",    # builds certificates in separate processes, forgeries
     "test_paper_cli.py",            # the paper end to end (--fast)
     "test_soundness.py",            # dense float checks of INSIDE/OUTSIDE boxes through Φ
+    "test_cli_hostile.py",          # ~45 CLI runs in subprocesses (one-line errors, exit codes, atomic writes)
+    "test_viability_enclosures.py", # viable sets of the paper map against RK4
 }
 #: single slow tests in otherwise fast modules
 SLOW_TESTS = {
@@ -45,7 +47,8 @@ def pytest_configure(config):
 def pytest_collection_modifyitems(config, items):
     for item in items:
         name = getattr(item, "originalname", None) or item.name
-        if item.path.name in SLOW_MODULES or name in SLOW_TESTS:
+        uses_fig7 = "fig7_run" in getattr(item, "fixturenames", ())     # the 45 s closed-loop run
+        if item.path.name in SLOW_MODULES or name in SLOW_TESTS or uses_fig7:
             item.add_marker(pytest.mark.slow)
 
 #: Fig. 7 start states s = (x1, x2, x3, x4, x5, v1), all off the limit cycle, with

@@ -76,6 +76,7 @@ import numpy as np
 from . import jsoncheck
 from .atomic import atomic_write
 from .constraints import Verdict
+from .npzfile import NpyHeaderError, read_checked_member
 from .paving import Paving, arrays_digest
 
 __all__ = ["Certificate", "CertificateError", "certify", "verify", "verify_certificate", "cached_certificate",
@@ -348,16 +349,7 @@ def _read_npz(path: Path) -> tuple[Any, dict[str, np.ndarray]]:
         missing = [k for k in names if f"{k}.npy" not in members]
         if missing:
             raise _bad(str(path), f"not a certificate, missing {missing}")
-        out = {}
-        for k in names:
-            with zf.open(f"{k}.npy") as fh:
-                version = np.lib.format.read_magic(fh)
-                if version == (1, 0):
-                    shape, _, dtype = np.lib.format.read_array_header_1_0(fh)
-                elif version == (2, 0):
-                    shape, _, dtype = np.lib.format.read_array_header_2_0(fh)
-                else:
-                    raise _bad(str(path), f"array {k!r}: unsupported .npy version {version}")
+        def check_header(k, shape, dtype):
             if k == "manifest":
                 if dtype != np.uint8 or len(shape) != 1 or shape[0] > MAX_MANIFEST_BYTES:
                     raise _bad(str(path), f"the manifest must be at most {MAX_MANIFEST_BYTES} uint8 bytes, "
@@ -365,8 +357,11 @@ def _read_npz(path: Path) -> tuple[Any, dict[str, np.ndarray]]:
             elif dtype != np.float64 or len(shape) != 3 or shape[1:] != (2, 2) or shape[0] > MAX_BOXES:
                 raise _bad(str(path), f"array {k!r} must be float64 (K, 2, 2) with K <= {MAX_BOXES}, "
                                       f"got {dtype} {shape}")
-            with zf.open(f"{k}.npy") as fh:
-                out[k] = np.lib.format.read_array(fh, allow_pickle=False)
+
+        try:
+            out = {k: read_checked_member(zf, k, check_header) for k in names}
+        except NpyHeaderError as exc:
+            raise _bad(str(path), str(exc)) from None
     man = json.loads(bytes(out.pop("manifest")).decode("utf-8"))
     return man, out
 

@@ -38,6 +38,7 @@ import numpy as np
 
 from followset.atomic import atomic_write, atomic_write_bytes
 from followset.jsoncheck import brief
+from followset.npzfile import read_checked_member
 
 from .common import algo_class, make_env, read_yaml
 from .config import ConfigError, validate
@@ -169,24 +170,19 @@ def _read_npz_checked(path: Path, raw: bytes, expected: dict[str, tuple[np.dtype
                                  f"{sorted(names)}")
         if names - members:
             raise RunFolderError(f"{path}: missing {sorted(k[:-4] for k in names - members)}")
+        def check_header(k, got_shape, got_dtype):
+            dtype, shape = expected[k]
+            ok_shape = (len(got_shape) == 1 and got_shape[0] <= MAX_META_BYTES) if shape is None \
+                else got_shape == shape
+            if got_dtype != dtype or not ok_shape:
+                raise ValueError(f"expected {np.dtype(dtype)} "
+                                 f"{'(n <= %d,)' % MAX_META_BYTES if shape is None else shape}, "
+                                 f"got {got_dtype} {got_shape}")
+
         out = {}
-        for k, (dtype, shape) in expected.items():
+        for k in expected:
             try:
-                with zf.open(f"{k}.npy") as fh:
-                    version = np.lib.format.read_magic(fh)
-                    if version not in ((1, 0), (2, 0)):
-                        raise ValueError(f"unsupported .npy version {version}")
-                    read_header = (np.lib.format.read_array_header_1_0 if version == (1, 0)
-                                   else np.lib.format.read_array_header_2_0)
-                    got_shape, _, got_dtype = read_header(fh)
-                    ok_shape = (len(got_shape) == 1 and got_shape[0] <= MAX_META_BYTES) if shape is None \
-                        else got_shape == shape
-                    if got_dtype != dtype or not ok_shape:
-                        raise ValueError(f"expected {np.dtype(dtype)} "
-                                         f"{'(n <= %d,)' % MAX_META_BYTES if shape is None else shape}, "
-                                         f"got {got_dtype} {got_shape}")
-                with zf.open(f"{k}.npy") as fh:
-                    out[k] = np.lib.format.read_array(fh, allow_pickle=False)
+                out[k] = read_checked_member(zf, k, check_header)
             except (ValueError, OSError, EOFError, zipfile.BadZipFile) as exc:
                 raise RunFolderError(f"{path}: {k}: {exc}") from None
     return out

@@ -363,16 +363,17 @@ class TankTrailerEnv(gym.Env[np.ndarray, np.ndarray]):
     @property
     def state(self) -> np.ndarray:
         """x = (x1, x2, x3, x4, x5) (copy): tank position [m], tank heading, trailer heading [rad], tank speed [m/s]."""
-        if self._s is None:
-            raise gym.error.ResetNeeded("call reset() before reading the state")
-        return self._s[:5].copy()
+        return self._placed_state()[:5].copy()
 
     @property
     def full_state(self) -> np.ndarray:
         """s = (x, v1) (copy), the integrator's state."""
+        return self._placed_state().copy()
+
+    def _placed_state(self) -> np.ndarray:
         if self._s is None:
             raise gym.error.ResetNeeded("call reset() before reading the state")
-        return self._s.copy()
+        return self._s
 
     @property
     def has_state(self) -> bool:
@@ -382,8 +383,7 @@ class TankTrailerEnv(gym.Env[np.ndarray, np.ndarray]):
     @property
     def flat_state(self) -> np.ndarray:
         """z = φ(s) (6,) (copy), the flat coordinates of eq. (5): z1, z2 = the trailer centre y."""
-        if self._s is None:
-            raise gym.error.ResetNeeded("call reset() before reading the state")
+        self._placed_state()
         return self._z1.copy()
 
     @property

@@ -343,8 +343,8 @@ def _compiled(field: VectorField, name: str, backend: str) -> Callable:
 def _check_finite(owner: str, **values):
     """Each value must be a finite real number; errors name the parameter (hostile files: no traceback)."""
     for name, v in values.items():
-        try:   # text is refused, not converted: a number in a file is a JSON number
-            arr = None if isinstance(v, (str, bytes)) else np.asarray(v, dtype=float)
+        try:   # text and booleans are refused, not converted: a number in a file is a JSON number
+            arr = None if isinstance(v, (str, bytes, bool, np.bool_)) else np.asarray(v, dtype=float)
         except (TypeError, ValueError):
             arr = None
         if arr is None or arr.ndim != 0:
@@ -356,7 +356,8 @@ def _check_finite(owner: str, **values):
 def _center(owner: str, v) -> tuple[float, float]:
     """``center`` as 2 finite floats; errors name the parameter."""
     try:
-        arr = None if isinstance(v, (str, bytes)) else np.asarray(v, dtype=float)
+        bools = isinstance(v, (list, tuple)) and any(isinstance(c, (bool, np.bool_)) for c in v)
+        arr = None if isinstance(v, (str, bytes)) or bools else np.asarray(v, dtype=float)
     except (TypeError, ValueError):
         arr = None
     if arr is None or arr.shape != (2,) or not np.all(np.isfinite(arr)):
@@ -471,6 +472,8 @@ class Loiter(VectorField):
     def __post_init__(self):
         object.__setattr__(self, "center", _center("Loiter", self.center))
         _check_finite("Loiter", radius=self.radius, speed=self.speed, gain=self.gain)
+        if not isinstance(self.clockwise, (bool, np.bool_)):
+            raise ValueError(f"Loiter: parameter 'clockwise' must be true or false, got {_short(self.clockwise)}")
         for name in ("radius", "speed", "gain"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"Loiter: parameter {name!r} must be > 0, got {getattr(self, name)}")

@@ -472,3 +472,17 @@ def test_fuzz_token_soup(tokens, sep):
         e = _parse_or_refuse(sep.join(tokens))
     if e is not None:
         assert parse_formula(str(e)) == e
+
+
+@pytest.mark.parametrize("d, name", [
+    ({"type": "VanDerPol", "mu": True}, "mu"),
+    ({"type": "Loiter", "speed": False}, "speed"),
+    ({"type": "Loiter", "clockwise": 1}, "clockwise"),
+    ({"type": "Loiter", "center": [True, 0.0]}, "center"),
+])
+def test_field_classes_refuse_booleans_and_non_boolean_flags(d, name):
+    """The field classes themselves refuse what the map loader refuses, so fields read from certificate
+    or paving manifests (no map loader on that path) get the same checks."""
+    from followset.fields import field_from_dict
+    with pytest.raises(ValueError, match=name):
+        field_from_dict(d)

@@ -1,20 +1,39 @@
-"""Per-map safety certificates: the follow set, its viable subset, and a checked limit cycle.
+"""Per-map safety certificates: the follow set, its viable subset, the tail proof, a checked limit cycle.
 
-A certificate for a map (:class:`followset.mapspec.MapSpec`) holds
+A certificate for a map (:class:`followset.mapspec.MapSpec`) proves what the shield
+(:mod:`trailer_env.shield`) needs about the backup: the tracking controller β making
+the trailer centre y follow Ψ_v = v·Ψ/|Ψ| — the map's field Ψ at a constant trailer
+speed v [m/s] (same streamlines), with the flat input held over each control period h
+and clipped to the agent's actuator envelope (the map's ``envelope``, =
+``trailer_env.config.ActionLimits``). Format 2 (``followset.certificate/2``) holds
 
-* the follow set of the map's backup field Ψ under all the map's constraints
-  (obstacles, workspace, hitch bound) for the map's robot — a :class:`Paving`;
-* its viable subset V (:func:`followset.viability.viable_set`): cells from
-  which the Ψ-flow provably never leaves the INSIDE paving;
+* the speed v (the map's ``backup.speed``, or "auto": the largest 0.05 m/s step at which
+  the steady inputs along the limit cycle fit the envelope minus the reserve) and the
+  tracking-error set E = {ξᵀ(P⊗I₂)ξ ≤ c} (:mod:`followset.error_set`; exact rationals,
+  |e| ≤ e_max, |ė| ≤ ed_max, invariant while the zero-order-hold disturbance is ≤ W_max);
+* the robust follow set — a :class:`Paving` of γ for Ψ_v with every tracking error in
+  E's bounding box (A6), under the map's constraints (obstacles, workspace, hitch bound)
+  and :class:`~followset.constraints.ActuatorEnvelope` (the steady backup's speed, turn
+  rate and flat inputs fit the envelope minus the reserve);
+* R (``robust``): the INSIDE cells where, for every error in E, β lies in the interior
+  of the agent's input set (A4: the envelope leaves it unchanged) and the zero-order-hold
+  disturbance bound W_cell ≤ W_max (A5: E stays invariant);
+* V ⊂ R (``viable``): cells from which every solution of ẏ = Ψ_v(y) + e, |e| ≤ e_max,
+  stays in R forever (A7, :func:`followset.viability.viable_set` with a disturbance);
 * a validated check that Ψ's limit cycle lies in V (a validated tube of one
   period, every tube box covered by V's cells), or a clear failure saying which
   part of the cycle is not.
 
+Together (the theorem in :mod:`trailer_env.shield`): a robot in V with ξ ∈ E, following
+the backup, satisfies every constraint of the map for all time, with inputs the agent
+could have applied. Format 1 files are refused with a message to re-certify.
+
 File format: one ``.npz`` with the arrays (``inside``, ``undecided``, ``outside``,
-``viable``; float64 (K, 2, 2) boxes [box, axis, (lo, hi)]) and a JSON manifest
+``viable``, ``robust``; float64 (K, 2, 2) boxes [box, axis, (lo, hi)]) and a JSON manifest
 stored as UTF-8 bytes (``manifest``): format, map content hash, robot, field,
 constraints, box, eps, paving stats, viable-set parameters and counts, the
-cycle check, versions of followset and numpy, build time, a SHA-256 of the
+cycle check, ``envelope``, ``backup`` (the map's, the certified speed, Ψ_v), ``error_set``,
+``tail`` (splits, counts, the largest ZOH bound kept, the disturbance), versions of followset and numpy, build time, a SHA-256 of the
 arrays and one of the manifest. Saving is atomic (:mod:`followset.atomic`).
 
 Reading a file (:meth:`Certificate.load`) never unpickles and never evaluates
@@ -86,8 +105,10 @@ __all__ = ["Certificate", "CertificateError", "certify", "verify", "verify_certi
 
 log = logging.getLogger(__name__)
 
-CERT_FORMAT = "followset.certificate/1"
-ARRAY_NAMES = ("inside", "undecided", "outside", "viable")
+CERT_FORMAT = "followset.certificate/2"
+#: formats that are refused with a message to re-certify (never misread)
+OLD_FORMATS = {"followset.certificate/1": "it predates the actuator-envelope and tail proofs (issue #12)"}
+ARRAY_NAMES = ("inside", "undecided", "outside", "viable", "robust")
 
 # Bounds on what a file may ask the verifier to do (checked before anything is allocated).
 MAX_BOXES = 1_000_000          # boxes per array (64 B each); eps = 0.1 maps have ~5-15 k
@@ -103,7 +124,11 @@ MAX_MANIFEST_BYTES = 1 << 24
 MAX_TEXT = 256                 # characters of the informative strings (versions, map name)
 
 _REQUIRED = ("format", "followset_version", "numpy_version", "map_name", "map_sha256", "robot", "field",
-             "constraints", "box", "eps", "paving_stats", "viable", "cycle", "seconds")
+             "constraints", "box", "eps", "paving_stats", "viable", "cycle", "seconds", "envelope", "backup",
+             "error_set", "tail")
+_TAIL_KEYS = ("proved", "reason", "splits", "checked_cells", "robust_cells", "dropped_actuator", "dropped_zoh",
+              "zoh_min", "zoh_sup", "W_max", "disturbance")
+MAX_SPLITS = 4                 # bisections per error axis in the tail's per-cell proofs (cost 4^splits)
 _HASHES = ("arrays_sha256", "manifest_sha256")
 _VIABLE_KEYS = ("cell_size", "horizon", "dt", "order", "candidate_cells", "kept_cells", "iterations", "raster",
                 "area")
@@ -193,8 +218,7 @@ def _check_manifest(man: Any, where: str, require_hashes: bool) -> None:
         jsoncheck.check_depth(man, f"{where}: manifest")
     except ValueError as exc:
         raise CertificateError(str(exc), 4) from None
-    if man.get("format") != CERT_FORMAT:
-        raise _bad(where, f"format {jsoncheck.brief(man.get('format'))}, expected {CERT_FORMAT!r}")
+    _check_format(man, where)
     _check_keys(man, where, "", _REQUIRED + (_HASHES if require_hashes else ()), _HASHES)
     for k in ("followset_version", "numpy_version", "map_name"):
         if not isinstance(man[k], str) or len(man[k]) > MAX_TEXT:
@@ -206,6 +230,27 @@ def _check_manifest(man: Any, where: str, require_hashes: bool) -> None:
             raise _bad(where, f"manifest key {k!r} must be 64 lowercase hex digits, got {jsoncheck.brief(v)}")
     for k in ("robot", "field", "paving_stats", "cycle"):
         _mapping(man[k], where, k)
+    for k in ("envelope", "backup", "error_set", "tail"):
+        _mapping(man[k], where, k)
+    bk = man["backup"]
+    _check_keys(bk, where, "backup.", ("map", "speed", "field"))
+    _mapping(bk["map"], where, "backup.map")
+    _mapping(bk["field"], where, "backup.field")
+    _number(bk["speed"], where, "backup.speed", lo=0.0, lo_open=True, hi=1e3)
+    tail = man["tail"]
+    _check_keys(tail, where, "tail.", _TAIL_KEYS)
+    _integer(tail["splits"], where, "tail.splits", 0, MAX_SPLITS)
+    if not isinstance(tail["proved"], bool):
+        raise _bad(where, f"manifest key 'tail.proved' must be true or false, got {jsoncheck.brief(tail['proved'])}")
+    if not isinstance(tail["reason"], str) or len(tail["reason"]) > 4 * MAX_TEXT:
+        raise _bad(where, f"manifest key 'tail.reason' must be a string of at most {4 * MAX_TEXT} characters")
+    for k in ("checked_cells", "robust_cells", "dropped_actuator", "dropped_zoh"):
+        _integer(tail[k], where, f"tail.{k}", 0, 10 ** 12)
+    for k in ("zoh_min", "zoh_sup"):
+        if tail[k] is not None:
+            _number(tail[k], where, f"tail.{k}", lo=0.0, hi=math.inf)
+    _number(tail["W_max"], where, "tail.W_max", lo=0.0, hi=1e3)
+    _number(tail["disturbance"], where, "tail.disturbance", lo=0.0, hi=1e3)
     if not isinstance(man["constraints"], list):
         raise _bad(where, f"manifest key 'constraints' must be a list, got {jsoncheck.brief(man['constraints'])}")
     try:
@@ -264,6 +309,15 @@ def _check_array_shapes(arrays: dict, where: str) -> None:
             raise _bad(where, f"array {k!r} has {a.shape[0]} boxes, more than {MAX_BOXES}")
 
 
+def _check_format(man: dict, where: str) -> None:
+    fmt = man.get("format")
+    if fmt in OLD_FORMATS:
+        raise _bad(where, f"certificate format {fmt!r} is no longer accepted: {OLD_FORMATS[fmt]}; re-certify the "
+                          f"map (`followset certify MAP`, or delete the cached file: the shield rebuilds it)")
+    if fmt != CERT_FORMAT:
+        raise _bad(where, f"format {jsoncheck.brief(fmt)}, expected {CERT_FORMAT!r}")
+
+
 def _areas(b: np.ndarray) -> float:
     return float(np.prod(b[:, :, 1] - b[:, :, 0], axis=1).sum()) if len(b) else 0.0
 
@@ -274,7 +328,7 @@ def _check_arrays(arrays: dict, man: dict, where: str) -> None:
     for k in ARRAY_NAMES:
         a = arrays[k]
         lo, hi = a[:, :, 0], a[:, :, 1]
-        strict = k in ("inside", "viable")
+        strict = k in ("inside", "viable", "robust")
         problems = (("is not finite", ~np.isfinite(a).all(axis=(1, 2))),
                     ("has lo >= hi" if strict else "has lo > hi", (lo >= hi if strict else lo > hi).any(axis=1)),
                     (f"is not inside the search box {root.tolist()}",
@@ -300,6 +354,9 @@ def _check_arrays(arrays: dict, man: dict, where: str) -> None:
     if man["paving_stats"].get("boxes_evaluated", n_boxes) < n_boxes:
         raise _bad(where, f"manifest key 'paving_stats.boxes_evaluated' = {man['paving_stats']['boxes_evaluated']} "
                           f"is less than the {n_boxes} boxes in the file")
+    if man["tail"]["robust_cells"] != len(arrays["robust"]):
+        raise _bad(where, f"manifest key 'tail.robust_cells' = {man['tail']['robust_cells']} but the file has "
+                          f"{len(arrays['robust'])} robust cells")
     vm = man["viable"]
     V = arrays["viable"]
     if vm["kept_cells"] != len(V):
@@ -333,8 +390,22 @@ def _check_matches(man: dict, spec, where) -> None:
         problems.append(f"robot {jsoncheck.brief(man['robot'])} != the map's {spec.robot.to_dict()}")
     if man["field"] != spec.field.to_dict():
         problems.append(f"field {jsoncheck.brief(man['field'])} != the map's {spec.field.to_dict()}")
-    if man["constraints"] != [c.to_dict() for c in spec.constraints]:
-        problems.append("constraints differ from the map's")
+    if man["envelope"] != spec.envelope.to_dict():
+        problems.append(f"envelope {jsoncheck.brief(man['envelope'])} != the map's {spec.envelope.to_dict()} "
+                        f"(the backup was proved for another actuator envelope)")
+    if man["backup"]["map"] != spec.backup.to_dict():
+        problems.append(f"backup {jsoncheck.brief(man['backup']['map'])} != the map's {spec.backup.to_dict()}")
+    else:
+        try:
+            expected = tail_problem(spec, float(man["backup"]["speed"]))
+        except ValueError as exc:
+            problems.append(f"backup speed {man['backup']['speed']!r}: {exc}")
+        else:
+            if man["backup"]["field"] != expected["field"].to_dict():
+                problems.append(f"backup field {jsoncheck.brief(man['backup']['field'])} != "
+                                f"{expected['field'].to_dict()}")
+            if man["constraints"] != [c.to_dict() for c in expected["constraints"]]:
+                problems.append("constraints differ from the map's (with its actuator envelope)")
     if not np.array_equal(np.asarray(man["box"], float), np.asarray(spec.workspace, float)):
         problems.append(f"box {man['box']} != the map's workspace {[list(r) for r in spec.workspace]}")
     if problems:
@@ -347,8 +418,7 @@ def _read_npz(path: Path) -> tuple[Any, dict[str, np.ndarray]]:
     with zipfile.ZipFile(path) as zf:
         members = set(zf.namelist())
         missing = [k for k in names if f"{k}.npy" not in members]
-        if missing:
-            raise _bad(str(path), f"not a certificate, missing {missing}")
+
         def check_header(k, shape, dtype):
             if k == "manifest":
                 if dtype != np.uint8 or len(shape) != 1 or shape[0] > MAX_MANIFEST_BYTES:
@@ -359,6 +429,13 @@ def _read_npz(path: Path) -> tuple[Any, dict[str, np.ndarray]]:
                                       f"got {dtype} {shape}")
 
         try:
+            if missing and "manifest" not in missing:
+                # an older format first says so (re-certify), rather than "missing arrays"
+                man = json.loads(bytes(read_checked_member(zf, "manifest", check_header)).decode("utf-8"))
+                if isinstance(man, dict):
+                    _check_format(man, str(path))
+            if missing:
+                raise _bad(str(path), f"not a certificate, missing {missing}")
             out = {k: read_checked_member(zf, k, check_header) for k in names}
         except NpyHeaderError as exc:
             raise _bad(str(path), str(exc)) from None
@@ -378,10 +455,42 @@ class Certificate:
     manifest: dict
     paving: Paving
     viable_cells: np.ndarray
+    robust_cells: np.ndarray          #: cells R of the tail proof (A4, A5 per cell; V ⊂ R)
 
     @property
     def map_hash(self) -> str:
         return self.manifest["map_sha256"]
+
+    # -- what the shield's proof reads (format 2) -------------------------------------------
+    @property
+    def envelope(self):
+        """The actuator envelope (:class:`followset.envelope.Envelope`) the backup was proved to fit."""
+        from .envelope import Envelope
+        return Envelope.from_dict(self.manifest["envelope"])
+
+    @property
+    def backup(self):
+        """The map's :class:`followset.envelope.Backup` with the speed resolved to the certified v [m/s]."""
+        from .envelope import Backup
+        return dataclasses.replace(Backup.from_dict(self.manifest["backup"]["map"]),
+                                   speed=float(self.manifest["backup"]["speed"]))
+
+    @property
+    def backup_speed(self) -> float:
+        """[m/s] the constant trailer speed v of the certified backup Ψ_v."""
+        return float(self.manifest["backup"]["speed"])
+
+    @property
+    def backup_field(self):
+        """Ψ_v = v·Ψ/|Ψ| (:class:`followset.fields.ConstantSpeed`), the field the backup tracks."""
+        from .fields import ConstantSpeed
+        return ConstantSpeed(self.paving.field, self.backup_speed)
+
+    @property
+    def error_set(self):
+        """The tracking-error set E (:class:`followset.error_set.ErrorSet`) proved invariant on R."""
+        from .error_set import ErrorSet
+        return ErrorSet.from_dict(self.manifest["error_set"])
 
     @property
     def viable(self):
@@ -394,7 +503,8 @@ class Certificate:
         return {"inside": np.asarray(self.paving.inside, float),
                 "undecided": np.asarray(self.paving.undecided, float),
                 "outside": np.asarray(self.paving.outside, float),
-                "viable": np.asarray(self.viable_cells, float)}
+                "viable": np.asarray(self.viable_cells, float),
+                "robust": np.asarray(self.robust_cells, float)}
 
     def content_digest(self) -> str:
         """SHA-256 of what the certificate *is*: its arrays as they are now and its canonical manifest.
@@ -436,8 +546,7 @@ class Certificate:
         """
         if not isinstance(manifest, dict):
             raise _bad(where, f"the manifest must be a JSON object, got {type(manifest).__name__}")
-        if manifest.get("format") != CERT_FORMAT:
-            raise _bad(where, f"format {jsoncheck.brief(manifest.get('format'))}, expected {CERT_FORMAT!r}")
+        _check_format(manifest, where)
         if require_hashes or "manifest_sha256" in manifest:
             try:
                 ok = _manifest_digest(manifest) == manifest.get("manifest_sha256")
@@ -455,7 +564,8 @@ class Certificate:
         _check_arrays(arrays, manifest, where)
         box = np.asarray(manifest["box"], float)
         if map_spec is not None:
-            field, robot, constraints = map_spec.field, map_spec.robot, tuple(map_spec.constraints)
+            tp = tail_problem(map_spec, float(manifest["backup"]["speed"]))
+            field, robot, constraints = map_spec.field, map_spec.robot, tuple(tp["constraints"])
         else:
             from .constraints import constraint_from_dict
             from .fields import field_from_dict
@@ -469,7 +579,7 @@ class Certificate:
         paving = Paving(box=box, eps=float(manifest["eps"]), inside=arrays["inside"],
                         undecided=arrays["undecided"], outside=arrays["outside"], field=field, robot=robot,
                         constraints=constraints, stats=manifest["paving_stats"])
-        return cls(manifest, paving, arrays["viable"])
+        return cls(manifest, paving, arrays["viable"], arrays["robust"])
 
     def checked_copy(self, map_spec=None, where: str | None = None) -> "Certificate":
         """An independent, structurally checked copy (:meth:`from_content`) of this object as it is now."""
@@ -508,9 +618,185 @@ def built_in_this_process(cert: Certificate) -> bool:
     return cert.content_digest() in _BUILT_HERE
 
 
+#: bisections per error axis of the tail's per-cell proofs (A4 actuator feasibility, A5 ZOH bound)
+TAIL_SPLITS = 2
+#: cells probed first when the field has no known limit cycle (the tail proof stops if none passes)
+PROBE_CELLS = 256
+
+
+def resolve_backup_speed(map_spec) -> float:
+    """[m/s] the constant trailer speed v of the map's backup: the map's ``backup.speed``, or for "auto" the
+    largest speed on a 0.05 m/s grid at which the steady inputs along the limit cycle fit the envelope minus the
+    reserve (:func:`followset.envelope.pick_speed`; a float pre-check only: the certificate then proves it).
+    Raises :class:`followset.envelope.EnvelopeError` (a ValueError) naming the bound that fails."""
+    from .envelope import check_speed, pick_speed, speed_grid
+    env, bk = map_spec.envelope, map_spec.backup
+    if map_spec.field.cycle_point() is None:
+        # no known limit cycle to pre-check on: "auto" is the fastest grid speed strictly inside the speed
+        # band; the certificate's ActuatorEnvelope constraint then proves (or drops) every box itself
+        if bk.speed != "auto":
+            return float(bk.speed)
+        grid = speed_grid(env)
+        band = grid[(grid > env.min_speed + bk.error_radius)
+                    & (grid < (1 - bk.reserve) * env.max_speed - bk.error_radius)]
+        if len(band) == 0:
+            raise ValueError(f"the speed band [{env.min_speed + bk.error_radius:.4g}, "
+                             f"{(1 - bk.reserve) * env.max_speed - bk.error_radius:.4g}] m/s (min_speed + "
+                             f"error_radius, (1 - reserve)·max_speed - error_radius) holds no grid speed")
+        return float(band.max())
+    pts = map_spec.field.limit_cycle()
+    if bk.speed == "auto":
+        return float(pick_speed(map_spec.field, pts, env, bk.reserve, bk.error_radius))
+    check_speed(map_spec.field, pts, env, float(bk.speed), bk.reserve, bk.error_radius)
+    return float(bk.speed)
+
+
+def tail_problem(map_spec, speed: float) -> dict:
+    """What a certificate of ``map_spec`` proves for the backup at constant speed ``speed`` [m/s].
+
+    ``field``: Ψ_v = v·Ψ/|Ψ| (:class:`~followset.fields.ConstantSpeed`, the streamlines of the map's field);
+    ``constraints``: the map's constraints and :class:`~followset.constraints.ActuatorEnvelope` (the steady
+    inputs fit the envelope minus the reserve); ``ellipsoid``, ``error_set``: the tracking-error set E
+    (:mod:`followset.error_set`, for the envelope's gains and the map's error radius); ``envelope``,
+    ``control_period``, ``speed``. Deterministic: certify and verify compute the same.
+    """
+    from .constraints import ActuatorEnvelope
+    from .error_set import design_ellipsoid, error_set
+    from .fields import ConstantSpeed
+    env, bk = map_spec.envelope, map_spec.backup
+    if isinstance(speed, bool) or not (math.isfinite(speed) and speed > 0):
+        raise ValueError(f"tail_problem: parameter 'speed' must be a finite number > 0, got {speed!r}")
+    ell = design_ellipsoid(env.tracking_k1, env.tracking_k0)
+    return {"field": ConstantSpeed(map_spec.field, speed),
+            "constraints": list(map_spec.constraints)
+            + [ActuatorEnvelope(env, speed, bk.reserve, bk.error_radius)],
+            "ellipsoid": ell, "error_set": error_set(ell, bk.error_radius), "envelope": env,
+            "control_period": float(bk.control_period), "speed": float(speed)}
+
+
+def tail_cell_checks(tp: dict, cells: np.ndarray, splits: int = TAIL_SPLITS) -> dict:
+    """Per cell (K, 2, 2): ``actuator`` (A4: β over the cell × E inside the interior of the agent's set) and
+    ``zoh`` (the bound W_cell on the zero-order-hold disturbance, A5; E is invariant while W_cell ≤ W_max)."""
+    from . import interval as ia
+    from .error_set import actuator_feasible, zoh_bound
+    if len(cells) == 0:
+        return {"actuator": np.zeros(0, bool), "zoh": np.zeros(0)}
+    y1 = ia.Interval(cells[:, 0, 0].copy(), cells[:, 0, 1].copy())
+    y2 = ia.Interval(cells[:, 1, 0].copy(), cells[:, 1, 1].copy())
+    err, env = tp["error_set"], tp["envelope"]
+    act = np.asarray(actuator_feasible(tp["field"], y1, y2, err, env, splits), bool)
+    W = np.asarray(zoh_bound(tp["field"], y1, y2, err, env, tp["control_period"], splits), float)
+    return {"actuator": act, "zoh": W}
+
+
+def _cycle_cells(field, cells: np.ndarray) -> np.ndarray:
+    """Indices of the cells (K, 2, 2) that a float sample of Ψ's limit cycle passes through (the cells any viable
+    set containing the cycle must keep); empty if the field has no known cycle."""
+    if field.cycle_point() is None:
+        return np.zeros(0, int)
+    pts = np.asarray(field.limit_cycle(), float)
+    if pts.ndim != 2 or len(pts) == 0 or len(cells) == 0:
+        return np.zeros(0, int)
+    inside = ((pts[:, None, 0] >= cells[None, :, 0, 0]) & (pts[:, None, 0] <= cells[None, :, 0, 1])
+              & (pts[:, None, 1] >= cells[None, :, 1, 0]) & (pts[:, None, 1] <= cells[None, :, 1, 1]))
+    return np.nonzero(inside.any(axis=0))[0]
+
+
+def _abstraction_horizon(paving: Paving, cell_size: float) -> dict:
+    """Keyword arguments horizon/dt for :func:`~followset.viability.viable_set` when the field has no known
+    period (its default, period/6, then falls back to 2π/6 s whatever the field's speed): the time to cross
+    8 cells at the median |Ψ| of the INSIDE boxes' centres. Any horizon gives a sound V (it only sets the
+    abstraction's step); this one keeps it from eroding at the one-cell granularity."""
+    field = paving.field
+    try:
+        getattr(field, "period")
+        return {}
+    except (AttributeError, ValueError):
+        pass
+    c = paving.inside.mean(axis=2) if len(paving.inside) else np.zeros((0, 2))
+    speed = float(np.median(np.linalg.norm(field(c), axis=1))) if len(c) else 0.0
+    if not (math.isfinite(speed) and speed > 0):
+        return {}
+    horizon = min(8.0 * cell_size / speed, MAX_HORIZON)
+    return {"horizon": horizon, "dt": horizon / 20}
+
+
+def _prove_tail(tp: dict, paving: Paving, cell_size: float, progress) -> dict:
+    """Try the tail proof (A4, A5 per cell, then A7): R and V_r, or why not. Cheap refusal first: the cycle's
+    cells must pass the per-cell checks (V_r must hold the cycle), so they are checked before all the others."""
+    from .viability import split_cells, viable_set
+    err = tp["error_set"]
+    W_max = float(err.W_max)
+    cells = split_cells(paving.inside, cell_size)
+    out = {"proved": False, "reason": "", "splits": TAIL_SPLITS, "checked_cells": 0, "robust_cells": 0,
+           "dropped_actuator": 0, "dropped_zoh": 0, "zoh_min": None, "zoh_sup": None, "W_max": W_max,
+           "disturbance": float(err.e_max)}
+    robust = np.zeros((0, 2, 2))
+    first = _cycle_cells(paving.field, cells)
+    if len(first):
+        parts = [(True, first), (False, np.setdiff1d(np.arange(len(cells)), first))]
+    else:        # no known cycle: a deterministic probe of at most PROBE_CELLS cells first, then the rest
+        probe = np.unique(np.linspace(0, len(cells) - 1, min(PROBE_CELLS, len(cells))).astype(int))
+        parts = [(False, probe), (False, np.setdiff1d(np.arange(len(cells)), probe))]
+    for k, (on_cycle, part) in enumerate(parts):
+        chk = tail_cell_checks(tp, cells[part])
+        ok_zoh = chk["zoh"] <= W_max
+        keep = chk["actuator"] & ok_zoh
+        out["checked_cells"] += int(len(part))
+        out["dropped_actuator"] += int((~chk["actuator"]).sum())
+        out["dropped_zoh"] += int((chk["actuator"] & ~ok_zoh).sum())
+        fin = chk["zoh"][np.isfinite(chk["zoh"])]
+        if len(fin):
+            out["zoh_min"] = float(min(fin.min(), out["zoh_min"] if out["zoh_min"] is not None else math.inf))
+        if keep.any():
+            out["zoh_sup"] = max(float(chk["zoh"][keep].max()), out["zoh_sup"] or 0.0)
+        robust = np.concatenate([robust, cells[part][keep]])
+        if k == 0 and not on_cycle and not keep.any() and len(parts) > 1:
+            out["reason"] = (f"no cell of a probe of {len(part)} passes the tail proof (actuator feasibility "
+                             f"{int((~chk['actuator']).sum())} fail, ZOH bound "
+                             f"{int((chk['actuator'] & ~ok_zoh).sum())})")
+            return {"tail": out, "robust": np.zeros((0, 2, 2)), "V": None}
+        if on_cycle and not keep.all():
+            zmin = out["zoh_min"] if out["zoh_min"] is not None else math.inf
+            out["reason"] = (f"the tail proof does not close on the limit cycle's cells: {int((~keep).sum())} of "
+                             f"{len(part)} fail (actuator feasibility {int((~chk['actuator']).sum())}, ZOH bound "
+                             f"{int((chk['actuator'] & ~ok_zoh).sum())}; smallest ZOH bound {zmin:.3g} vs "
+                             f"W_max {W_max:.3g} m/s² at control period {tp['control_period']} s)")
+            return {"tail": out, "robust": np.zeros((0, 2, 2)), "V": None}
+    out["robust_cells"] = int(len(robust))
+    if len(robust) == 0:
+        out["reason"] = "no cell passes the tail proof (actuator feasibility and ZOH bound)"
+        return {"tail": out, "robust": robust, "V": None}
+    R = Paving(box=np.asarray(paving.box, float), eps=float(paving.eps), inside=robust,
+               undecided=np.zeros((0, 2, 2)), outside=np.zeros((0, 2, 2)), field=paving.field,
+               robot=paving.robot, constraints=tuple(paving.constraints))
+    V = viable_set(R, field=paving.field, cell_size=cell_size, progress=progress, disturbance=float(err.e_max),
+                   speed=tp["speed"], **_abstraction_horizon(R, cell_size))
+    if len(V.cells) == 0:
+        out["reason"] = f"the robust viable set in R ({len(robust)} cells) is empty"
+        return {"tail": out, "robust": robust, "V": None}
+    cycle = check_cycle_in_viable(paving.field, V)
+    if cycle.get("checked") and not cycle.get("inside_V"):
+        out["reason"] = "the limit cycle is not inside the robust viable set"
+        return {"tail": out, "robust": robust, "V": None}
+    out["proved"] = True
+    return {"tail": out, "robust": robust, "V": V}
+
+
 def certify(map_spec, eps: float = 0.1, cell_size: float = 0.5, progress: bool | None = None,
             require_cycle: bool = True) -> Certificate:
     """Build the certificate of a map (see the module docstring).
+
+    The steps, each a claim :func:`verify_certificate` re-proves:
+
+    1. the backup speed v (:func:`resolve_backup_speed`) and the error set E (:func:`tail_problem`);
+    2. the robust follow set: SIVIA of γ for Ψ_v with every tracking error in E's bounding box (A6) under
+       the map's constraints and the actuator envelope of the steady backup;
+    3. the tail proof (``tail.proved``): R, the INSIDE cells where β stays in the interior of the agent's set
+       for every error in E (A4) and the ZOH disturbance is at most W_max (A5), and V ⊂ R viable for
+       ẏ = Ψ_v(y) + e, |e| ≤ e_max (A7), holding the limit cycle. When it does not close (the manifest says
+       why), V is the viable set of the exact Ψ-flow in the robust follow set (no tail claim);
+    4. the validated limit cycle of Ψ lies in V.
 
     ``require_cycle``: raise :class:`CertificateError` (code 5) when the validated
     limit cycle is not inside V, naming the first time and box where it leaves.
@@ -520,8 +806,29 @@ def certify(map_spec, eps: float = 0.1, cell_size: float = 0.5, progress: bool |
     from .viability import viable_set
     t0 = time.perf_counter()
     prob = map_spec.problem()
-    paving = follow_set(eps=eps, progress=progress, **prob)
-    V = viable_set(paving, cell_size=cell_size, progress=progress)
+    try:
+        speed = resolve_backup_speed(map_spec)
+    except ValueError as exc:
+        raise CertificateError(f"map {map_spec.name!r}: the backup cannot fit the actuator envelope: {exc}", 5) \
+            from None
+    tp = tail_problem(map_spec, speed)
+    err = tp["error_set"]
+    error = (float(err.e_max), float(err.ed_max))
+    paving = follow_set(field=tp["field"], robot=prob["robot"], constraints=tp["constraints"], box=prob["box"],
+                        eps=eps, progress=progress, error=error)
+    paving.field = prob["field"]      # the map's Ψ (streamlines); the enclosure above used Ψ_v and E
+    paving.error = None
+    attempt = _prove_tail(tp, paving, cell_size, progress)
+    tail, robust = attempt["tail"], attempt["robust"]
+    V = attempt["V"]
+    if V is None:
+        log.warning("certificate for %r: %s; V is the exact flow's viable set (the shield reports the tail as "
+                    "unproven)", map_spec.name, tail["reason"])
+        V = viable_set(paving, cell_size=cell_size, progress=progress, **_abstraction_horizon(paving, cell_size))
+    if len(V.cells) == 0:
+        raise CertificateError(f"map {map_spec.name!r}: the viable set V is empty (robust follow set "
+                               f"{paving.inside_area:.1f} m² at eps = {eps}, cell_size = {cell_size}, backup at "
+                               f"{speed} m/s): no backup can be verified anywhere; try a finer eps", 5)
     cycle = check_cycle_in_viable(prob["field"], V)
     if require_cycle and cycle.get("checked") and not cycle["inside_V"]:
         where = (f"its validated tube leaves V at t = {cycle['first_bad_time']:.3f} s in box "
@@ -529,21 +836,27 @@ def certify(map_spec, eps: float = 0.1, cell_size: float = 0.5, progress: bool |
                  if "first_bad_box" in cycle else cycle.get("reason", ""))
         raise CertificateError(
             f"map {map_spec.name!r}: the backup field's limit cycle is not inside the viable set: {where}; "
-            f"the cycle passes too close to an obstacle, the workspace edge or the hitch bound, or the "
-            f"resolution is too coarse (eps = {eps}, cell_size = {cell_size})", 5)
+            f"the cycle passes too close to an obstacle, the workspace edge or the hitch bound, the backup "
+            f"speed v = {speed} m/s does not fit the envelope there, or the resolution is too coarse "
+            f"(eps = {eps}, cell_size = {cell_size})", 5)
     man = {
         "format": CERT_FORMAT, "followset_version": __version__, "numpy_version": np.__version__,
         "map_name": map_spec.name, "map_sha256": map_spec.content_hash(),
         "robot": prob["robot"].to_dict(), "field": prob["field"].to_dict(),
-        "constraints": [c.to_dict() for c in prob["constraints"]], "box": np.asarray(prob["box"]).tolist(),
+        "constraints": [c.to_dict() for c in tp["constraints"]], "box": np.asarray(prob["box"]).tolist(),
         "eps": float(eps), "paving_stats": paving.stats,
         "viable": {k: V.stats[k] for k in ("cell_size", "horizon", "dt", "order", "candidate_cells",
                                            "kept_cells", "iterations", "raster")} | {"area": V.area},
-        "cycle": cycle, "seconds": time.perf_counter() - t0,
+        "cycle": cycle, "seconds": 0.0,
+        "envelope": tp["envelope"].to_dict(),
+        "backup": {"map": map_spec.backup.to_dict(), "speed": speed, "field": tp["field"].to_dict()},
+        "error_set": err.to_dict(), "tail": tail,
     }
-    log.info("certificate for %r: %s; V %.0f m²; cycle in V: %s (%.1f s)", map_spec.name, paving, V.area,
-             cycle.get("inside_V"), man["seconds"])
-    cert = Certificate(man, paving, V.cells)
+    man["seconds"] = time.perf_counter() - t0
+    log.info("certificate for %r: backup at %.2f m/s, %s; tail %s (%s); V %.0f m²; cycle in V: %s (%.1f s)",
+             map_spec.name, speed, paving, "proved" if tail["proved"] else "NOT proved", tail["reason"] or
+             f"R {len(robust)} cells", V.area, cycle.get("inside_V"), man["seconds"])
+    cert = Certificate(man, paving, V.cells, robust)
     _BUILT_HERE.add(cert.content_digest())
     return cert
 
@@ -553,12 +866,16 @@ def verify_certificate(cert: Certificate, map_spec, where: str | None = None) ->
 
     Structural checks and the map match first (on an independent copy of the
     object as it is now, :meth:`Certificate.checked_copy`), then every claim is
-    re-evaluated (module docstring): INSIDE boxes directly (one interval
-    evaluation of the box as a whole — not the builder's bisection), V non-empty and
-    in the INSIDE cells, V's invariance (flow enclosures of every cell, tube ⊂
-    INSIDE, image ⊂ V), the raster and candidate count, the cycle claim.
-    Returns a report (dict) on success.
+    re-evaluated (module docstring): the error set E (exact rational check of its
+    invariance inequality), INSIDE boxes directly for Ψ_v with E's errors (one
+    interval evaluation of the box as a whole — not the builder's bisection), V
+    non-empty, the raster and candidate count, the cycle claim; if the tail is
+    claimed proved: R's cells among the INSIDE cells with A4 and the ZOH bound
+    re-proved, V in R and invariant under the disturbance (flow enclosures of every
+    cell, tube ⊂ R, image ⊂ V); otherwise V in the INSIDE cells and invariant for the
+    exact flow. Returns a report (dict) on success.
     """
+    from .error_set import check_ellipsoid
     from .sivia import classify_boxes
     from .raster import Raster
     from .viability import ViableSet, flow_enclosures, split_cells
@@ -568,41 +885,78 @@ def verify_certificate(cert: Certificate, map_spec, where: str | None = None) ->
     cert = cert.checked_copy(map_spec, where)
     p = cert.paving
     cells = cert.viable_cells
+    robust = cert.robust_cells
     man = cert.manifest["viable"]
     root = np.asarray(p.box, float)
     t0 = time.perf_counter()
     if len(cells) == 0:
         raise CertificateError(f"{where}: the viable set V is empty: no backup is verified anywhere", 5)
-    verdicts = classify_boxes(p.field, p.robot, list(p.constraints), p.inside) if len(p.inside) else np.zeros(0)
+    speed = cert.backup_speed
+    tp = tail_problem(map_spec, speed)
+    err = tp["error_set"]
+    if cert.manifest["error_set"] != err.to_dict():
+        raise CertificateError(f"{where}: manifest 'error_set' is not the error set of the map's gains and error "
+                               f"radius ({jsoncheck.brief(cert.manifest['error_set'])})", 5)
+    try:
+        check_ellipsoid(tp["ellipsoid"], tp["envelope"].tracking_k1, tp["envelope"].tracking_k0)
+    except ValueError as exc:
+        raise CertificateError(f"{where}: the error set's invariance inequality does not hold: {exc}", 5) from None
+    error = (float(err.e_max), float(err.ed_max))
+    tail = cert.manifest["tail"]
+    proved = bool(tail["proved"])
+    if float(tail["disturbance"]) != error[0] or float(tail["W_max"]) != float(err.W_max):
+        raise CertificateError(f"{where}: manifest 'tail.disturbance' / 'tail.W_max' = {tail['disturbance']!r} / "
+                               f"{tail['W_max']!r} are not E's bounds {error[0]!r} / {float(err.W_max)!r}", 5)
+    verdicts = classify_boxes(tp["field"], p.robot, list(p.constraints), p.inside, error=error) \
+        if len(p.inside) else np.zeros(0)
     bad = np.nonzero(verdicts != Verdict.INSIDE)[0]
     if bad.size:
         raise CertificateError(f"{where}: {bad.size} INSIDE box(es) are not proven safe on re-evaluation, "
                                f"first {p.inside[bad[0]].tolist()}", 5)
-    # the builder's raster and candidate cells, recomputed from the INSIDE boxes (the file's are claims)
     split = split_cells(p.inside, man["cell_size"])
-    inside_raster = Raster.fitting(root, split)
-    ranges, on = inside_raster.placed(split)
-    if [int(v) for v in inside_raster.n] != list(man["raster"]) or int(on.sum()) != man["candidate_cells"]:
+    if proved:
+        # R: cells of the split INSIDE boxes (exactly), each re-proved (A4, ZOH bound <= W_max)
+        if len(robust) == 0:
+            raise CertificateError(f"{where}: the tail is claimed proved but R is empty", 5)
+        known = {c.tobytes() for c in np.ascontiguousarray(split)}
+        stray = [i for i, c in enumerate(np.ascontiguousarray(robust)) if c.tobytes() not in known]
+        if stray:
+            raise CertificateError(f"{where}: robust cell {robust[stray[0]].tolist()} is not a cell of the INSIDE "
+                                   f"paving", 5)
+        checks = tail_cell_checks(tp, robust, int(tail["splits"]))
+        fail = np.nonzero(~checks["actuator"] | ~(checks["zoh"] <= float(err.W_max)))[0]
+        if fail.size:
+            i = int(fail[0])
+            raise CertificateError(f"{where}: robust cell {robust[i].tolist()} fails the tail proof on "
+                                   f"re-evaluation (actuator feasible: {bool(checks['actuator'][i])}, ZOH bound "
+                                   f"{checks['zoh'][i]:.4g} vs W_max {float(err.W_max):.4g})", 5)
+        base_cells, what, dist = split_cells(robust, man["cell_size"]), "the robust cells R", error[0]
+    else:
+        base_cells, what, dist = split, "the INSIDE paving", 0.0
+    # the builder's raster and candidate cells, recomputed (the file's are claims)
+    raster = Raster.fitting(root, base_cells)
+    ranges, on = raster.placed(base_cells)
+    if [int(v) for v in raster.n] != list(man["raster"]) or int(on.sum()) != man["candidate_cells"]:
         raise CertificateError(f"{where}: manifest 'viable.raster' = {man['raster']} / 'viable.candidate_cells' = "
-                               f"{man['candidate_cells']}, but the INSIDE boxes give "
-                               f"{[int(v) for v in inside_raster.n]} / {int(on.sum())}", 5)
-    inside_raster.build(ranges[on], np.ones(int(on.sum()), bool))
-    if not inside_raster.covered_cells(cells).all():
-        i = int(np.nonzero(~inside_raster.covered_cells(cells))[0][0])
-        raise CertificateError(f"{where}: viable cell {cells[i].tolist()} is not inside the INSIDE paving", 5)
-    fe = flow_enclosures(p.field, cells, man["horizon"], man["dt"], man["order"], tubes=False)
+                               f"{man['candidate_cells']}, but {what} give "
+                               f"{[int(v) for v in raster.n]} / {int(on.sum())}", 5)
+    raster.build(ranges[on], np.ones(int(on.sum()), bool))
+    if not raster.covered_cells(cells).all():
+        i = int(np.nonzero(~raster.covered_cells(cells))[0][0])
+        raise CertificateError(f"{where}: viable cell {cells[i].tolist()} is not inside {what}", 5)
+    fe = flow_enclosures(p.field, cells, man["horizon"], man["dt"], man["order"], tubes=False,
+                         disturbance=dist, speed=speed if dist > 0 else None)
     if not fe.ok.all():
         raise CertificateError(f"{where}: flow enclosure failed for {(~fe.ok).sum()} viable cell(s)", 5)
     owner, C0, C1, QQ, EE = fe.sweep_queries()
     J1 = C0.shape[0] // len(cells)
     is_image = (np.arange(len(owner)) % J1) == J1 - 1
-    tube_ok = inside_raster.covered_sweeps(C0[~is_image], C1[~is_image], QQ[~is_image], EE[~is_image])
-    v_raster = Raster.union(root, split_cells(cells, man["cell_size"]), n=inside_raster.n)
+    tube_ok = raster.covered_sweeps(C0[~is_image], C1[~is_image], QQ[~is_image], EE[~is_image])
+    v_raster = Raster.union(root, split_cells(cells, man["cell_size"]), n=raster.n)
     img_ok = v_raster.covered_sweeps(C0[is_image], C1[is_image], QQ[is_image], EE[is_image])
     if not tube_ok.all():
         i = owner[~is_image][~tube_ok][0]
-        raise CertificateError(f"{where}: the flow from viable cell {cells[i].tolist()} may leave the "
-                               f"INSIDE paving", 5)
+        raise CertificateError(f"{where}: the flow from viable cell {cells[i].tolist()} may leave {what}", 5)
     if not img_ok.all():
         i = owner[is_image][~img_ok][0]
         raise CertificateError(f"{where}: the flow from viable cell {cells[i].tolist()} may leave V", 5)
@@ -613,8 +967,11 @@ def verify_certificate(cert: Certificate, map_spec, where: str | None = None) ->
         raise CertificateError(f"{where}: the file claims the limit cycle check gave checked = "
                                f"{claim['checked']}, inside_V = {claim.get('inside_V')}; re-run: checked = "
                                f"{cycle['checked']}, inside_V = {cycle.get('inside_V')}", 5)
+    if proved and cycle.get("checked") and not cycle.get("inside_V"):
+        raise CertificateError(f"{where}: the tail is claimed proved but the limit cycle is not inside V", 5)
     return {"valid": True, "map": map_spec.name, "inside_boxes": int(len(p.inside)),
-            "viable_cells": int(len(cells)), "cycle_inside_V": cycle.get("inside_V"),
+            "robust_cells": int(len(robust)), "viable_cells": int(len(cells)), "tail_proved": proved,
+            "backup_speed": speed, "cycle_inside_V": cycle.get("inside_V"),
             "seconds": time.perf_counter() - t0}
 
 

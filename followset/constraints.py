@@ -26,10 +26,12 @@ import numpy as np
 from . import interval as ia
 from . import jsoncheck
 from .enclosure import BoxEnclosure, Part
+from .envelope import ROW_INFO, Envelope
+from .fields import ConstantSpeed
 from .interval.rounding import down, up
 
-__all__ = ["Verdict", "Constraint", "HitchAngle", "Obstacles", "Workspace", "validate_polygon", "check_box",
-           "constraint_from_dict", "combine"]
+__all__ = ["Verdict", "Constraint", "HitchAngle", "Obstacles", "Workspace", "ActuatorEnvelope", "validate_polygon",
+           "check_box", "constraint_from_dict", "combine"]
 
 
 class Verdict(IntEnum):
@@ -395,6 +397,206 @@ class Workspace(Constraint):
         return {"type": "Workspace", "bounds": [list(r) for r in self.bounds]}
 
 
+# ------------------------------------------------------------------- actuator envelope (design §2.3)
+def _const(v: float) -> ia.Interval:
+    return ia.Interval(float(v))
+
+
+@dataclasses.dataclass(frozen=True)
+class ActuatorEnvelope(Constraint):
+    """The steady backup's flat state and inputs at y lie in the agent's flat-mode envelope minus ``reserve``.
+
+    docs/design/shield_proof.md §2.2-2.3. ``envelope``: :class:`followset.envelope.Envelope`; ``speed``: v
+    [m/s] (finite > 0) of Ψ_v = v·Ψ/|Ψ|, or None for the field as is; ``reserve`` ρ in [0, 1): every bound b
+    becomes (1 − ρ)·b; ``error_radius`` ε ≥ 0 [m/s]: the speed band [v_min + ε, (1 − ρ)·v_max − ε] and the
+    coupled acceleration row at z3 ± ε leave room for a speed error |e| ≤ ε (design §2.2 "speed band").
+
+    The rows (each "lhs ≤ rhs", named as in :data:`followset.envelope.ROW_INFO`; a1 = ż4, a2 = ż6):
+    speed=None: speed_lo v_min + ε ≤ z3, speed_hi z3 ≤ (1−ρ)v_max − ε, accel |z4| ≤ (1−ρ)A, turn_rate
+    |z6| ≤ (1−ρ)ω, jerk |a1| ≤ (1−ρ)J, turn_accel |a2| ≤ (1−ρ)T, turn_coupled |z6 + a2/g| ≤ (1−ρ)ω,
+    accel_coupled_hi z4 + a1/g ≤ (1−ρ)acc_hi(z3 + ε), accel_coupled_lo (1−ρ)acc_lo(z3 − ε) ≤ z4 + a1/g.
+    speed=v: z3 = v, z4 = a1 = 0 (accel and jerk hold), z6 = vκ, a2 = v²·dκ/ds; the same rows otherwise.
+
+    Evaluated on the *base* field's enclosure (Ψ; ``enc.field`` may also be a ConstantSpeed, whose base is then
+    used and whose speed must equal ``speed``, or gives it when ``speed`` is None) from the derived quantity
+    ``flat_terms`` = [n², p2, d2, p3, d3] (mean-value ∩ natural form, cached on the enclosure), with n² also
+    intersected with Ψ1² + Ψ2². The inputs follow by outward-rounded interval division (design §2.1:
+    z3 = n, z4 = p2/n, z6 = d2/n², a1 = p3/n + d2²/n³, a2 = d3/n² − 2p2d2/n⁴, κ = d2/n³,
+    dκ/ds = (d3·n² − 3d2p2)/n⁶ ∩ (d3/n⁴ − 3d2p2/n⁶)). A ratio test |x/n^k| ≤ c by interval division is the
+    sign test |x| − c·n^k ≤ 0 on the same enclosures (|x|.hi/n^k.lo ≤ c), so no tightness is lost by dividing.
+
+    Verdict: INSIDE if every row is proved for the whole box (and n².lo > 0); OUTSIDE if one row is proved
+    violated for the whole box; UNDECIDED otherwise. A row that divides by n may prove OUTSIDE only where
+    n².lo > 0 (Ψ may vanish elsewhere, where the inputs are undefined); the speed rows need no division and
+    may (the speed is then below v_min + ε wherever Ψ is defined, and γ is undefined where Ψ = 0).
+    """
+
+    envelope: Envelope = Envelope()
+    speed: float | None = None    # [m/s]
+    reserve: float = 0.25         # [-]
+    error_radius: float = 0.0     # [m/s]
+
+    def __post_init__(self):
+        if not isinstance(self.envelope, Envelope):
+            raise ValueError(f"ActuatorEnvelope: parameter 'envelope' must be a followset.envelope.Envelope, "
+                             f"got {type(self.envelope).__name__}")
+        v = self.speed
+        if v is not None:
+            if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, float, np.integer, np.floating)) \
+                    or not (math.isfinite(float(v)) and float(v) > 0):
+                raise ValueError(f"ActuatorEnvelope: parameter 'speed' must be None or a finite number > 0 [m/s], "
+                                 f"got {v!r}")
+            object.__setattr__(self, "speed", float(v))
+        r = self.reserve
+        if isinstance(r, (bool, np.bool_)) or not isinstance(r, (int, float, np.integer, np.floating)) \
+                or not (0.0 <= float(r) < 1.0):
+            raise ValueError(f"ActuatorEnvelope: parameter 'reserve' must be a number in [0, 1), got {r!r}")
+        object.__setattr__(self, "reserve", float(r))
+        e = self.error_radius
+        if isinstance(e, (bool, np.bool_)) or not isinstance(e, (int, float, np.integer, np.floating)) \
+                or not (math.isfinite(float(e)) and float(e) >= 0):
+            raise ValueError(f"ActuatorEnvelope: parameter 'error_radius' must be a finite number >= 0 [m/s], "
+                             f"got {e!r}")
+        object.__setattr__(self, "error_radius", float(e))
+
+    # -- enclosures ---------------------------------------------------------------------------------------
+    def _base_and_speed(self, enc: BoxEnclosure):
+        field, v = enc.field, self.speed
+        if isinstance(field, ConstantSpeed):
+            if v is None:
+                v = field.speed
+            elif v != field.speed:
+                raise ValueError(f"ActuatorEnvelope: parameter 'speed' ({v} m/s) differs from the enclosure's "
+                                 f"ConstantSpeed field ({field.speed} m/s)")
+            field = field.base
+        return field, v
+
+    @staticmethod
+    def flat_terms(enc: BoxEnclosure, field) -> tuple[ia.Interval, ...]:
+        """[n², p2, d2, p3, d3] of ``field`` over the enclosure's boxes (cached on ``enc``)."""
+        cache = enc.__dict__.setdefault("_actuator_flat_terms", {})
+        out = cache.get(field)
+        if out is None:
+            ev = field.interval_centered if enc.centered else field.interval
+            n2, p2, d2, p3, d3 = ev("flat_terms", enc.y1, enc.y2)
+            P, Q = enc.psi if field is enc.field else ev("psi", enc.y1, enc.y2)
+            n2 = ia.intersect(ia.intersect(n2, ia.sqr(P) + ia.sqr(Q)),
+                              ia.Interval(np.zeros_like(n2.lo), np.full_like(n2.hi, np.inf)))
+            out = cache[field] = (n2, p2, d2, p3, d3)
+        return out
+
+    def quantities(self, enc: BoxEnclosure) -> dict[str, ia.Interval]:
+        """Enclosures over each box of z3, z4, z6, a1, a2, kappa, dkds (the steady backup; design §2.1) and
+        ``n2``; whole line where n² may vanish."""
+        field, v = self._base_and_speed(enc)
+        cache = enc.__dict__.setdefault("_actuator_quantities", {})
+        if (field, v) in cache:
+            return cache[(field, v)]
+        n2, p2, d2, p3, d3 = self.flat_terms(enc, field)
+        with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+            n = ia.sqrt(n2)
+            n3 = n2 * n
+            n4 = ia.sqr(n2)
+            n6 = ia.power(n2, 3)
+            kappa = d2 / n3
+            dkds = ia.intersect((d3 * n2 - 3.0 * (d2 * p2)) / n6, d3 / n4 - 3.0 * (d2 * p2) / n6)
+            if v is None:
+                q = {"z3": n, "z4": p2 / n, "z6": d2 / n2, "a1": p3 / n + ia.sqr(d2) / n3,
+                     "a2": d3 / n2 - 2.0 * (p2 * d2) / n4}
+            else:
+                zero = ia.Interval(np.zeros_like(n2.lo))
+                q = {"z3": ia.Interval(np.full_like(n2.lo, v)), "z4": zero, "z6": kappa * v, "a1": zero,
+                     "a2": dkds * (ia.Interval(v) * v)}
+        q.update(kappa=kappa, dkds=dkds, n2=n2)
+        cache[(field, v)] = q
+        return q
+
+    def rows(self, enc: BoxEnclosure) -> dict[str, tuple[ia.Interval, ia.Interval, bool]]:
+        """Each row as (lhs, rhs, divides): the row holds where lhs ≤ rhs; ``divides``: its enclosure divides
+        by n (meaningless where n² may vanish)."""
+        q = self.quantities(enc)
+        e, v = self.envelope, self._base_and_speed(enc)[1]
+        k = _const(1.0) - self.reserve                               # 1 − ρ
+        eps = self.error_radius
+        g = e.envelope_gain
+        N = q["n2"].shape
+        full = (lambda c: ia.Interval(np.broadcast_to(c.lo, N).copy(), np.broadcast_to(c.hi, N).copy()))
+        with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+            z3, z4, z6, a1, a2 = q["z3"], q["z4"], q["z6"], q["a1"], q["a2"]
+            acc_in = z4 + a1 / g
+            half_g = _const(g) * 0.5
+
+            def acc_hi(z):   # min(A, (g/2)(v_max − z)), increasing bound of the acc row (design §2.2)
+                return ia.minimum(_const(e.max_accel), half_g * (e.max_speed - z))
+
+            def acc_lo(z):
+                return ia.maximum(_const(-e.max_accel), half_g * (e.min_speed - z))
+
+            rows = {"speed_lo": (full(_const(e.min_speed) + eps), z3, False),
+                    "speed_hi": (z3, full(k * e.max_speed - eps), False),
+                    "turn_rate": (ia.absolute(z6), full(k * e.max_turn_rate), True),
+                    "turn_accel": (ia.absolute(a2), full(k * e.max_turn_accel), True),
+                    "turn_coupled": (ia.absolute(z6 + a2 / g), full(k * e.max_turn_rate), True),
+                    "accel_coupled_hi": (acc_in, k * acc_hi(z3 + eps), v is None),
+                    "accel_coupled_lo": (k * acc_lo(z3 - eps), acc_in, v is None)}
+            if v is None:
+                rows["accel"] = (ia.absolute(z4), full(k * e.max_accel), True)
+                rows["jerk"] = (ia.absolute(a1), full(k * e.max_jerk), True)
+        return rows
+
+    def row_verdicts(self, enc: BoxEnclosure) -> dict[str, np.ndarray]:
+        """Verdict of each row over each box (:class:`Verdict`, int8)."""
+        defined = self.quantities(enc)["n2"].lo > 0
+        out = {}
+        for name, (lhs, rhs, divides) in self.rows(enc).items():
+            ok = defined | (not divides)
+            v = np.full(lhs.shape, Verdict.UNDECIDED, dtype=np.int8)
+            v[(lhs.hi <= rhs.lo) & ok] = Verdict.INSIDE
+            v[(lhs.lo > rhs.hi) & ok] = Verdict.OUTSIDE
+            out[name] = v
+        return out
+
+    def verdict(self, enc: BoxEnclosure) -> np.ndarray:
+        rv = self.row_verdicts(enc)
+        out = combine(rv.values())
+        defined = self.quantities(enc)["n2"].lo > 0
+        return np.where((out == Verdict.INSIDE) & ~defined, Verdict.UNDECIDED, out).astype(np.int8)
+
+    def explain(self, enc: BoxEnclosure, i: int) -> list[dict]:
+        """The rows that are not proved on box ``i`` (an int index into the enclosure's batch), worst first:
+        dicts with ``row``, ``verdict`` (OUTSIDE / UNDECIDED), ``what`` (the row, :data:`ROW_INFO`),
+        ``unit``, ``lhs`` and ``rhs`` ([lo, hi] enclosures over the box) and ``box`` ([[y1 lo, hi], [y2 lo, hi]])."""
+        N = enc.y1.shape[0]
+        if isinstance(i, (bool, np.bool_)) or not isinstance(i, (int, np.integer)) or not (0 <= i < N):
+            raise ValueError(f"ActuatorEnvelope.explain: parameter 'i' must be an int in [0, {N}), got {i!r}")
+        rows, rv = self.rows(enc), self.row_verdicts(enc)
+        box = [[float(enc.y1.lo[i]), float(enc.y1.hi[i])], [float(enc.y2.lo[i]), float(enc.y2.hi[i])]]
+        out = []
+        for name, (lhs, rhs, _) in rows.items():
+            if rv[name][i] == Verdict.INSIDE:
+                continue
+            out.append({"row": name, "verdict": Verdict(int(rv[name][i])).name, "what": ROW_INFO[name][0],
+                        "unit": ROW_INFO[name][1], "lhs": [float(lhs.lo[i]), float(lhs.hi[i])],
+                        "rhs": [float(rhs.lo[i]), float(rhs.hi[i])], "box": box})
+        out.sort(key=lambda r: (r["verdict"] != "OUTSIDE", -(r["lhs"][1] - r["rhs"][0])))
+        return out
+
+    def describe(self, enc: BoxEnclosure, i: int) -> str:
+        """One line naming the worst unproved row of box ``i`` and its enclosure (refusal messages)."""
+        rows = self.explain(enc, i)
+        if not rows:
+            return (f"all rows proved on y in [[{enc.y1.lo[i]:.6g}, {enc.y1.hi[i]:.6g}], "
+                    f"[{enc.y2.lo[i]:.6g}, {enc.y2.hi[i]:.6g}]]")
+        r = rows[0]
+        return (f"row {r['row']} ({r['what']} <= 0) {r['verdict']} on y in {r['box']}: lhs in "
+                f"[{r['lhs'][0]:.4g}, {r['lhs'][1]:.4g}] vs rhs in [{r['rhs'][0]:.4g}, {r['rhs'][1]:.4g}] "
+                f"{r['unit']}" + (f" (v = {self.speed} m/s, reserve {self.reserve})" if self.speed else ""))
+
+    def to_dict(self) -> dict:
+        return {"type": "ActuatorEnvelope", "envelope": self.envelope.to_dict(), "speed": self.speed,
+                "reserve": float(self.reserve), "error_radius": float(self.error_radius)}
+
+
 def check_box(box, name: str) -> np.ndarray:
     """``box`` as a float array ((lo, hi), (lo, hi)), finite with lo < hi; else ValueError naming ``name``."""
     try:
@@ -412,11 +614,13 @@ def check_box(box, name: str) -> np.ndarray:
     return b
 
 
-_TYPES = {"HitchAngle": HitchAngle, "Obstacles": Obstacles, "Workspace": Workspace}
+_TYPES = {"HitchAngle": HitchAngle, "Obstacles": Obstacles, "Workspace": Workspace,
+          "ActuatorEnvelope": ActuatorEnvelope}
 
 
 #: keys of each type's dict (besides "type")
-_KEYS = {"HitchAngle": ("max_deg",), "Obstacles": ("polygons",), "Workspace": ("bounds",)}
+_KEYS = {"HitchAngle": ("max_deg",), "Obstacles": ("polygons",), "Workspace": ("bounds",),
+         "ActuatorEnvelope": ("envelope", "speed", "reserve", "error_radius")}
 
 
 def constraint_from_dict(d: Mapping[str, Any]) -> Constraint:
@@ -437,6 +641,22 @@ def constraint_from_dict(d: Mapping[str, Any]) -> Constraint:
     if kind == "HitchAngle":
         return HitchAngle(jsoncheck.number(d.get("max_deg", 70.0), f"{where}: max_deg", lo=0.0, hi=90.0,
                                            lo_open=True, hi_open=True, unit="deg"))
+    if kind == "ActuatorEnvelope":
+        env = d.get("envelope", {})
+        if not isinstance(env, Mapping):
+            raise ValueError(f"{where}: envelope: expected an object, got {jsoncheck.brief(env)}")
+        for k, v in env.items():
+            jsoncheck.number(v, f"{where}: envelope.{k}", lo=0.0, lo_open=True)
+        try:
+            envelope = Envelope.from_dict(env)
+        except ValueError as exc:
+            raise ValueError(f"{where}: {exc}") from None
+        speed = d.get("speed")
+        if speed is not None:
+            speed = jsoncheck.number(speed, f"{where}: speed", lo=0.0, lo_open=True, unit="m/s")
+        reserve = jsoncheck.number(d.get("reserve", 0.25), f"{where}: reserve", lo=0.0, hi=1.0, hi_open=True)
+        radius = jsoncheck.number(d.get("error_radius", 0.0), f"{where}: error_radius", lo=0.0, unit="m/s")
+        return ActuatorEnvelope(envelope, speed, reserve, radius)
     if kind == "Workspace":
         if "bounds" not in d:
             return Workspace()

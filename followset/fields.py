@@ -9,6 +9,11 @@ needs, then compile each for floats and for intervals (:mod:`followset.symbolic`
 * ``lie3`` = L³_Ψ y = J(L²_Ψ y)·Ψ(y)                 (third derivative, for input constraints)
 * ``jacobian`` JΨ and ``hessian`` ∂²Ψ_i/∂y_j∂y_k     (the tracking controller β)
 * ``curvature_terms``: det(Ψ, L²_Ψ y) and |Ψ|²        (streamline curvature κ = det/|Ψ|³)
+* ``flat_terms``: [|Ψ|², Ψ·L²Ψ, det(Ψ, L²Ψ), Ψ·L³Ψ, det(Ψ, L³Ψ)] (the steady flat inputs,
+  docs/design/shield_proof.md §2.1; :mod:`followset.envelope`, ``ActuatorEnvelope``)
+* ``d3psi``: ∂³Ψ_i/∂y_j∂y_k∂y_l                       (ZOH disturbance bound, design §3.3)
+
+:class:`ConstantSpeed` wraps any field as Ψ_v = v·Ψ/|Ψ| (same streamlines, trailer speed v).
 
 Parameters stay sympy symbols during the derivation and are passed as exact
 floats at evaluation time, so no float arithmetic happens inside sympy.
@@ -28,8 +33,8 @@ from . import interval as ia
 from .formula import MAX_DIGITS, FormulaError, parse_formula
 from .symbolic import SUPPORTED_FUNCTIONS, compile_float, compile_interval
 
-__all__ = ["VectorField", "VanDerPol", "Loiter", "SympyField", "Y1", "Y2", "field_from_dict", "param_symbols",
-           "LieSeries"]
+__all__ = ["VectorField", "VanDerPol", "Loiter", "SympyField", "ConstantSpeed", "Y1", "Y2", "field_from_dict",
+           "param_symbols", "LieSeries"]
 
 Y1, Y2 = sp.symbols("y1 y2", real=True)
 
@@ -122,6 +127,11 @@ class VectorField:
         """H[i, j, k] = ∂²Ψ_i/∂y_j∂y_k, shape (..., 2, 2, 2)."""
         out = self._eval_float("hessian", y)
         return out.reshape(out.shape[:-1] + (2, 2, 2))
+
+    def d3psi(self, y) -> np.ndarray:
+        """D[i, j, k, l] = ∂³Ψ_i/∂y_j∂y_k∂y_l, shape (..., 2, 2, 2, 2)."""
+        out = self._eval_float("d3psi", y)
+        return out.reshape(out.shape[:-1] + (2, 2, 2, 2))
 
     def curvature(self, y) -> np.ndarray:
         """Signed curvature κ = det(Ψ, L²_Ψ y)/|Ψ|³ of the streamline through y."""
@@ -278,7 +288,11 @@ class _Derivations:
         self._cache: dict[str, list[sp.Expr]] = {}
 
     def _matrix(self, name: str) -> sp.Matrix:
-        return sp.Matrix(self[name])
+        return sp.Matrix(self._inner(name))
+
+    def _inner(self, name: str) -> list[sp.Expr]:
+        """A quantity as the derivations build on it (:class:`_ConstantSpeedDerivations`: unsubstituted)."""
+        return self[name]
 
     def _build(self, name: str) -> list[sp.Expr]:
         psi, y = self._psi, self._y
@@ -288,12 +302,15 @@ class _Derivations:
             return list(psi.jacobian(y))
         if name == "hessian":
             return [sp.diff(psi[i], y[j], y[k]) for i in range(2) for j in range(2) for k in range(2)]
+        if name == "d3psi":  # third derivatives ∂³Ψ_i/∂y_j∂y_k∂y_l at i·8 + j·4 + k·2 + l (ZOH bound, error_set)
+            return [sp.diff(psi[i], y[j], y[k], y[l]) for i in range(2) for j in range(2) for k in range(2)
+                    for l in range(2)]
         if name == "lie2":   # L²_Ψ y = JΨ·Ψ
             return [_tidy(e) for e in psi.jacobian(y) * psi]
         if name == "lie3":   # L³_Ψ y = J(L²_Ψ y)·Ψ
             return [_tidy(e) for e in self._matrix("lie2").jacobian(y) * psi]
         if name == "curvature_terms":
-            l2 = self["lie2"]
+            l2 = self._inner("lie2")
             return [_tidy(psi[0] * l2[1] - psi[1] * l2[0]), _tidy(psi[0] ** 2 + psi[1] ** 2)]
         if name == "hitch_poly":
             # hitch bound without division: ℓ²·det² − tan²θ·|Ψ|⁶ ≤ 0  ⇔  |ℓκ| ≤ tan θ
@@ -302,8 +319,15 @@ class _Derivations:
             det = psi[0] * l2[1] - psi[1] * l2[0]
             n2 = psi[0] ** 2 + psi[1] ** 2
             return [_L2 * det**2 - _T2 * n2**3]
+        if name == "flat_terms":
+            # [n², p2, d2, p3, d3] of design §2.1 (n² = |Ψ|², p_k = Ψ·L^kΨ, d_k = det(Ψ, L^kΨ)): L²Ψ = JΨ·Ψ and
+            # L³Ψ = J(L²Ψ)·Ψ kept as unexpanded products (like hitch_poly: tighter interval forms, small trees)
+            l2 = psi.jacobian(y) * psi
+            l3 = l2.jacobian(y) * psi
+            return [psi[0] ** 2 + psi[1] ** 2, psi[0] * l2[0] + psi[1] * l2[1], psi[0] * l2[1] - psi[1] * l2[0],
+                    psi[0] * l3[0] + psi[1] * l3[1], psi[0] * l3[1] - psi[1] * l3[0]]
         if name.endswith("/grad"):
-            return [sp.diff(e, v) for e in self[name[:-5]] for v in (Y1, Y2)]
+            return [sp.diff(e, v) for e in self._inner(name[:-5]) for v in (Y1, Y2)]
         raise KeyError(f"unknown derived quantity {name!r}")
 
     def __getitem__(self, name: str) -> list[sp.Expr]:
@@ -321,11 +345,104 @@ class _Derivations:
         return True
 
 
+class _ConstantSpeedDerivations(_Derivations):
+    """Derivations of Ψ_v = v·Ψ/√(Ψ1² + Ψ2²) (:class:`ConstantSpeed`) by the chain rule on opaque Ψ
+    (``normalize=False``: of Ψ itself, for the quantities of :data:`_CHAIN_RULE_QUANTITIES`).
+
+    Differentiating v·Ψ/√(Ψ·Ψ) with Ψ written out makes sympy repeat and re-simplify the base's
+    expressions in every term (the hessian of a Loiter's Ψ_v: 11 s to derive, 108-160 s to compile its
+    gradient). Here Ψ1, Ψ2 are undefined sympy functions of (y1, y2) while deriving, so every quantity is a
+    short expression in Ψ's partial derivatives; :meth:`__getitem__` then replaces each ∂^kΨ_i/∂y... by the
+    base's own derivative (the same real function), which the compiler's CSE evaluates once.
+    """
+
+    def __init__(self, field: VectorField, normalize: bool = True):
+        base = field.base if normalize else field
+        psyms = dict(zip(field._param_names, param_symbols(field._param_names)))
+        prefix = "base_" if normalize else ""
+        e = base._symbolic({n: psyms[prefix + n] for n in base._param_names})
+        fs = (sp.Function("base_psi1"), sp.Function("base_psi2"))
+        A = [f(Y1, Y2) for f in fs]
+        self._base_exprs = {fs[0]: e[0], fs[1]: e[1]}
+        self._diffs: dict = {}
+        if normalize:
+            k = psyms["speed"] / sp.sqrt(A[0] ** 2 + A[1] ** 2)     # Ψ_v = v·Ψ/|Ψ|
+            self._psi = sp.Matrix([k * A[0], k * A[1]])
+        else:                                                      # Ψ itself, opaque (flat_terms)
+            self._psi = sp.Matrix(A)
+        self._y = sp.Matrix([Y1, Y2])
+        self._cache = {}
+        self._raw: dict[str, list[sp.Expr]] = {}
+
+    def _inner(self, name: str) -> list[sp.Expr]:
+        out = self._raw.get(name)
+        if out is None:
+            out = self._raw[name] = self._build(name)
+        return out
+
+    def _base_derivative(self, atom) -> sp.Expr:
+        """The base's expression for Ψ_i(y1, y2) or one of its partial derivatives (memoized)."""
+        out = self._diffs.get(atom)
+        if out is None:
+            if isinstance(atom, sp.Derivative):
+                fn, variables = atom.expr, atom.variables
+                out = sp.diff(self._base_exprs[type(fn)], *variables)
+            else:
+                out = self._base_exprs[type(atom)]
+            self._diffs[atom] = out
+        return out
+
+    def __getitem__(self, name: str) -> list[sp.Expr]:
+        out = self._cache.get(name)
+        if out is None:
+            raw = self._inner(name)
+            atoms = set().union(*(x.atoms(sp.Derivative) for x in raw)) if raw else set()
+            subs = {a: self._base_derivative(a) for a in atoms}
+            subs.update({f(Y1, Y2): ex for f, ex in self._base_exprs.items()})
+            # derivatives first (they contain Ψ_i(y1, y2) as their argument), then Ψ_i itself
+            out = self._cache[name] = [x.xreplace(subs) for x in raw]
+        return out
+
+    def compile(self, name: str, backend: str, symbols: tuple) -> Callable:
+        """The named quantity compiled in two stages (CSE of the substituted trees is slow: 93 s for a
+        Loiter's hessian/grad): stage 1 evaluates the base's partial derivatives the quantity uses, stage 2
+        the short chain-rule expression with those values as extra inputs. Same real function as
+        ``self[name]``; with intervals, stage 1 encloses each derivative and stage 2 is an interval extension
+        in them, so the composition encloses it too. ``symbols``: the arguments (y1, y2, *params, *extra)."""
+        raw = self._inner(name)
+        atoms = set().union(*(x.atoms(sp.Derivative) for x in raw)) if raw else set()
+        atoms = sorted(atoms, key=sp.default_sort_key) + [f(Y1, Y2) for f in self._base_exprs]
+        dsyms = tuple(sp.Symbol(f"_cs_d{k}", real=True) for k in range(len(atoms)))
+        table = dict(zip(atoms, dsyms))
+        comp = compile_float if backend == "float" else compile_interval
+        stage1 = comp([self._base_derivative(a) for a in atoms], symbols)
+        stage2 = comp([x.xreplace(table) for x in raw], tuple(symbols) + dsyms)
+
+        def fn(*args):
+            return stage2(*args, *stage1(*args))
+        return fn
+
+
+#: quantities compiled through :class:`_ConstantSpeedDerivations` (opaque Ψ, ``normalize=False``) for every
+#: field: their substituted trees are large for rational fields (Loiter's flat_terms: 10 s of CPU to compile)
+_CHAIN_RULE_QUANTITIES = {"flat_terms"}
+_OPAQUE: dict = {}
+
+
+def _opaque(field: VectorField) -> "_ConstantSpeedDerivations":
+    key = field._key
+    d = _OPAQUE.get(key)
+    if d is None:
+        d = _OPAQUE[key] = _ConstantSpeedDerivations(field, normalize=False)
+    return d
+
+
 def _derive(field: VectorField) -> _Derivations:
     key = field._key
     d = _DERIVED.get(key)
     if d is None:
-        d = _DERIVED[key] = _Derivations(field)
+        cls = _ConstantSpeedDerivations if isinstance(field, ConstantSpeed) else _Derivations
+        d = _DERIVED[key] = cls(field)
     return d
 
 
@@ -333,9 +450,15 @@ def _compiled(field: VectorField, name: str, backend: str) -> Callable:
     key = (field._key, name, backend)
     fn = _COMPILED.get(key)
     if fn is None:
-        exprs = _derive(field)[name]
-        comp = compile_float if backend == "float" else compile_interval
-        fn = comp(exprs, field.symbols + _EXTRA_ARGS.get(name, ()))
+        d = _derive(field)
+        symbols = field.symbols + _EXTRA_ARGS.get(name, ())
+        if isinstance(d, _ConstantSpeedDerivations):
+            fn = d.compile(name, backend, symbols)
+        elif name.split("/")[0] in _CHAIN_RULE_QUANTITIES:
+            fn = _opaque(field).compile(name, backend, symbols)
+        else:
+            comp = compile_float if backend == "float" else compile_interval
+            fn = comp(d[name], symbols)
         _COMPILED[key] = fn
     return fn
 
@@ -543,6 +666,124 @@ class SympyField(VectorField):
         return p["speed"] * e1, p["speed"] * e2
 
 
+@dataclasses.dataclass(frozen=True)
+class ConstantSpeed(VectorField):
+    """Ψ_v = v·Ψ/|Ψ|: the streamlines of ``base`` travelled at the constant trailer speed v (design §2.1).
+
+    ``base``: any field except a ConstantSpeed (nesting depth 1); ``speed`` v [m/s]: finite > 0.
+    Ψ_v has the same streamlines as Ψ, hence the same curvature κ, γ up to x5, follow set and viable
+    set; only the speed along them changes (|Ψ_v| = v wherever Ψ ≠ 0; undefined where Ψ = 0, where
+    every derived quantity divides by zero: the float backend then gives inf/NaN, the interval backend
+    the whole line). Its symbolic form wraps the base's expressions (parameters ``speed`` and
+    ``base_<name>`` for each base parameter), so every derived quantity (lie2, lie3, hessian, d3psi,
+    the tape) is derived from Ψ_v itself.
+    """
+
+    base: VectorField = None
+    speed: float = 1.0       # [m/s] trailer speed v along the streamlines
+
+    def __post_init__(self):
+        if not isinstance(self.base, VectorField):
+            raise ValueError(f"ConstantSpeed: parameter 'base' must be a VectorField, got {_short(self.base)}")
+        if isinstance(self.base, ConstantSpeed):
+            raise ValueError("ConstantSpeed: parameter 'base' must not be a ConstantSpeed (nesting depth 1), got "
+                             f"ConstantSpeed(speed={self.base.speed!r})")
+        _check_finite("ConstantSpeed", speed=self.speed)
+        if self.speed <= 0:
+            raise ValueError(f"ConstantSpeed: parameter 'speed' must be > 0 [m/s], got {self.speed!r}")
+        object.__setattr__(self, "speed", float(self.speed))
+        object.__setattr__(self, "_param_names",
+                           ("speed",) + tuple("base_" + n for n in self.base._param_names))
+
+    @property
+    def param_values(self) -> tuple[float, ...]:
+        """(v, *the base's parameter values), the order of ``_param_names``."""
+        return (float(self.speed),) + tuple(self.base.param_values)
+
+    _param_values = param_values
+
+    def _structure_key(self):
+        return self.base.structure_key
+
+    def _symbolic(self, p):
+        e1, e2 = self.base._symbolic({n: p["base_" + n] for n in self.base._param_names})
+        k = p["speed"] / sp.sqrt(e1**2 + e2**2)        # Ψ_v = v·Ψ/|Ψ|
+        return k * e1, k * e2
+
+    def to_dict(self) -> dict:
+        return {"type": "ConstantSpeed", "speed": float(self.speed), "base": self.base.to_dict()}
+
+    def without_speed(self) -> "VectorField":
+        """The same streamlines at 1 m/s."""
+        return dataclasses.replace(self, speed=1.0)
+
+    # -- limit cycle: the base's streamline, travelled at v ------------------------------------------------------
+    @property
+    def cycle_length(self) -> float:
+        """Length [m] of the base's limit cycle (Loiter: 2π·radius exactly; otherwise ∫|Ψ|dt over one base
+        period along its float RK4 cycle, Simpson's rule). Float, not proven:
+        it only sets horizons (viable set, cycle check), whose proofs do not depend on its accuracy.
+        Raises :class:`~followset.cycles.NoKnownCycleError` when the base has no known cycle."""
+        return _cycle_length(self.base)
+
+    @property
+    def period(self) -> float:
+        """Period [s] of the limit cycle travelled at v: :attr:`cycle_length` / v. Like a SympyField (which has
+        no ``period``), a ConstantSpeed of a base without a known cycle raises AttributeError here, so that
+        ``getattr(field, "period", default)`` takes the default."""
+        from .cycles import has_known_cycle
+        if not has_known_cycle(self.base):
+            raise AttributeError(f"ConstantSpeed: no period: the base field type {type(self.base).__name__} has "
+                                 f"no known limit cycle (known: Loiter, VanDerPol)")
+        return self.cycle_length / self.speed
+
+    def cycle_point(self) -> np.ndarray | None:
+        """The base's cycle point (same streamlines, so the same cycle), or None."""
+        return self.base.cycle_point()
+
+    def limit_cycle(self, n_periods: float = 1.0, dt: float | None = None) -> np.ndarray:
+        """Points (K, 2) of the cycle over ``n_periods`` periods of Ψ_v, every ``dt`` seconds (default
+        period/400): float RK4 of ẏ = Ψ_v from :meth:`cycle_point` (the cycle attracts, so the points stay
+        on it up to the RK4 error). K = ceil(n_periods·period/dt) + 1, dt raised so that K ≤ 100 001.
+        Raises NoKnownCycleError when the base has no known cycle."""
+        from .cycles import MAX_STEPS, NoKnownCycleError
+        from .model import rk4_step
+        for name, val in (("n_periods", n_periods), ("dt", dt)):
+            if val is None and name == "dt":
+                continue
+            if isinstance(val, (bool, np.bool_)) or not isinstance(val, (int, float, np.number)) \
+                    or not (math.isfinite(val) and val > 0):
+                raise ValueError(f"limit_cycle: parameter {name!r} must be a finite number > 0, got {_short(val)}")
+        y = self.cycle_point()
+        if y is None:
+            raise NoKnownCycleError(f"no known limit cycle for the base field type {type(self.base).__name__} "
+                                    f"of ConstantSpeed (known: Loiter, VanDerPol)")
+        T = n_periods * self.period
+        dt = self.period / 400.0 if dt is None else float(dt)
+        dt = max(dt, T / MAX_STEPS)
+        pts = [np.asarray(y, float)]
+        for _ in range(int(math.ceil(T / dt))):
+            pts.append(rk4_step(self, pts[-1], dt))
+        return np.array(pts)
+
+
+@functools.lru_cache(maxsize=32)
+def _cycle_length(base: VectorField, n: int = 800) -> float:
+    """[m] length of the base's limit cycle: 2π·radius for a Loiter; otherwise ∫_0^T |Ψ(y(t))| dt over one
+    base period T by Simpson's rule on ``n`` (even) RK4 steps of the cycle (float; the error is dominated by
+    the base period's own accuracy, e.g. 4e-4 relative for Van der Pol's series at mu = 1)."""
+    if isinstance(base, Loiter):
+        return 2 * math.pi * base.radius
+    T = float(base.period)
+    pts = base.limit_cycle(1.0, dt=T / n)[: n + 1]
+    sp_ = np.hypot(*base(pts).T)
+    if len(sp_) < n + 1:       # dt raised by the step budget: trapezoid on what there is
+        return float(np.sum(0.5 * (sp_[1:] + sp_[:-1])) * T / n)
+    w = np.ones(n + 1)
+    w[1:-1:2], w[2:-1:2] = 4.0, 2.0
+    return float(np.dot(w, sp_) * T / (3 * n))
+
+
 _FORMULA_SYMBOLS = {"y1": Y1, "y2": Y2}
 
 
@@ -575,11 +816,26 @@ def _formula(name: str, v) -> sp.Expr:
 _FIELD_TYPES = {"VanDerPol": VanDerPol, "Loiter": Loiter, "SympyField": SympyField}
 
 
-def field_from_dict(d: Mapping) -> VectorField:
-    """Inverse of :meth:`VectorField.to_dict`; errors name the bad key."""
+def field_from_dict(d: Mapping, _nested: bool = False) -> VectorField:
+    """Inverse of :meth:`VectorField.to_dict`; errors name the bad key.
+
+    ``{"type": "ConstantSpeed", "speed": v, "base": {...}}`` is read strictly: exactly these keys, ``base``
+    one of the other types (nesting depth 1: a ConstantSpeed inside a ConstantSpeed is refused).
+    """
     if not isinstance(d, Mapping) or "type" not in d:
         raise ValueError(f"field: expected a mapping with a 'type' key, got {_short(d)}")
     kind = d["type"]
+    if kind == "ConstantSpeed":
+        if _nested:
+            raise ValueError("field ConstantSpeed: parameter 'base' must not be a ConstantSpeed (nesting depth 1)")
+        unknown = set(d) - {"type", "speed", "base"}
+        if unknown:
+            raise ValueError(f"field ConstantSpeed: unknown parameter(s) {sorted(map(str, unknown))}; "
+                             f"known: ['base', 'speed']")
+        for k in ("speed", "base"):
+            if k not in d:
+                raise ValueError(f"field ConstantSpeed: missing parameter {k!r}")
+        return ConstantSpeed(field_from_dict(d["base"], _nested=True), d["speed"])
     cls = _FIELD_TYPES.get(kind) if isinstance(kind, str) else None
     if cls is None:
         raise ValueError(f"field: unknown type {_short(kind)}; known: {sorted(_FIELD_TYPES)}")

@@ -22,8 +22,17 @@ JSON schema (all lengths in metres, angles in degrees)::
                 "heading_deg": [lo, hi],      # trailer heading x4
                 "speed": 1.0},                # optional, initial tank speed x5 [m/s]
       "goals": [{"name": "g0", "center": [x, y], "radius": r}, ...],   # >= 1 circle
-      "field": {"type": "VanDerPol", "mu": 1.0, "scale": 0.1, "speed": 0.1}  # backup Ψ
+      "field": {"type": "VanDerPol", "mu": 1.0, "scale": 0.1, "speed": 0.1},  # backup Ψ (its streamlines)
+      "envelope": {"max_speed": 3.0, ...},    # optional: the agent's actuator envelope the backup must fit
+                                              # (followset.envelope.Envelope; defaults = trailer_env's ActionLimits)
+      "backup": {"speed": "auto",             # optional: how the backup drives (followset.envelope.Backup):
+                 "reserve": 0.25,             #   constant trailer speed v [m/s] or "auto", the share of each
+                 "error_radius": 0.1,         #   bound held back, the tracking-error radius [m/s] and the
+                 "control_period": 0.1}       #   control period [s] the tail is proved for
     }
+
+``envelope`` and ``backup`` are part of the map's content hash: a certificate
+proves the backup for exactly that envelope, speed and control period.
 
 Every error is a :class:`MapSpecError` (a ``ValueError``) naming the source and
 the offending field, e.g. ``map 'my.json': obstacles[2]: self-intersecting``.
@@ -65,6 +74,7 @@ import numpy as np
 from . import jsoncheck
 from .atomic import atomic_write_text
 from .constraints import HitchAngle, Obstacles, Workspace, convex_pieces, validate_polygon
+from .envelope import Backup, Envelope
 from .fields import VectorField, field_from_dict
 from .jsoncheck import MAX_COORD, MAX_POLYGON_VERTICES, MAX_POLYGONS, MAX_TOTAL_VERTICES, brief
 from .robot import TankTrailer
@@ -78,7 +88,7 @@ logger = logging.getLogger(__name__)
 SCHEMA = "followset.map/1"
 MAPS_DIR = Path(__file__).parent / "data" / "maps"
 _TOP_KEYS = {"schema", "name", "description", "workspace", "obstacles", "hitch_bound_deg", "robot",
-             "start", "goals", "field"}
+             "start", "goals", "field", "envelope", "backup"}
 _REQUIRED = ("name", "workspace", "obstacles", "start", "goals", "field")
 
 MAX_FILE_BYTES = 10 * 2**20     # [bytes] largest map file read
@@ -97,6 +107,12 @@ MAX_FORMULA_CHARS = 2000        # [-] SympyField expressions (parsed by followse
 
 class MapSpecError(ValueError):
     """A map file or dict is invalid; the message names the source and the field."""
+
+
+def _object(v, where: str) -> Mapping:
+    if not isinstance(v, Mapping):
+        raise ValueError(f"{where}: expected an object, got {type(v).__name__}: {brief(v)}")
+    return v
 
 
 def _box(v, field) -> tuple[tuple[float, float], tuple[float, float]]:
@@ -186,6 +202,8 @@ class MapSpec:
     robot: TankTrailer = TankTrailer()
     obstacle_names: tuple[str, ...] = ()
     description: str = ""
+    envelope: Envelope = Envelope()                               # the agent's actuator envelope (ActionLimits)
+    backup: Backup = Backup()                                     # backup speed, reserve, error radius, period
 
     # ---------------------------------------------------------------- derived
     @property
@@ -234,7 +252,7 @@ class MapSpec:
         d = {"schema": SCHEMA, "name": self.name, "workspace": [list(r) for r in self.workspace],
              "obstacles": obs, "hitch_bound_deg": self.hitch_bound_deg, "robot": self.robot.to_dict(),
              "start": self.start.to_dict(), "goals": [g.to_dict() for g in self.goals],
-             "field": self.field.to_dict()}
+             "field": self.field.to_dict(), "envelope": self.envelope.to_dict(), "backup": self.backup.to_dict()}
         if self.description:
             d["description"] = self.description
         return d
@@ -347,10 +365,12 @@ class MapSpec:
             msg = str(exc)
             raise ValueError(msg if msg.startswith("field") else f"field: {msg}") from None
 
+        envelope = Envelope.from_dict(_object(d.get("envelope", {}), "envelope"))
+        backup = Backup.from_dict(_object(d.get("backup", {}), "backup"))
         desc = jsoncheck.text(d.get("description", ""), "description", MAX_DESCRIPTION_CHARS)
         return cls(name=name, workspace=workspace, obstacles=tuple(polys), start=start,
                    goals=tuple(goals), field=field, hitch_bound_deg=hb, robot=robot,
-                   obstacle_names=tuple(names), description=desc)
+                   obstacle_names=tuple(names), description=desc, envelope=envelope, backup=backup)
 
 
 # ---------------------------------------------------------------- loading

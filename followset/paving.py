@@ -71,6 +71,9 @@ class Paving:
     robot: Any = None
     constraints: tuple = ()
     stats: dict = dataclasses.field(default_factory=dict)
+    #: tracking-error bound (e_max [m/s], ed_max [m/s²]) of a robust follow set
+    #: (:func:`followset.follow_set` ``error``); None: on the follow manifold
+    error: tuple | None = None
 
     # ------------------------------------------------------------- summary
     @property
@@ -92,6 +95,7 @@ class Paving:
     def summary(self) -> dict:
         return {
             "eps": self.eps,
+            **({"error": list(self.error)} if self.error is not None else {}),
             "boxes": {"inside": len(self.inside), "undecided": len(self.undecided),
                       "outside": len(self.outside)},
             "area": {"inside": self.inside_area, "undecided": self.undecided_area,
@@ -159,6 +163,8 @@ class Paving:
             "constraints": [c.to_dict() for c in self.constraints],
             "stats": self.stats,
             "arrays_sha256": arrays_digest(self._arrays()),
+            # only when set: a nominal paving's manifest (and hash) is as before the key existed
+            **({"error": list(self.error)} if self.error is not None else {}),
         }
 
     def _arrays(self) -> dict[str, np.ndarray]:
@@ -184,6 +190,7 @@ class Paving:
     @classmethod
     def load(cls, path) -> "Paving":
         from .constraints import constraint_from_dict
+        from .enclosure import check_error
         from .fields import field_from_dict
         from .robot import TankTrailer
         path = Path(path)
@@ -213,7 +220,7 @@ class Paving:
                    field=field_from_dict(man["field"]) if man.get("field") else None,
                    robot=TankTrailer.from_dict(man["robot"]) if man.get("robot") else None,
                    constraints=tuple(constraint_from_dict(c) for c in man.get("constraints", [])),
-                   stats=man.get("stats", {}))
+                   stats=man.get("stats", {}), error=check_error(man.get("error"), f"{path}: manifest"))
 
     # ------------------------------------------------------------- figure
     def plot(self, ax=None, show_outside: bool = True, obstacles: bool = True, title: str | None = None,

@@ -6,6 +6,14 @@ and OUTSIDE boxes, keeps UNDECIDED boxes of width ≤ eps, and bisects the rest
 along their widest side. The follow set 𝕐 = γ⁻¹(𝕏) satisfies
 
     ∪ INSIDE  ⊂  𝕐  ⊂  ∪ INSIDE ∪ UNDECIDED.
+
+**Robust follow set** (``error=(e_max, ed_max)``, design S4 §3.4, assumption A6):
+𝕐_E = {y : Φ(y, Ψ + e, JΨ·(Ψ + e) + ė) meets every constraint for all e ∈ [−e_max, e_max]²,
+ė ∈ [−ed_max, ed_max]²}. A box is INSIDE when it is INSIDE both nominally (e = ė = 0)
+and over the whole error box (:class:`~followset.enclosure.BoxEnclosure` with ``error``);
+OUTSIDE when it is OUTSIDE nominally or over the whole error box (either way every y of it
+has an admissible error, e = 0 or any, that violates a constraint). So 𝕐_E ⊂ 𝕐 and the
+verdicts with an error are never better than without, box by box.
 """
 
 from __future__ import annotations
@@ -19,7 +27,7 @@ import numpy as np
 from . import interval as ia
 from .budget import box_limit, check_time, exceeded_boxes
 from .constraints import Constraint, Verdict, check_box, combine
-from .enclosure import enclose
+from .enclosure import check_error, enclose
 from .fields import VectorField
 from .paving import Paving
 from .robot import TankTrailer
@@ -38,19 +46,36 @@ MIN_REL_EPS = 2.0 ** -40
 CLASSIFY_CHUNK = 1 << 18
 
 
+def _verdicts(enc, constraints, n: int) -> np.ndarray:
+    v = combine(c.verdict(enc) for c in constraints)
+    if v is None:
+        v = np.full(n, Verdict.INSIDE, dtype=np.int8)
+    # γ is undefined where Ψ = 0 (with an error: where ẏ may vanish): such a box is never
+    # INSIDE (HitchAngle already requires it; this covers constraint sets without it)
+    return np.where((v == Verdict.INSIDE) & ~enc.defined, Verdict.UNDECIDED, v).astype(np.int8)
+
+
 def classify_boxes(field: VectorField, robot: TankTrailer, constraints: Sequence[Constraint],
-                   boxes: np.ndarray) -> np.ndarray:
-    """Verdict (int8, :class:`Verdict`) for each box of ``boxes`` (N, 2, 2)."""
+                   boxes: np.ndarray, error=None) -> np.ndarray:
+    """Verdict (int8, :class:`Verdict`) for each box of ``boxes`` (N, 2, 2).
+
+    ``error``: None, or (e_max [m/s], ed_max [m/s²]) >= 0 for the robust follow set
+    (module docstring): the nominal verdict, then, on the boxes it does not prove
+    OUTSIDE, the minimum with the verdict over the error box. ValueError naming
+    'error' for a bad value.
+    """
+    err = check_error(error, "classify_boxes")
     boxes = np.asarray(boxes, dtype=float)
     y1 = ia.Interval(boxes[:, 0, 0], boxes[:, 0, 1])
     y2 = ia.Interval(boxes[:, 1, 0], boxes[:, 1, 1])
-    enc = enclose(field, robot, y1, y2)
-    v = combine(c.verdict(enc) for c in constraints)
-    if v is None:
-        v = np.full(len(boxes), Verdict.INSIDE, dtype=np.int8)
-    # γ is undefined where Ψ = 0: such a box is never INSIDE (HitchAngle already
-    # requires it; this covers constraint sets without it)
-    return np.where((v == Verdict.INSIDE) & ~enc.defined, Verdict.UNDECIDED, v).astype(np.int8)
+    v = _verdicts(enclose(field, robot, y1, y2), constraints, len(boxes))
+    if err is None:
+        return v
+    rows = np.nonzero(v != Verdict.OUTSIDE)[0]
+    if rows.size:
+        enc = enclose(field, robot, y1[rows], y2[rows], error=err)
+        v[rows] = np.minimum(v[rows], _verdicts(enc, constraints, rows.size))
+    return v
 
 
 def _validate(constraints, box, eps, robot, field):
@@ -81,7 +106,8 @@ def _validate(constraints, box, eps, robot, field):
 
 def follow_set(field: VectorField, robot: TankTrailer | None = None,
                constraints: Sequence[Constraint] = (), box=((-30.0, 30.0), (-30.0, 30.0)),
-               eps: float = 0.05, progress: bool | None = None, max_boxes: int = 20_000_000) -> Paving:
+               eps: float = 0.05, progress: bool | None = None, max_boxes: int = 20_000_000,
+               error=None) -> Paving:
     """Inner/outer paving of the follow set of ``field`` under ``constraints``.
 
     Parameters
@@ -103,6 +129,11 @@ def follow_set(field: VectorField, robot: TankTrailer | None = None,
         Safety valve on the total number of boxes evaluated (None: only the
         :func:`followset.budget.work_budget` in force, if any; otherwise the
         tighter of the two applies).
+    error : None or (e_max, ed_max)
+        Tracking-error bound, e_max [m/s] on |e| = |ẏ − Ψ|, ed_max [m/s²] on
+        |ė| = |ÿ − JΨ·ẏ| (each boxed per axis), both finite and >= 0: the robust
+        follow set (module docstring). None: on the follow manifold. Recorded in the
+        paving (``Paving.error``, manifest key ``error`` when not None).
 
     Raises
     ------
@@ -115,6 +146,7 @@ def follow_set(field: VectorField, robot: TankTrailer | None = None,
     """
     robot = TankTrailer() if robot is None else robot
     constraints, b, eps = _validate(constraints, box, eps, robot, field)
+    error = check_error(error, "follow_set")
     limit, source = box_limit(max_boxes, "follow_set")
     t0 = time.perf_counter()
     sides = b[:, 1] - b[:, 0]
@@ -158,7 +190,7 @@ def follow_set(field: VectorField, robot: TankTrailer | None = None,
                 raise exceeded_boxes("follow_set", limit, source, so_far(),
                                      hint=f"raise eps (now {eps:g}) or the box budget")
             evaluated += len(frontier)
-            v = _classify_sliced(field, robot, constraints, frontier, so_far)
+            v = _classify_sliced(field, robot, constraints, frontier, so_far, error)
             widths = frontier[:, :, 1] - frontier[:, :, 0]
             small = widths.max(axis=1) <= eps
             done_area = 0.0
@@ -183,25 +215,25 @@ def follow_set(field: VectorField, robot: TankTrailer | None = None,
     paving = Paving(box=b, eps=eps, inside=cat[Verdict.INSIDE], undecided=cat[Verdict.UNDECIDED],
                     outside=cat[Verdict.OUTSIDE], field=field, robot=robot,
                     constraints=tuple(constraints),
-                    stats={"boxes_evaluated": evaluated, "levels": levels, "seconds": seconds})
+                    stats={"boxes_evaluated": evaluated, "levels": levels, "seconds": seconds}, error=error)
     log.info("follow_set: %d INSIDE, %d UNDECIDED, %d OUTSIDE boxes in %.3f s (%d evaluated)",
              len(paving.inside), len(paving.undecided), len(paving.outside), seconds, evaluated)
     return paving
 
 
-def _classify_sliced(field, robot, constraints, frontier: np.ndarray, so_far) -> np.ndarray:
+def _classify_sliced(field, robot, constraints, frontier: np.ndarray, so_far, error=None) -> np.ndarray:
     """:func:`classify_boxes` over a frontier, in slices of CLASSIFY_CHUNK boxes when it is large.
 
     Verdicts are per box, so slicing changes nothing but peak memory; the time
     budget is checked between slices, so a huge level cannot overrun it by much.
     """
     if len(frontier) <= CLASSIFY_CHUNK:
-        return classify_boxes(field, robot, constraints, frontier)
+        return classify_boxes(field, robot, constraints, frontier, error)
     parts = []
     for start in range(0, len(frontier), CLASSIFY_CHUNK):
         if start:
             check_time("follow_set", f"{so_far()} ({start} of this level's boxes classified)")
-        parts.append(classify_boxes(field, robot, constraints, frontier[start:start + CLASSIFY_CHUNK]))
+        parts.append(classify_boxes(field, robot, constraints, frontier[start:start + CLASSIFY_CHUNK], error))
     return np.concatenate(parts)
 
 

@@ -26,6 +26,11 @@ Method (Nedialkov-Jackson-Corliss interval Taylor series, Lohner's QR variant):
   [y_j] + Σ h^k f^[k]([y_j]) + h^{K+1} f^[K+1](B).
 * Within a step the flow is refined on sub-intervals [s, s'] ⊂ [0, h] by the
   Taylor polynomial with interval time, intersected with the a-priori enclosure.
+* Bounded disturbances (:meth:`QRLohner.step` with ``absolute``/``relative``, :meth:`QRLohner.disturb`):
+  every solution of ẏ = Ψ(y) + u(t), |u|₂ ≤ a + η·|Ψ(y)|₂, stays within δ of the undisturbed
+  solution from the same start over a step (Grönwall with the one-sided Lipschitz constant
+  μ₂(JΨ) over proven regions, :func:`gronwall_deviation`); δ is added to the Lohner set (r and box),
+  so later steps propagate it through S·A like any other width.
 
 The step's interval arithmetic is compiled (numba) once, looping over the boxes
 of a batch, with directed rounding from :mod:`followset.interval.rounding` only
@@ -72,7 +77,8 @@ __all__ = ["TaylorIntegrator", "Tube", "TubeBlowUp", "TrajectoryStatus", "Trajec
            "validate_trajectory", "integrate_tube", "MAX_COORD", "MAX_TUBE_WIDTH", "MAX_STEPS",
            "TaylorCoefficients", "SymbolicCoefficients", "ScalarSymbolicCoefficients", "TaylorADCoefficients",
            "taylor_coefficients", "rational_ad", "COEFFICIENT_METHODS",
-           "LohnerState", "LohnerStep", "QRLohner", "time_powers", "sub_intervals"]
+           "LohnerState", "LohnerStep", "QRLohner", "time_powers", "sub_intervals",
+           "exp_upper", "lognorm_upper", "gronwall_deviation"]
 
 #: a tube box wider than this [m] has blown up: it proves nothing and its arithmetic is near overflow
 MAX_TUBE_WIDTH = 1e12
@@ -728,14 +734,32 @@ class LohnerStep:
     coefficients: np.ndarray      # f^[k]([y_t]) (N, K+1, 2, 2)
     remainder: np.ndarray         # f^[K+1](B) (N, 2, 2)
     order: int
+    #: disturbed steps only (:meth:`QRLohner.step` with a disturbance; None otherwise): δ (N,) [m], the
+    #: proven bound on |y(s) − x(s)|₂ over the step between a solution y of the inclusion and the
+    #: solution x of ẏ = Ψ from the same start (:func:`gronwall_deviation`)
+    deviation: np.ndarray | None = None
+    #: disturbed steps only: the verified a-priori box B0 and enclosure c0 ⊂ B0 of the undisturbed
+    #: flow ẏ = Ψ from the start box (``apriori`` and ``enclosure`` then hold the disturbed solutions)
+    apriori_flow: np.ndarray | None = None
+    enclosure_flow: np.ndarray | None = None
 
     def sub_boxes(self, n_sub: int) -> np.ndarray:
         """(N, n_sub, 2, 2) boxes: the s-th holds y(t') for all t' in the s-th of n_sub equal parts of
-        the step (:func:`sub_intervals`), each ∩ :attr:`enclosure`."""
+        the step (:func:`sub_intervals`), each ∩ :attr:`enclosure`.
+
+        Disturbed steps: the undisturbed sub-boxes (∩ c0) grown by δ on every side (a disc of radius δ
+        lies in the box of half-width δ; δ bounds the deviation over the whole step), ∩ ``apriori``."""
         K = self.order
         sp_ = np.stack([time_powers(lo, hi, K) for lo, hi in sub_intervals(self.h, n_sub)])
         out = np.empty((len(self.start), n_sub, 2, 2))
-        _sub_boxes(self.start.box, self.coefficients, sp_, K, self.remainder, self.enclosure, out)
+        hull = self.enclosure if self.deviation is None else self.enclosure_flow
+        _sub_boxes(self.start.box, self.coefficients, sp_, K, self.remainder, hull, out)
+        if self.deviation is None:
+            return out
+        d = self.deviation[:, None, None]
+        with np.errstate(invalid="ignore"):
+            out[..., 0] = np.maximum(down(out[..., 0] - d), self.apriori[:, None, :, 0])
+            out[..., 1] = np.minimum(up(out[..., 1] + d), self.apriori[:, None, :, 1])
         return out
 
 
@@ -751,6 +775,9 @@ class QRLohner:
     half the widest one (the viable sets' rule, which the certified V counts depend on).
     """
 
+    #: pieces of a step for the deviation bound of :meth:`disturb`
+    DEVIATION_PIECES: typing.ClassVar[int] = 4
+
     def __init__(self, coefficients: TaylorCoefficients, apriori_iterations: int = 4, tight: bool = False):
         if isinstance(apriori_iterations, bool) or not isinstance(apriori_iterations, int) or apriori_iterations < 1:
             raise ValueError(f"QRLohner: parameter 'apriori_iterations' must be an int >= 1, "
@@ -759,6 +786,8 @@ class QRLohner:
         self.order = coefficients.order
         self.apriori_iterations = apriori_iterations
         self.tight = bool(tight)
+        #: Ψ = f^[1] and JΨ for :meth:`disturb` (None: ``coefficients``; an order-1 evaluator is cheaper)
+        self.first: TaylorCoefficients | None = None
 
     def series(self, state: LohnerState):
         """f^[k] and ∂f^[k]/∂y over the sets' boxes: (C, J) of :meth:`TaylorCoefficients.series`
@@ -794,11 +823,105 @@ class QRLohner:
         # a verified box's B did not change after its check: t is f^[K+1](B) there
         return B, c, t, verified
 
-    def step(self, state: LohnerState, h: float, active: np.ndarray | None = None) -> LohnerStep:
+    def step(self, state: LohnerState, h: float, active: np.ndarray | None = None,
+             absolute: float = 0.0, relative: float = 0.0) -> LohnerStep:
         """Advance every set by h (one Taylor step; see the module docstring): :meth:`series`,
-        :meth:`apriori`, :meth:`advance`."""
+        :meth:`apriori`, :meth:`advance`.
+
+        ``absolute`` a ≥ 0 [m/s] and ``relative`` η ≥ 0 [-] (finite): enclose instead every solution of
+        the differential inclusion ẏ = Ψ(y) + u(t), u measurable, |u(t)|₂ ≤ a + η·|Ψ(y(t))|₂
+        (:meth:`disturb`). Both 0 (the default): exactly the undisturbed step.
+        """
         C, J = self.series(state)
-        return self.advance(state, h, C, J, self.apriori(C, state.box, h, active))
+        st = self.advance(state, h, C, J, self.apriori(C, state.box, h, active))
+        if absolute == 0.0 and relative == 0.0:
+            return st
+        return self.disturb(st, absolute, relative)
+
+    def disturb(self, st: LohnerStep, absolute: float, relative: float) -> LohnerStep:
+        """The undisturbed step ``st`` widened to every solution of ẏ = Ψ(y) + u, |u|₂ ≤ a + η·|Ψ(y)|₂.
+
+        Domain: a = ``absolute`` [m/s] and η = ``relative`` [-] finite ≥ 0; ``st`` an undisturbed step
+        of this integrator (h = ``st.h`` > 0).
+
+        Let x be the solution of ẏ = Ψ(y) from a start y0 in the start set and y a solution of the
+        inclusion (u measurable) from the same y0. Split [0, h] into P = :attr:`DEVIATION_PIECES`
+        sub-intervals I_i of length ≤ h_i (:func:`sub_intervals`) with the undisturbed tube boxes
+        X_i ∋ x(s), s ∈ I_i (:meth:`LohnerStep.sub_boxes`), and take ρ > 0. With regions
+        R_i = X_i + [−ρ, ρ]² (rounded outward), :func:`gronwall_deviation` computes
+
+            δ_0 = 0,  δ_{i+1} ≥ δ_i·e^{μ_i⁺h_i} + ε_i·h_i·(1 + (μ_i⁺h_i/2)·e^{μ_i⁺h_i}),
+
+        ε_i ≥ a + η·sup_{R_i}|Ψ|₂, μ_i⁺ = max(0, sup_{R_i} μ₂(JΨ)) (μ₂ = the logarithmic 2-norm).
+        **If δ_P < ρ**, then for all s ∈ [0, h]:  |y(s) − x(s)|₂ ≤ δ_P  (G).
+        Proof: while |y − x| < ρ, y(s) and the whole segment [x(s), y(s)] lie in the convex R_i, so
+        (y − x)·(Ψ(y) − Ψ(x)) ≤ μ_i·|y − x|² (one-sided Lipschitz: μ₂ bounds the log-norm of the mean
+        of JΨ on the segment) and |u| ≤ ε_i; so r = |y − x| satisfies r' ≤ μ_i r + ε_i on I_i and,
+        by Grönwall, r(s) ≤ r(s_i)·e^{μ_i(s − s_i)} + ε_i·(e^{μ_i(s − s_i)} − 1)/μ_i ≤ δ_{i+1}
+        ((e^x − 1)/x = Σ x^k/(k+1)! ≤ 1 + (x/2)e^x termwise as (k+1)! ≥ 2(k−1)!; for μ ≤ 0 the
+        bound with μ⁺ = 0 holds). δ_i increases with i, so r ≤ δ_P < ρ on [0, h]: at a first time
+        with r = ρ this would fail. ∎ ρ starts at 1.5·δ_P(ρ = 0) + 1e-12 m and becomes 1.5·δ_P + 1e-12 m
+        after a failed try (:attr:`apriori_iterations` tries); where (G) is not proved ``verified`` is False.
+
+        Then y(h) ∈ x(h) + disc(δ_P): the Lohner set grows as r' ← r' + [−δ_r, δ_r]² with
+        δ_r = δ_P/ρ_Q ≥ δ_P/|column of Q| (the float basis Q = ρ_Q·rotation: disc(δ) ⊂ Q·[−δ_r, δ_r]²),
+        and its box by [−δ_P, δ_P]²; both enter the next steps' S·A, so a contracting direction
+        contracts the disturbance as well. ``apriori`` becomes B0 + [−δ_P, δ_P]² (holds y(s)),
+        ``enclosure`` (c0 + [−δ_P, δ_P]²) ∩ that, :meth:`LohnerStep.sub_boxes` grows by δ_P; the
+        undisturbed B0, c0 stay as ``apriori_flow``, ``enclosure_flow``; ``deviation`` = δ_P.
+        Ψ and JΨ over R_i come from :attr:`first` (default: the step's coefficients).
+        """
+        for name, v in (("absolute", absolute), ("relative", relative)):
+            if isinstance(v, bool) or not isinstance(v, (int, float, np.floating)) or not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"QRLohner.disturb: parameter {name!r} must be a finite number >= 0, got {v!r}")
+        if st.deviation is not None:
+            raise ValueError("QRLohner.disturb: parameter 'st' must be an undisturbed step (it has a deviation)")
+        first = self.coefficients if self.first is None else self.first
+        B0, c0 = st.apriori, st.enclosure
+        n = len(B0)
+        P = self.DEVIATION_PIECES
+        X = st.sub_boxes(P)                                   # (n, P, 2, 2) ∋ x(s) on each piece
+        verified = np.zeros(n, dtype=bool)
+        delta = np.zeros(n)
+        with np.errstate(all="ignore"):
+            d0 = gronwall_deviation(first, X, st.h, absolute, relative)
+            rho = up(1.5 * d0 + 1e-12)
+            todo = st.verified & np.isfinite(rho)
+            for _ in range(self.apriori_iterations):
+                if not todo.any():
+                    break
+                idx = np.nonzero(todo)[0]
+                R = np.empty((len(idx), P, 2, 2))
+                R[..., 0] = down(X[idx, :, :, 0] - rho[idx, None, None])
+                R[..., 1] = up(X[idx, :, :, 1] + rho[idx, None, None])
+                di = gronwall_deviation(first, R, st.h, absolute, relative)
+                good = np.isfinite(di) & np.isfinite(R).all(axis=(1, 2, 3)) & (di < rho[idx])
+                gi = idx[good]
+                delta[gi], verified[gi] = di[good], True
+                todo[gi] = False
+                rho[idx[~good]] = up(1.5 * di[~good] + 1e-12)
+                todo &= np.isfinite(rho)
+            dd = delta[:, None]
+            new = st.state
+            q = new.basis
+            col = ia.sqrt(ia.sqr(ia.Interval(q[:, 0, 0])) + ia.sqr(ia.Interval(q[:, 1, 0]))).lo  # ≤ |Q e1| = |Q e2|
+            dr = np.where(col > 0, (ia.Interval(delta) / ia.Interval(np.where(col > 0, col, 1.0))).hi, np.inf)
+            r = np.empty_like(new.r)
+            r[:, :, 0] = down(new.r[:, :, 0] - dr[:, None])
+            r[:, :, 1] = up(new.r[:, :, 1] + dr[:, None])
+            box = np.empty_like(new.box)
+            box[:, :, 0] = down(new.box[:, :, 0] - dd)
+            box[:, :, 1] = up(new.box[:, :, 1] + dd)
+            B = np.empty_like(B0)
+            B[:, :, 0] = down(B0[:, :, 0] - dd)
+            B[:, :, 1] = up(B0[:, :, 1] + dd)
+            enc = np.empty_like(c0)
+            enc[:, :, 0] = np.maximum(down(c0[:, :, 0] - dd), B[:, :, 0])
+            enc[:, :, 1] = np.minimum(up(c0[:, :, 1] + dd), B[:, :, 1])
+            finite = st.finite & np.isfinite(r).all(axis=(1, 2)) & np.isfinite(box).all(axis=(1, 2))
+        state = LohnerState(box, new.center, new.basis, r)
+        return dataclasses.replace(st, state=state, verified=st.verified & verified, apriori=B, enclosure=enc,
+                                   finite=finite, deviation=delta, apriori_flow=B0, enclosure_flow=c0)
 
     def advance(self, state: LohnerState, h: float, C: np.ndarray, J: np.ndarray, apriori) -> LohnerStep:
         """The Lohner step over [t, t + h] from the series (C, J) at the boxes and :meth:`apriori`'s result."""
@@ -811,6 +934,78 @@ class QRLohner:
         _lohner_update(state.box, state.center, state.basis, state.r, C, J, Cm, rem, time_powers(h, h, K), K,
                        new.box, new.center, new.basis, new.r, finite)
         return LohnerStep(h, state, new, verified, B, c, finite, C, rem, K)
+
+
+# =============================================================== bounded disturbances
+def exp_upper(x: np.ndarray) -> np.ndarray:
+    """Rigorous upper bounds of e^x for float arrays x ≥ 0 (inf where x is inf, NaN or > 709).
+
+    e^x = (e^y)^{2^m} with y = x·2^−m ≤ 1/2 (enclosed), e^y ≤ Σ_{k≤12} y^k/k! + 2·y^13/13! (Lagrange
+    remainder, e^{θy} ≤ e^{1/2} < 2), then m interval squarings: every operation outward rounded
+    (:mod:`followset.interval`), no libm exp.
+    """
+    x = np.asarray(x, dtype=float)
+    bad = ~np.isfinite(x) | (x > 709.0) | (x < 0)
+    xs = np.where(bad, 0.0, x)
+    with np.errstate(divide="ignore"):
+        ms = np.where(xs <= 0.5, 0, np.ceil(np.log2(np.maximum(xs, 0.5) / 0.5)) + 1).astype(int)
+    out = np.empty_like(xs)
+    for m in np.unique(ms):                          # one reduction per 2^m (few distinct values)
+        sel = ms == m
+        y = ia.Interval(xs[sel]) * ia.Interval(2.0 ** -int(m))
+        term = ia.Interval(np.ones_like(y.lo))
+        total = ia.Interval(np.ones_like(y.lo))
+        for k in range(1, 13):
+            term = term * y / float(k)
+            total = total + term
+        total = total + term * y * (2.0 / 13.0)      # 2·y^13/13!: term = y^12/12!
+        for _ in range(int(m)):
+            total = ia.sqr(total)
+        out[sel] = total.hi
+    return np.where(bad, np.inf, out).reshape(x.shape)
+
+
+def lognorm_upper(J: np.ndarray) -> np.ndarray:
+    """Upper bounds of the logarithmic norm μ₂(A) = λ_max((A + Aᵀ)/2) over interval 2×2 matrices.
+
+    ``J`` (N, 4, 2): entries A = [[a, b], [c, d]] as intervals at e = 2i + j (the layout of
+    :meth:`TaylorCoefficients.series`'s Jacobians). Closed form for 2×2:
+    μ₂ = (a + d)/2 + sqrt(((a − d)/2)² + ((b + c)/2)²), evaluated in intervals (hi; NaN → inf).
+    """
+    a, b, c, d = (ia.Interval(J[:, e, 0], J[:, e, 1]) for e in range(4))
+    s = (a + d) * 0.5
+    r = ia.sqrt(ia.sqr((a - d) * 0.5) + ia.sqr((b + c) * 0.5))
+    mu = (s + r).hi
+    return np.where(np.isnan(mu), np.inf, mu)
+
+
+def gronwall_deviation(coefficients: TaylorCoefficients, regions: np.ndarray, h: float, absolute: float = 0.0,
+                       relative: float = 0.0) -> np.ndarray:
+    """δ_P (N,) [m]: the deviation recursion of :meth:`QRLohner.disturb`, rigorously rounded up.
+
+    ``regions`` (N, P, 2, 2): box R_i for the i-th of P equal pieces of [0, h] (:func:`sub_intervals`);
+    h > 0 [s]; a = ``absolute`` [m/s], η = ``relative`` [-] finite ≥ 0. Per piece (length h_i rounded up):
+    ε_i ≥ a + η·sup_{R_i}|Ψ|₂ (Ψ = f^[1] of ``coefficients`` over R_i), μ_i⁺ = max(0, :func:`lognorm_upper`
+    of ∂f^[1]/∂y over R_i), g_i = e^{μ_i⁺h_i} (:func:`exp_upper`), and
+    δ_{i+1} = δ_i·g_i + ε_i·h_i·(1 + (μ_i⁺h_i/2)·g_i), δ_0 = 0. inf where anything is not finite.
+    """
+    N, P = regions.shape[:2]
+    flat = regions.reshape(N * P, 2, 2)
+    C, J = coefficients.series(np.ascontiguousarray(flat[:, :, 0]), np.ascontiguousarray(flat[:, :, 1]),
+                               jacobian=True)
+    p1 = ia.Interval(C[:, 1, 0, 0], C[:, 1, 0, 1])
+    p2 = ia.Interval(C[:, 1, 1, 0], C[:, 1, 1, 1])
+    speed = ia.sqrt(ia.sqr(ia.Interval(p1.mag)) + ia.sqr(ia.Interval(p2.mag))).hi      # ≥ sup_R |Ψ|₂
+    eps = (ia.Interval(absolute) + ia.Interval(relative) * ia.Interval(speed)).hi.reshape(N, P)
+    mu = np.maximum(lognorm_upper(J[:, 1]), 0.0).reshape(N, P)
+    delta = ia.Interval(np.zeros(N))
+    for i, (lo, hi) in enumerate(sub_intervals(float(h), P)):
+        hi_i = float((ia.Interval(hi) - ia.Interval(lo)).hi)
+        x = (ia.Interval(mu[:, i]) * hi_i).hi
+        g = ia.Interval(exp_upper(x))
+        delta = delta * g + ia.Interval(eps[:, i]) * hi_i * (1.0 + ia.Interval(x) * 0.5 * g)
+    out = delta.hi
+    return np.where(np.isfinite(out) & np.isfinite(eps).all(axis=1) & np.isfinite(mu).all(axis=1), out, np.inf)
 
 
 # =============================================================== validated trajectories

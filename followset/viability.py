@@ -33,6 +33,27 @@ cells wide where the true image is a thin rotated rectangle). The horizon is a
 fraction of the field's period so that the flow's contraction towards its
 attractor absorbs the one-cell granularity of the abstraction.
 
+Robust viable set (design docs/design/shield_proof.md §3.4, assumption A7). With ``disturbance`` ε
+[m/s] and ``speed`` v [m/s] the flow is the trailer's tracking of the constant-speed field
+Ψ_v = v·Ψ/|Ψ| (same streamlines) with a bounded error:
+
+    ẏ = Ψ_v(y) + d(t),   d measurable, |d(t)|₂ ≤ ε   (t: real time; Ψ ≠ 0 along the solution).
+
+The rescaling ds/dt = v/|Ψ(y)| (> 0, a bijection t ↔ s along a solution) turns it into
+
+    dy/ds = Ψ(y) + u(s),   |u(s)|₂ = (|Ψ(y)|/v)·|d| ≤ η·|Ψ(y(s))|₂,   η = ε/v (rounded up)        (R)
+
+in the time s of Ψ = ``field``, so the Taylor machinery of Ψ is reused; only η enters (V(ε, v) depends
+on ε/v alone). Each Taylor step proves, by a Grönwall / one-sided Lipschitz bound
+(:meth:`followset.validated.QRLohner.disturb`), that every solution of (R) stays within δ_j of the
+undisturbed solution from the same start over the step, and inside an a-priori box B_j; the Lohner set
+grows by δ_j (and keeps contracting it in later steps), and so do the swept polygons
+(:meth:`FlowEnclosures.sweep_queries`). The fixed point is unchanged. **Statement proved**: from any y
+in a kept cell, every solution of (R) stays in the INSIDE boxes for all s ≥ 0 and lies in a kept cell at
+every s = kτ (τ = ``horizon``, in s-time; in real time at the instants t_k with s(t_k) = kτ, which depend
+on the solution); every real-time solution of the disturbed Ψ_v-flow is one of them after rescaling (and
+s(t) → ∞ as t → ∞ on the bounded INSIDE set where |Ψ| is bounded), so it stays in INSIDE for all t ≥ 0.
+
 Coverage "polygon ⊆ ∪ cells" is tested on a raster of the search box, row by row
 (:meth:`followset.raster.Raster.covered_sweeps`, numba): exact for cells (they sit on the raster),
 conservative for the polygons (their row ranges are rounded outward).
@@ -56,7 +77,7 @@ from .raster import BoxIndex, Raster
 from .sivia import bisect
 from .validated import LohnerState, QRLohner, taylor_coefficients
 
-__all__ = ["viable_set", "ViableSet", "split_cells", "flow_enclosures", "FlowEnclosures"]
+__all__ = ["viable_set", "ViableSet", "split_cells", "flow_enclosures", "FlowEnclosures", "disturbance_ratio"]
 
 log = logging.getLogger(__name__)
 
@@ -80,9 +101,33 @@ def split_cells(boxes: np.ndarray, cell_size: float) -> np.ndarray:
     return np.concatenate(out) if out else np.zeros((0, 2, 2))
 
 
+def disturbance_ratio(disturbance, speed, where: str = "flow_enclosures") -> float:
+    """η = ε/v rounded up [-] (0.0 for ε = 0): the relative disturbance of the rescaled inclusion (R).
+
+    Domain: ``disturbance`` ε [m/s] finite ≥ 0; ``speed`` v [m/s] None or finite > 0, required (not
+    None) when ε > 0. ``ValueError`` naming the parameter and the value otherwise.
+    """
+    for name, v in (("disturbance", disturbance), ("speed", speed)):
+        if v is None and name == "speed":
+            continue
+        if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)):
+            raise ValueError(f"{where}: parameter {name!r} must be a number [m/s], got {v!r}")
+    eps = float(disturbance)
+    if not (math.isfinite(eps) and eps >= 0):
+        raise ValueError(f"{where}: parameter 'disturbance' must be a finite number >= 0 [m/s], got {disturbance!r}")
+    if speed is not None and not (math.isfinite(float(speed)) and float(speed) > 0):
+        raise ValueError(f"{where}: parameter 'speed' must be a finite number > 0 [m/s], got {speed!r}")
+    if eps == 0.0:
+        return 0.0
+    if speed is None:
+        raise ValueError(f"{where}: parameter 'speed' is required (the trailer speed v [m/s] of Ψ_v) when "
+                         f"'disturbance' > 0, got disturbance={disturbance!r}, speed=None")
+    return float((ia.Interval(eps) / ia.Interval(float(speed))).hi)
+
+
 def flow_enclosures(field: VectorField, cells: np.ndarray, horizon: float, dt: float,
                     order: int = 4, n_sub: int = 2, coefficients: str | None = None,
-                    tubes: bool = True) -> "FlowEnclosures":
+                    tubes: bool = True, disturbance: float = 0.0, speed: float | None = None) -> "FlowEnclosures":
     """Lohner sets, chord bounds, image and (``tubes``) tube boxes of the flow from each cell over
     [0, horizon], all cells at once (:class:`followset.validated.QRLohner`, fixed steps h ≤ dt).
 
@@ -90,13 +135,22 @@ def flow_enclosures(field: VectorField, cells: np.ndarray, horizon: float, dt: f
     result is finite; elsewhere nothing is claimed. ``tubes=False`` skips the tube boxes
     (``tube_lo``/``tube_hi`` are then empty (N, 0, 2)): the viable set and the certificate
     check the swept Lohner sets (:meth:`FlowEnclosures.sweep_queries`), not the boxes.
+
+    ``disturbance`` ε [m/s] (finite ≥ 0) and ``speed`` v [m/s] (finite > 0, required when ε > 0):
+    enclose every solution of the rescaled inclusion (R) of the module docstring,
+    dy/ds = Ψ(y) + u(s), |u(s)|₂ ≤ (ε/v)·|Ψ(y(s))|₂, in the time s of Ψ = ``field``
+    (:meth:`followset.validated.QRLohner.disturb`, ``deviation`` δ_j per step). ε = 0 (the default):
+    exactly the undisturbed computation, whatever ``speed``.
     """
     method = COEFFICIENTS if coefficients is None else coefficients
     if method not in ("auto", "ad", "symbolic"):
         raise ValueError(f"flow_enclosures: parameter 'coefficients' must be 'auto', 'ad' or 'symbolic', "
                          f"got {method!r}")
+    eta = disturbance_ratio(disturbance, speed)
     cf = taylor_coefficients(field, order, method)
     lohner = QRLohner(cf, APRIORI_ITERATIONS)
+    if eta > 0:
+        lohner.first = taylor_coefficients(field, 1, method)     # Ψ, JΨ for the deviation bound
     N = len(cells)
     n_steps = max(1, int(math.ceil(horizon / dt - 1e-9)))
     h = horizon / n_steps
@@ -110,6 +164,7 @@ def flow_enclosures(field: VectorField, cells: np.ndarray, horizon: float, dt: f
     rect_Q = np.empty((N, n_steps + 1, 2, 2))
     rect_e = np.empty((N, n_steps + 1, 2))
     chord = np.empty((N, n_steps, 2))   # h²/8 · max|ÿ| over the step (interpolation error bound)
+    deviation = np.zeros((N, n_steps)) if eta > 0 else None   # δ_j [m] of the disturbed steps
     rect_c[:, 0] = np.stack([0.5 * (cells[:, 0, 0] + cells[:, 0, 1]), 0.5 * (cells[:, 1, 0] + cells[:, 1, 1])], 1)
     rect_Q[:, 0] = np.eye(2)
     rect_e[:, 0] = np.stack([up(0.5 * (cells[:, 0, 1] - cells[:, 0, 0])),
@@ -118,10 +173,13 @@ def flow_enclosures(field: VectorField, cells: np.ndarray, horizon: float, dt: f
     with np.errstate(all="ignore"):
         for j in range(n_steps):
             check_time("viable_set", f"flow enclosures of {N} cells, step {j} of {n_steps}")
-            st = lohner.step(state, h, active=ok)
+            st = lohner.step(state, h, active=ok, relative=eta)
             ok &= st.verified
-            # ÿ = 2·f^[2] along the flow: |ÿ| over the a-priori box bounds the chord deviation on the step
-            B = st.apriori
+            # ÿ = 2·f^[2] along the undisturbed flow: |ÿ| over its a-priori box bounds its chord deviation on
+            # the step (disturbed: the solution is within δ_j of that flow's, see sweep_queries)
+            B = st.apriori if st.apriori_flow is None else st.apriori_flow
+            if deviation is not None:
+                deviation[:, j] = st.deviation
             ydd = cf.second(np.ascontiguousarray(B[:, :, 0]), np.ascontiguousarray(B[:, :, 1]))
             for i in range(2):
                 chord[:, j, i] = (H8 * (2.0 * ia.absolute(ia.Interval(ydd[:, i, 0], ydd[:, i, 1])))).hi
@@ -145,7 +203,9 @@ def flow_enclosures(field: VectorField, cells: np.ndarray, horizon: float, dt: f
     ok &= np.all(np.isfinite(tube_lo) & np.isfinite(tube_hi), axis=(1, 2))
     ok &= np.all(np.isfinite(rect_c), axis=(1, 2)) & np.all(np.isfinite(rect_e), axis=(1, 2))
     ok &= np.all(np.isfinite(chord), axis=(1, 2))
-    return FlowEnclosures(tube_lo, tube_hi, img_lo, img_hi, ok, rect_c, rect_Q, rect_e, chord)
+    if deviation is not None:
+        ok &= np.all(np.isfinite(deviation), axis=1)
+    return FlowEnclosures(tube_lo, tube_hi, img_lo, img_hi, ok, rect_c, rect_Q, rect_e, chord, deviation)
 
 
 @dataclasses.dataclass
@@ -161,6 +221,7 @@ class FlowEnclosures:
     rect_Q: np.ndarray    # (N, J+1, 2, 2)
     rect_e: np.ndarray    # (N, J+1, 2)
     chord: np.ndarray     # (N, J, 2) |y(t) − chord| bound on step j (h²/8·max|ÿ|)
+    deviation: np.ndarray | None = None   # (N, J) δ_j [m], disturbed enclosures only (None: ε = 0)
 
     def sweep_queries(self):
         """Per cell, J sweep polygons (step j: conv of two congruent rectangles) + the image.
@@ -170,6 +231,12 @@ class FlowEnclosures:
         written in the frame of the first, grown to common extents and by the
         chord bound (linear interpolation error of each trajectory); the last row
         of each cell is its image rectangle at the horizon (c0 = c1).
+
+        Disturbed enclosures: e grows by δ_j too. A solution y of the inclusion with y(s_j) = y0 in
+        the Lohner set L_j is within δ_j of the undisturbed x with x(s_j) = y0 (:meth:`QRLohner.disturb`);
+        x(s_{j+1}) ∈ L_{j+1} (L_{j+1} ⊃ the undisturbed image), so x lies in conv(L_j ∪ L_{j+1}) grown by
+        the chord bound of the undisturbed flow, and y in that set grown by the disc of radius δ_j
+        (⊂ Q·[−δ_j, δ_j]², Q orthonormal up to the frame slack below).
         """
         N, J1 = self.rect_c.shape[:2]
         J = J1 - 1
@@ -179,6 +246,8 @@ class FlowEnclosures:
         e1 = np.einsum("njil,njl->nji", R, self.rect_e[:, 1:])
         m = np.einsum("njki,njk->nji", np.abs(Q0), self.chord)     # |Q0ᵀ|·chord
         e = np.maximum(self.rect_e[:, :-1], e1) + m
+        if self.deviation is not None:
+            e = e + self.deviation[:, :, None]
         e = e * (1 + 1e-9) + 1e-9                                   # float slack of the frame change
         c0, c1 = self.rect_c[:, :-1], self.rect_c[:, 1:]
         owner = np.repeat(np.arange(N), J + 1)
@@ -199,6 +268,8 @@ class ViableSet:
     field: VectorField
     horizon: float
     stats: dict
+    disturbance: float = 0.0       # ε [m/s] of the robust set (R) (0: the undisturbed flow)
+    speed: float | None = None     # v [m/s] of Ψ_v = v·Ψ/|Ψ| that ε refers to
 
     @property
     def area(self) -> float:
@@ -228,7 +299,8 @@ class ViableSet:
 
 def viable_set(paving: Paving, field: VectorField | None = None, cell_size: float | None = None,
                horizon: float | None = None, dt: float | None = None, order: int = 4, n_sub: int = 2,
-               progress: bool | None = None, max_iter: int = 100_000) -> ViableSet:
+               progress: bool | None = None, max_iter: int = 100_000, disturbance: float = 0.0,
+               speed: float | None = None) -> ViableSet:
     """Largest union of INSIDE cells (at this resolution) from which the Ψ-flow provably stays in it.
 
     Parameters
@@ -245,6 +317,13 @@ def viable_set(paving: Paving, field: VectorField | None = None, cell_size: floa
         Taylor step [s] (default: 1/120 of the field's period).
     order : int
         Taylor order K of the enclosures.
+    disturbance : float
+        ε [m/s] (finite ≥ 0): the robust viable set of the module docstring's (R) — every solution of
+        ẏ = Ψ_v(y) + d(t), |d(t)|₂ ≤ ε, Ψ_v = v·Ψ/|Ψ|. 0 (default): the undisturbed flow, exactly as
+        without the parameter.
+    speed : float
+        v [m/s] (finite > 0; required when ``disturbance`` > 0), the trailer speed along Ψ's
+        streamlines. Only ε/v enters the proof. Both are recorded in ``stats`` and on the result.
     """
     field = paving.field if field is None else field
     if field is None:
@@ -256,6 +335,9 @@ def viable_set(paving: Paving, field: VectorField | None = None, cell_size: floa
     for name, v in (("cell_size", cell_size), ("horizon", horizon), ("dt", dt)):
         if not (math.isfinite(v) and v > 0):
             raise ValueError(f"viable_set: parameter {name!r} must be a finite number > 0, got {v!r}")
+    eta = disturbance_ratio(disturbance, speed, "viable_set")
+    disturbance = float(disturbance)
+    speed = None if speed is None else float(speed)
     t0 = time.perf_counter()
     root = np.asarray(paving.box, dtype=float)
     cells = split_cells(paving.inside, cell_size)
@@ -265,12 +347,15 @@ def viable_set(paving: Paving, field: VectorField | None = None, cell_size: floa
     cells, ranges = cells[on_raster], ranges[on_raster]
     if len(cells) == 0:
         return ViableSet(cells, root, field, horizon, {"iterations": 0, "candidate_cells": 0,
-                                                       "kept_cells": 0, "seconds": 0.0})
+                                                       "kept_cells": 0, "seconds": 0.0,
+                                                       "disturbance": disturbance, "speed": speed},
+                         disturbance, speed)
     bar = None
     if progress or (progress is None and len(cells) > 20_000):
         from tqdm.auto import tqdm
         bar = tqdm(total=2, desc="viable set (flow enclosures, fixed point)", leave=False)
-    fe = flow_enclosures(field, cells, horizon, dt, order, n_sub, tubes=False)
+    fe = flow_enclosures(field, cells, horizon, dt, order, n_sub, tubes=False, disturbance=disturbance,
+                         speed=speed)
     if bar is not None:
         bar.update(1)
     n = len(cells)
@@ -306,7 +391,8 @@ def viable_set(paving: Paving, field: VectorField | None = None, cell_size: floa
     stats = {"iterations": it, "candidate_cells": int(n), "kept_cells": int(keep.sum()),
              "enclosure_failures": int((~fe.ok).sum()), "cell_size": cell_size, "horizon": horizon,
              "dt": dt, "order": order, "raster": [int(v) for v in raster.n],
-             "seconds": time.perf_counter() - t0}
-    log.info("viable_set: %d of %d cells kept after %d iterations (%.2f s)",
-             stats["kept_cells"], n, it, stats["seconds"])
-    return ViableSet(cells[keep], root, field, horizon, stats)
+             "seconds": time.perf_counter() - t0, "disturbance": disturbance, "speed": speed,
+             "disturbance_ratio": eta}
+    log.info("viable_set: %d of %d cells kept after %d iterations (%.2f s; disturbance %g m/s, speed %s m/s)",
+             stats["kept_cells"], n, it, stats["seconds"], disturbance, speed)
+    return ViableSet(cells[keep], root, field, horizon, stats, disturbance, speed)

@@ -7,6 +7,7 @@ import json
 
 import numpy as np
 
+from followset.certificate import ARRAY_NAMES
 from followset.paving import arrays_digest
 
 
@@ -21,7 +22,7 @@ def forge(src, dst, edit, rehash: bool = True):
     man = json.loads(bytes(d["manifest"]).decode())
     edit(d, man)
     if rehash:
-        man["arrays_sha256"] = arrays_digest({k: d[k] for k in ("inside", "undecided", "outside", "viable")})
+        man["arrays_sha256"] = arrays_digest({k: d[k] for k in ARRAY_NAMES if k in d})
         body = {k: v for k, v in man.items() if k != "manifest_sha256"}
         man["manifest_sha256"] = hashlib.sha256(json.dumps(body, sort_keys=True).encode()).hexdigest()
     d["manifest"] = np.frombuffer(json.dumps(man, sort_keys=True).encode(), np.uint8)

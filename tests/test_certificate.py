@@ -117,10 +117,11 @@ def test_cli_certify_and_verify_exit_codes(paper_cert, tmp_path, capsys):
     assert json.loads(capsys.readouterr().out)["valid"] is True
     assert main(["verify", str(path), "--map", "harbor"]) == 3
     assert "does not match the map" in capsys.readouterr().err
-    # too coarse a resolution: V cannot hold the cycle, and certify says why
+    # too coarse a resolution: V cannot hold the cycle (or is empty), and certify says why
     code = main(["certify", "paper", "-o", str(tmp_path / "coarse.cert"), "--eps", "0.2", "--cell-size", "1.0"])
     assert code == 5
-    assert "limit cycle is not inside the viable set" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "limit cycle is not inside the viable set" in err or "the viable set V is empty" in err, err
 
 
 def test_cache_builds_once_and_never_uses_a_stale_file(tmp_path, monkeypatch):

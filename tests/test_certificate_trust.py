@@ -32,7 +32,7 @@ from trailer_env.env import TankTrailerEnv
 from forgery import forge
 from trailer_env.shield import FollowSetShield
 
-EPS, CELL = 0.4, 0.5
+EPS, CELL = 0.2, 0.5      # eps 0.4 leaves no robust viable set around the r = 5 m circle
 SHIELD_CFG = {"eps": EPS, "cell_size": CELL}
 _R2 = "((y1-12)**2+(y2-12)**2)"
 BASE = {"schema": "followset.map/1", "workspace": [[0.0, 24.0], [0.0, 24.0]],

@@ -63,17 +63,10 @@ def test_shield_params_need_every_field_by_name():
     full = {n: 1.0 for n in names}
     sp = sk.shield_params(**full)
     assert sp.shape == (1,) and all(sp[0][n] == 1 for n in names)
-    with pytest.raises(ValueError, match="missing field.*'pole'"):
-        sk.shield_params(**{n: 1.0 for n in names if n != "pole"})
+    with pytest.raises(ValueError, match="missing field.*'P11'"):
+        sk.shield_params(**{n: 1.0 for n in names if n != "P11"})
     with pytest.raises(ValueError, match="unknown field.*'gain'"):
         sk.shield_params(gain=1.0, **full)
-
-
-def test_required_margin_reads_pole_and_gains_by_name():
-    base = dict(k1=2.0, k0=4.0, min_z3=1e-6, hitch_limit=1.2, e_tol=0.1, ed_tol=0.1, v_x0=0, v_y0=0, v_gx=0.1,
-                v_gy=0.1, margin_base=0.3, margin_gain=0.5, pole=2.0, collision_margin=0.0, max_steps=1, min_steps=0)
-    sp = sk.shield_params(**base)[0]
-    assert sk.required_margin(0.4, 0.8, sp) == pytest.approx(0.3 + 0.5 * (2 * 0.4 / 2.0 + 0.8 / 4.0))
 
 
 @pytest.mark.parametrize("name", ["paper", "islands:3"])
@@ -96,10 +89,11 @@ def test_robot_geometry_is_the_map_geometry_with_margins(name):
                  verts[rng.integers(len(verts), size=n)] + rng.normal(size=(n, 2)))    # half near an obstacle
     x = np.column_stack([c, rng.uniform(-3, 3, n), rng.uniform(-3, 3, n), np.ones(n), np.zeros(n)])
     P, Pn = np.empty((10, 2)), np.empty((10, 2))
-    sp = sk.shield_params(**{n: 0.0 for n in sk.SHIELD_PARAMS.names} | {"hitch_limit": 10.0})[0]
+    sp = sk.shield_params(**{n: 0.0 for n in sk.SHIELD_PARAMS.names} | {"hitch_bound": 10.0,
+                                                                           "robot_reach": geo.reach})[0]
     depth = geo.collision_depth(x[:, :5])
     outside = geo.outside_workspace(x[:, :5])
-    codes = np.array([sk.violation_code(xi, sp, g0, P, Pn) for xi in x])
+    codes = np.array([sk.violation_code(xi, sp, g0, P, Pn, 0.0, 0.0, 0.0) for xi in x])
     assert np.all((codes == sk.COLLISION) == (depth < 0))
     assert np.all((codes == sk.WORKSPACE) == (outside & (depth >= 0)))
     assert (codes == sk.COLLISION).sum() > 20 and (codes == sk.OK).sum() > 20

@@ -36,6 +36,16 @@ def shielded(paper_cert):
     return FollowSetShield(TankTrailerEnv(map="paper"), certificate=paper_cert)
 
 
+def _sp(**over):
+    """A SHIELD_PARAMS record for kernel tests (every field named; ``over`` replaces some)."""
+    base = dict(k1=2.0, k0=1.0, min_z3=1e-6, hitch_bound=1.2, hitch_margin=0.0, collision_margin=0.0,
+                workspace_margin=0.0, max_margin=0.0, robot_reach=0.0, r_trailer=1.0, r_tank=0.6, rk_eps=sk.RK_EPS,
+                rk_eps_angle=sk.RK_EPS_ANGLE, P11=3.0, P12=1.0, P22=2.0, c=0.05, v_x0=0.0, v_y0=0.0, v_gx=1.0,
+                v_gy=1.0, max_steps=0, min_steps=0)
+    base.update(over)
+    return sk.shield_params(**base)
+
+
 # ----------------------------------------------------------------- compiled pieces
 @pytest.mark.parametrize("field", FIELDS, ids=lambda f: type(f).__name__)
 def test_tape_equals_the_numpy_field(field):
@@ -88,9 +98,7 @@ def test_rollout_geometry_matches_pymunk(name):
     world = World(spec)
     rng = np.random.default_rng(1)
     geom = kernels.robot_geometry(geo)                                              # no margins
-    sp = sk.shield_params(k1=2.0, k0=1.0, min_z3=1e-6, hitch_limit=10.0, e_tol=0.05, ed_tol=0.05, v_x0=0, v_y0=0,
-                          v_gx=1, v_gy=1, margin_base=0.05, margin_gain=2.0, pole=1.0, collision_margin=0.0,
-                          max_steps=0, min_steps=0)[0]                               # hitch limit 10 rad: never
+    sp = _sp(hitch_bound=10.0, robot_reach=geo.reach)[0]                            # hitch bound 10 rad: never
     P, Pn = np.empty((10, 2)), np.empty((10, 2))
     (x0, x1), (y0, y1) = spec.workspace
     verts = np.concatenate([np.asarray(p) for p in spec.obstacles])
@@ -102,7 +110,7 @@ def test_rollout_geometry_matches_pymunk(name):
             c = rng.uniform([x0 - 1, y0 - 1], [x1 + 1, y1 + 1])
         x = np.array([c[0], c[1], rng.uniform(-np.pi, np.pi), 0.0, 1.0, 0.0])
         x[3] = x[2] + rng.uniform(-1.2, 1.2)
-        code = sk.violation_code(x, sp, geom, P, Pn)
+        code = sk.violation_code(x, sp, geom, P, Pn, 0.0, 0.0, 0.0)
         world.set_state(x[:5])
         coll, out = world.collides(), world.outside_workspace()
         if coll:
@@ -158,12 +166,23 @@ def test_chebyshev_depth_matches_brute_force():
                 assert out[i, j] == k, (i, j, out[i, j], k)
 
 
-def test_required_margin_grows_with_the_error():
-    sp = sk.shield_params(k1=2.0, k0=1.0, min_z3=1e-6, hitch_limit=1.2, e_tol=0.05, ed_tol=0.05, v_x0=0, v_y0=0,
-                          v_gx=0.1, v_gy=0.1, margin_base=0.05, margin_gain=2.0, pole=1.0, collision_margin=0.0,
-                          max_steps=0, min_steps=0)[0]
-    assert sk.required_margin(0.0, 0.0, sp) == pytest.approx(0.05)
-    assert sk.required_margin(0.05, 0.05, sp) == pytest.approx(0.05 + 2.0 * 0.15)
+def test_enveloped_backup_is_the_agents_envelope():
+    """The backup's input goes through the same envelope as an agent's: enveloped_backup(z, β) equals
+    envelope_row(z, clip(β)) and its normalized action c asks for the same input in flat mode."""
+    p = TankTrailerEnv(map="paper").step_params[0]
+    rng = np.random.default_rng(2)
+    for _ in range(2000):
+        z3, z4, z6 = rng.uniform(0.2, 3.5), rng.uniform(-2, 2), rng.uniform(-1.5, 1.5)
+        b1, b2 = rng.normal(size=2) * 5
+        a1, a2, c0, c1 = sk.enveloped_backup(z3, z4, z6, b1, b2, p)
+        u = (np.clip(b1, -p["max_jerk"], p["max_jerk"]), np.clip(b2, -p["max_turn_accel"], p["max_turn_accel"]))
+        ref = kernels.envelope_row(z3, z4, z6, u[0], u[1], p["min_speed"], p["max_speed"], p["max_accel"],
+                                   p["max_turn_rate"], p["envelope_gain"])
+        assert (a1, a2) == ref
+        assert abs(c0) <= 1 and abs(c1) <= 1
+        again = kernels.envelope_row(z3, z4, z6, c0 * p["max_jerk"], c1 * p["max_turn_accel"], p["min_speed"],
+                                     p["max_speed"], p["max_accel"], p["max_turn_rate"], p["envelope_gain"])
+        np.testing.assert_allclose(again, ref, rtol=1e-12, atol=1e-12)
 
 
 # ----------------------------------------------------------------- the wrapper
@@ -175,8 +194,11 @@ def test_make_and_info(paper_cert, tmp_path):
     assert info["shield"]["plan_steps"] >= 0
     obs, r, term, trunc, info = env.step(env.action_space.sample())
     sh = info["shield"]
-    assert set(sh) >= {"intervened", "agent_action", "applied_action", "reason", "time"}
+    assert set(sh) >= {"intervened", "agent_action", "applied_action", "applied_normalized", "reason", "time",
+                       "verified"}
     assert sh["agent_action"].shape == (2,) and sh["applied_action"].shape == (2,)
+    assert sh["applied_normalized"].shape == (2,) and np.all(np.abs(sh["applied_normalized"]) <= 1)
+    assert isinstance(sh["verified"], bool)
     assert {"intervention", "follow_set", "progress", "collision"} <= set(info["rewards"])
     assert r == pytest.approx(sum(info["rewards"].values()))
     assert env.observation_space.contains(obs)
@@ -209,6 +231,7 @@ def test_accepted_step_is_what_the_shield_simulated(shielded):
     pol = RandomPolicy(0)
     shielded.reset(seed=0)
     ctrl = TrackingController(shielded.field, hitch=base.hitch)
+    p = base.step_params[0]
     seen = {True: 0, False: 0}
     for _ in range(300):
         s = base.full_state
@@ -219,7 +242,14 @@ def test_accepted_step_is_what_the_shield_simulated(shielded):
                                base.sim.min_speed, base.sim.stall_accel, wrap=True)
         np.testing.assert_array_equal(base.full_state, ref)
         if sh["intervened"]:
-            np.testing.assert_allclose(sh["applied_action"], ctrl.action(s), rtol=1e-12, atol=1e-12)
+            # the backup β at s, applied through the agent's envelope (design S7): envelope(z, clip(β))
+            beta = ctrl.action(s)
+            z = model.flat_from_state(s[:5], s[5], base.hitch)
+            want = kernels.envelope_row(z[2], z[3], z[5], np.clip(beta[0], -p["max_jerk"], p["max_jerk"]),
+                                        np.clip(beta[1], -p["max_turn_accel"], p["max_turn_accel"]),
+                                        p["min_speed"], p["max_speed"], p["max_accel"], p["max_turn_rate"],
+                                        p["envelope_gain"])
+            np.testing.assert_allclose(sh["applied_action"], want, rtol=1e-12, atol=1e-12)
             assert sh["reason"]
         else:
             np.testing.assert_array_equal(sh["applied_action"], sh["agent_action"])
@@ -263,6 +293,9 @@ def test_bad_inputs(shielded, paper_cert):
         make_env(map="paper", shield={"horizon": -1.0}, certificate=paper_cert)
     with pytest.raises(ValueError, match="unknown key"):
         make_env(map="paper", shield={"horizont": 3.0}, certificate=paper_cert)
+    with pytest.raises(ValueError, match="removed in certificate format 2"):      # issue #12 §4
+        make_env(map="paper", shield={"tracking_tolerance": 50, "tracking_rate_tolerance": 50},
+                 certificate=paper_cert)
     with pytest.raises(ValueError, match="vectorization_mode='sync'"):
         gym.make_vec("TankTrailer-v0", num_envs=2, shield=True)
     with pytest.raises(ValueError, match="not a safe start"):

@@ -161,38 +161,53 @@ class LidarConfig:
         return self.tank_rays + self.trailer_rays
 
 
+#: ShieldConfig fields removed in certificate format 2 (the end test uses the certificate's error set)
+SHIELD_REMOVED_FIELDS = ("tracking_tolerance", "tracking_rate_tolerance", "viable_margin", "viable_margin_gain")
+
+
 @dataclasses.dataclass(frozen=True)
 class ShieldConfig:
     """The follow-set shield (:class:`trailer_env.shield.FollowSetShield`): rollout, margins, reward weights.
 
-    A proposed action is accepted when, after it, the backup (the paper's tracking
-    controller following the map's field Ψ) provably-in-the-model stays clear of
-    every constraint by these margins at every RK4 substep, and within ``horizon``
-    reaches a state with tracking error |e| ≤ ``tracking_tolerance``,
-    |ė| ≤ ``tracking_rate_tolerance`` and the trailer centre at least
-    ``viable_margin`` inside the certified viable set V.
+    A proposed action is accepted when, after it, the backup (the paper's tracking controller
+    following the certificate's backup field, its input applied through the agent's envelope) stays
+    clear of every constraint in continuous time (each RK4 substep checked at both ends with margins
+    from the substep's motion bound, never below the floors here) and, within ``horizon``, reaches a
+    state whose tracking error lies in the certificate's error set with the trailer centre in V
+    (:mod:`trailer_env.shield`, design ``docs/design/shield_proof.md`` §1, §4, §5).
+
+    ``tracking_tolerance``, ``tracking_rate_tolerance``, ``viable_margin`` and ``viable_margin_gain``
+    are removed (certificate format 2): passing any of them raises ValueError. ``unverified=True`` is
+    the explicit opt-out: a certificate for another envelope or control period, or an RK4 substep longer
+    than the measured defect bound covers, is then accepted with a WARNING naming each assumption that
+    is off, and ``info["shield"]["verified"]`` is False.
     """
 
     horizon: float = 10.0                   # [s] longest backup rollout (error ~ (1 + t)·e^(−t) at k1=2, k0=1)
     min_horizon: float = 1.0                # [s] shortest backup rollout, even from a converged state
-    tracking_tolerance: float = 0.15        # [m/s]  largest |e| = |ẏ − Ψ(y)| at the end of the rollout
-    tracking_rate_tolerance: float = 0.15   # [m/s²] largest |ė| at the end of the rollout
-    viable_margin: float = 0.05             # [m] clearance inside V asked of the end point, plus …
-    viable_margin_gain: float = 2.0         # [-] … this × the residual drift bound 2|e| + |ė|·1 s [m]
-    collision_margin: float = 0.05          # [m] clearance kept from every obstacle during rollouts
-    workspace_margin: float = 0.05          # [m] clearance kept from the workspace walls
-    hitch_margin_deg: float = 1.0           # [deg] the rollout's hitch limit is the map's bound minus this
+    collision_margin: float = 0.05          # [m] floor of the clearance kept from every obstacle during rollouts
+    workspace_margin: float = 0.05          # [m] floor of the clearance kept from the workspace walls
+    hitch_margin_deg: float = 1.0           # [deg] floor of the margin below the map's hitch bound
     intervention_penalty: float = 0.1       # [-] reward term ``intervention`` = −this on a step the shield overrides
     follow_set_penalty: float = 0.05        # [-] reward term ``follow_set`` = −this while y is outside the INSIDE paving
     max_start_tries: int = 200              # [-] reset draws until the backup is verified from the start state
     eps: float = 0.1                        # [m] SIVIA precision of the certificate built when none is given
     cell_size: float = 0.5                  # [m] viable-set cell size of that certificate
+    unverified: bool = False                # [-] explicit opt-out of the config checks (see the class docstring)
+    # removed in certificate format 2: refused when given (None = not given)
+    tracking_tolerance: None = dataclasses.field(default=None, repr=False, compare=False)
+    tracking_rate_tolerance: None = dataclasses.field(default=None, repr=False, compare=False)
+    viable_margin: None = dataclasses.field(default=None, repr=False, compare=False)
+    viable_margin_gain: None = dataclasses.field(default=None, repr=False, compare=False)
 
     def __post_init__(self):
-        _positive("ShieldConfig", horizon=self.horizon, tracking_tolerance=self.tracking_tolerance,
-                  tracking_rate_tolerance=self.tracking_rate_tolerance, eps=self.eps, cell_size=self.cell_size)
-        _nonneg("ShieldConfig", min_horizon=self.min_horizon, viable_margin=self.viable_margin,
-                viable_margin_gain=self.viable_margin_gain,
+        given = [k for k in SHIELD_REMOVED_FIELDS if getattr(self, k) is not None]
+        if given:
+            raise ValueError(f"ShieldConfig: parameter(s) {given} removed in certificate format 2: the end test "
+                             f"uses the certificate's error set (got "
+                             + ", ".join(f"{k}={getattr(self, k)!r}" for k in given) + ")")
+        _positive("ShieldConfig", horizon=self.horizon, eps=self.eps, cell_size=self.cell_size)
+        _nonneg("ShieldConfig", min_horizon=self.min_horizon,
                 collision_margin=self.collision_margin, workspace_margin=self.workspace_margin,
                 hitch_margin_deg=self.hitch_margin_deg, intervention_penalty=self.intervention_penalty,
                 follow_set_penalty=self.follow_set_penalty)
@@ -203,6 +218,7 @@ class ShieldConfig:
                 or self.max_start_tries < 1:
             raise ValueError(f"ShieldConfig: parameter 'max_start_tries' must be an int >= 1, "
                              f"got {self.max_start_tries!r}")
+        check_flag("ShieldConfig.unverified", self.unverified)
 
     @property
     def hitch_margin(self) -> float:

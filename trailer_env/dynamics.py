@@ -77,14 +77,33 @@ def _envelope(z: np.ndarray, a: np.ndarray, limits: ActionLimits) -> np.ndarray:
     return out.reshape(lead + (2,))
 
 
+def _velocity_envelope(z: np.ndarray, beta: np.ndarray, limits: ActionLimits) -> np.ndarray:
+    """envelope(z, clip(β1, ±max_jerk), clip(β2, ±max_turn_accel)) (..., 2): the velocity mode's input
+    (:func:`trailer_env.kernels.clipped_envelope_kernel` per robot; a direct call for (N, 6), (N, 2)
+    float64 C arrays, the env's case)."""
+    if not (z.ndim == 2 and beta.ndim == 2 and z.shape[0] == beta.shape[0] and z.shape[1] == 6
+            and beta.shape[1] == 2 and z.dtype == np.float64 and beta.dtype == np.float64
+            and z.flags.c_contiguous and beta.flags.c_contiguous):
+        lead, (zr, br) = model.as_rows([(np.asarray(z, dtype=float), 6), (np.asarray(beta, dtype=float), 2)])
+        return _velocity_envelope(zr, br, limits).reshape(lead + (2,))
+    out = np.empty((z.shape[0], 2))
+    kernels.clipped_envelope_kernel(z, beta, float(limits.max_jerk), float(limits.max_turn_accel),
+                                    float(limits.min_speed), float(limits.max_speed), float(limits.max_accel),
+                                    float(limits.max_turn_rate), float(limits.envelope_gain), out)
+    return out
+
+
 def flat_input(s: np.ndarray, action: np.ndarray, mode: str, limits: ActionLimits,
                hitch: float, z: np.ndarray | None = None) -> np.ndarray:
     """Flat input a (..., 2) of eq. (6) for normalized actions (..., 2) in [-1, 1]².
 
     ``mode="flat"``: a = (action0·max_jerk [m/s³], action1·max_turn_accel [rad/s²]),
-    clipped by the (soft: overshoot < 0.1 m/s at the defaults) speed envelope. ``mode="velocity"``: a = β(z), the paper's
-    tracking controller (ë + k1 ė + k0 e = 0) for the uniform field Ψ ≡ v_cmd.
-    ``z``: the flat state φ(s) if already computed.
+    clipped by the (soft: overshoot < 0.1 m/s at the defaults) speed envelope. ``mode="velocity"``: β(z), the
+    paper's tracking controller (ë + k1 ė + k0 e = 0) for the uniform field Ψ ≡ v_cmd, through the same
+    envelope as flat mode (one envelope for everybody, ``docs/design/shield_proof.md`` §1):
+    a = envelope(z, clip(β1, ±max_jerk), clip(β2, ±max_turn_accel)), so both modes apply only inputs of
+    the set A(z) = {envelope(z, (c0·max_jerk, c1·max_turn_accel)) : c ∈ [−1, 1]²}; where z3 = 0 (β
+    undefined) a = envelope(z, 0). ``z``: the flat state φ(s) if already computed.
     """
     s = np.asarray(s, dtype=float)
     action = np.asarray(action, dtype=float)
@@ -96,8 +115,8 @@ def flat_input(s: np.ndarray, action: np.ndarray, mode: str, limits: ActionLimit
     if mode == "velocity":
         ctrl = TrackingController(ConstantField(velocity_command(s, action, limits)), hitch=hitch,
                                   k1=limits.tracking_k1, k0=limits.tracking_k0)
-        a, _ = ctrl(z, on_singular="flag")      # a = 0 where the trailer speed z3 = 0
-        return a
+        beta, _ = ctrl(z, on_singular="flag")   # β = 0 where the trailer speed z3 = 0
+        return _velocity_envelope(z, beta, limits)
     raise ValueError(f"action_mode must be one of ('velocity', 'flat'), got {mode!r}")
 
 

@@ -31,7 +31,10 @@ shape raise ``ValueError`` and leave the state untouched.
 * ``action_mode="velocity"``: the agent commands the trailer's velocity and the
   paper's tracking controller (ë + 2ė + e = 0, e = ẏ − v_cmd, via
   :class:`followset.controller.TrackingController`) realizes it through the
-  flattened system (6).
+  flattened system (6). Its flat input β goes through the same envelope as flat
+  mode, a = envelope(z, clip(β1, ±max_jerk), clip(β2, ±max_turn_accel))
+  (:func:`trailer_env.dynamics.flat_input`): both modes apply only inputs the
+  flat-mode agent could apply.
 
   | index | meaning                                         | scaling (ActionLimits defaults)                  |
   |-------|-------------------------------------------------|--------------------------------------------------|
@@ -86,7 +89,10 @@ returned in ``info["rewards"]``: ``progress`` (potential-based, Φ = −distance
 from the trailer centre to the goal centre, 1 per metre), ``success`` (+10),
 ``collision`` (−10 on a step with a violation), ``effort`` (−0.01·|a|²).
 Safety cost: ``info["cost"]`` = 1.0 on a step with a violation, channels in
-``info["costs"]``: ``collision``, ``hitch``, ``workspace``.
+``info["costs"]``: ``collision``, ``hitch``, ``workspace``. A violation is judged
+at every RK4 substep end of the period (``SimConfig.substeps``): the period end
+by pymunk, the intermediate ends by the compiled float geometry
+(:mod:`trailer_env.geometry`, kept consistent with pymunk by the tests).
 
 ## Starting state
 
@@ -118,6 +124,24 @@ the episode ends there as a violation: every cost channel 1, ``info["non_finite"
 * termination: the trailer centre is in the goal disc (``info["is_success"]``),
   or a violation (any cost channel) if ``terminate_on_violation`` (default);
 * truncation: ``max_episode_steps`` = 600 at registration (60 s at 10 Hz).
+
+``info`` of a step: ``rewards``, ``cost``, ``costs`` (above), ``is_success``,
+``distance`` (trailer centre to goal centre [m]), ``singular`` (the feedback
+touched x5 ≈ 0 in the period) and ``swept`` (bool): the env **cannot exclude a
+violation of the continuous-time motion between two of its checks**. It is True
+when, for some substep and some part (tank, trailer, hitch bar, the walls, the
+hitch angle), the clearances at the two ends of the substep do not exceed the
+substep's motion bound (:func:`trailer_env.motion.substep_motion_row`: path length
+of every point, change of the hitch angle, from the exact flat solution with
+the input held) plus the RK4 pose defect, or when the feedback was singular
+(:func:`trailer_env.kernels.checked_period` states the argument). It is not a
+cost channel (costs keep their meaning) and it is conservative, never blind: a
+64-substep re-integration of random, adversarial and jackknife episodes at
+``control_period`` 0.1 and 0.5 s finds no violation on a step with cost 0 and
+``swept`` False (``tests/test_env_continuous.py``). A step with a violation at a
+check is (in practice) swept too; on cost-free steps it is rare: 0.06-0.3% of
+them for random and adversarial agents at ``control_period`` 0.1 s, 2-4% at
+0.5 s (13% for the adversary on ``islands:3``).
 
 ## Arguments
 
@@ -168,6 +192,12 @@ raises ``ValueError`` naming the parameter. ``env.unwrapped.state`` is x (5,);
 
 ## Version History
 
+* v0.1 (still registered as ``TankTrailer-v0``): velocity-mode inputs are clipped by the flat
+  envelope (before, about 7% of random velocity actions applied |a2| up to 2.2 rad/s² > max_turn_accel;
+  the goal-seeking reference policy is unchanged: 0.69 success on 128 paper episodes before and
+  after); the cost channels are judged at every RK4 substep end, not only at the period end
+  (identical with the default ``substeps=1``); ``info["swept"]``, the continuous-time flag.
+
 * v0: initial version (with ``shield=True``; the ``paper`` map's third goal ``south-east`` is at
   (24, −12), no longer (16, −18): that disc lay outside the certified viable set V, and a
   trial at (0, −18), inside V but reached from the start only against the Van der Pol
@@ -192,6 +222,7 @@ from followset.mapspec import MapSpec, load_map
 from . import dynamics, kernels, rewards
 from .rewards import reward_weights
 from .config import ACTION_MODES, ActionLimits, LidarConfig, RewardConfig, SimConfig, check_flag, check_int, coerce
+from .geometry import MapGeometry
 from .observation import OBS_STATE, observation_space, observation_table, observe
 from .render import Renderer
 from .world import World
@@ -204,6 +235,13 @@ logger = logging.getLogger(__name__)
 _MAX_START_TRIES = 200
 
 RESET_MAX_ACCEL = 10.0          # [m/s²] largest |v1| of options["state"] (the trailer_accel observation range)
+#: [m] pymunk judges the period end unless the compiled geometry's clearance lower bound of every part
+#: (obstacles; workspace walls) exceeds this (kernels.clearance_row: same verdicts as pymunk, kept so by
+#: tests/test_env_geometry.py; 1 mm is 10¹² times their float disagreement)
+PYMUNK_SKIP_CLEARANCE = 1e-3
+_MID_COLLISION, _MID_WORKSPACE, _MID_HITCH, _SWEPT, _ASK_COLLISION, _ASK_WORKSPACE = (
+    kernels.MID_COLLISION, kernels.MID_WORKSPACE, kernels.MID_HITCH, kernels.SWEPT, kernels.ASK_COLLISION,
+    kernels.ASK_WORKSPACE)
 RENDER_WIDTH_RANGE = (64, 4096)  # [px] frame width; the height is bounded by the same maximum
 
 
@@ -354,6 +392,14 @@ class TankTrailerEnv(gym.Env[np.ndarray, np.ndarray]):
         self._obs7 = np.zeros(len(OBS_STATE))
         self._zero2 = np.zeros(2)
         self._rw = reward_weights(self.reward_config)
+        # the continuous-time checks (kernels.checked_period): compiled geometry of the robot and the map,
+        # the clearance lower bounds of the current state (row 0, NaN = not measured yet; row 1 scratch)
+        # and a work array
+        rg = kernels.robot_geometry(MapGeometry(self.map_spec, self.lidar))
+        self._body = kernels.check_body(rg)
+        self._pieces = (rg.points, rg.normals, rg.starts, rg.bboxes)
+        self._clear = np.zeros((2, len(kernels.CLEAR_ROWS)))
+        self._cwork = np.zeros((20, 2))
         self._override: np.ndarray | None = None
         self._overlays: list[tuple[np.ndarray, tuple]] = []
         self.render_marks: list[tuple[float, float]] = []   # trailer positions marked on frames (interventions)
@@ -461,6 +507,7 @@ class TankTrailerEnv(gym.Env[np.ndarray, np.ndarray]):
         self._goal_r = float(self.map_spec.goals[self._goal].radius)
         y = self._z[0, :2]
         self._world.set_state(s, y)
+        self._clear[0] = np.nan                  # the start's clearances: measured on the first step
         logger.debug("reset: map %s, goal %d, start x = %s", self.map_spec.name, self._goal, s[:5])
         self._dist = float(self.map_spec.goals[self._goal].distance(y))
         self._trace.clear()
@@ -504,10 +551,13 @@ class TankTrailerEnv(gym.Env[np.ndarray, np.ndarray]):
             a_in = dynamics.flat_input(s[None], act[None], self.action_mode, self.limits, self.hitch,
                                        z=self._z)[0]
         world = self._world
-        # action clip, flat input, RK4 (followset.model.advance_row), eq. (5), observation 0-6, rays
-        ok, singular, d, hitch_angle, act_sq = kernels.single_step(
+        pts, nrm, starts, bboxes = self._pieces
+        # action clip, flat input, RK4 (followset.model.advance_row) with every intermediate substep end
+        # checked and the continuous-time flag (kernels.checked_period), eq. (5), observation 0-6, rays
+        ok, singular, d, hitch_angle, act_sq, flags = kernels.single_step(
             s, self._z1, act, a_in, flat_mode, self._params, self._goal_c, world.ray_dirs, world.n_tank_rays,
-            world.points, self._obs7)
+            world.points, self._obs7, self._body, pts, nrm, starts, bboxes, self._clear, self._cwork,
+            PYMUNK_SKIP_CLEARANCE)
         if not ok:
             check_action(action, (2,))                       # non-finite: raises, the state is unchanged
         # second line of defence (reset refuses absurd states): one finite sum covers x and v1 —
@@ -515,9 +565,11 @@ class TankTrailerEnv(gym.Env[np.ndarray, np.ndarray]):
         if not math.isfinite(d + hitch_angle + self._obs7[1] + self._obs7[3]):
             return self._non_finite_step(action, act_sq, singular)
         world.place(s[2], s[3])
-        collision = world.collides()
-        workspace = world.outside_workspace()
-        hitch = abs(hitch_angle) > self._hitch_bound
+        # the period end by pymunk, the intermediate substep ends by the compiled geometry; pymunk is not
+        # asked where the new state's clearance lower bounds already prove it clear (kernels.ASK_*)
+        collision = bool(flags & _MID_COLLISION) or (bool(flags & _ASK_COLLISION) and world.collides())
+        workspace = bool(flags & _MID_WORKSPACE) or (bool(flags & _ASK_WORKSPACE) and world.outside_workspace())
+        hitch = abs(hitch_angle) > self._hitch_bound or bool(flags & _MID_HITCH)
         world.cast_rays()
         obs = np.empty(self._obs_lo.shape, dtype=np.float32)
         kernels.finish_observation(self._obs7, world.query_info, world.alpha_col, self._lidar_range,
@@ -534,7 +586,7 @@ class TankTrailerEnv(gym.Env[np.ndarray, np.ndarray]):
         terminated = bool(success or (violation and self.terminate_on_violation))
         c_total = c.pop("cost")
         info = {"rewards": terms, "cost": c_total, "costs": c,
-                "is_success": success, "distance": d, "singular": singular}
+                "is_success": success, "distance": d, "singular": singular, "swept": bool(flags & _SWEPT)}
         if self.render_mode == "human":
             self.render()
         return obs, reward, terminated, False, info
@@ -550,7 +602,7 @@ class TankTrailerEnv(gym.Env[np.ndarray, np.ndarray]):
         c = rewards.costs(True, True, True)    # no constraint can be shown to hold on a non-finite state
         cost = c.pop("cost")
         info = {"rewards": terms, "cost": cost, "costs": c, "is_success": False, "distance": self._dist,
-                "singular": singular, "non_finite": True}
+                "singular": singular, "swept": True, "non_finite": True}
         return np.zeros(self._obs_lo.shape, dtype=np.float32), sum(terms.values()), True, False, info
 
     # ------------------------------------------------------------ copy / pickle

@@ -7,76 +7,99 @@ env = FollowSetShield(TankTrailerEnv(map="harbor"), certificate="harbor.cert")
 
 ## How it decides
 
-The backup policy is the paper's: the tracking controller β (ë + k1·ė + k0·e = 0)
-making the trailer centre y follow the map's field Ψ, whose follow set and
-viable subset V the certificate proves (:mod:`followset.certificate`). For each
+The backup policy is the paper's tracking controller β (ë + k1·ė + k0·e = 0) making the trailer
+centre y follow the certificate's backup field Ψ (:func:`proof_terms`), its input applied exactly as
+an agent's would be: a = envelope_row(z, clip(β1, ±max_jerk), clip(β2, ±max_turn_accel)). For each
 proposed action the shield
 
-1. simulates the step with the env's own integrator (the same compiled RK4 of
+1. simulates the step with the env's own integrator (the compiled RK4 of
    :func:`followset.model.advance_row`, the same flat input as the env);
-2. rolls the backup out from the resulting state, again with the env's
-   integrator, for at most ``horizon`` seconds;
-3. accepts the action only if no RK4 substep of the step and of the rollout
-   violates a constraint (true robot geometry against the obstacles with
-   ``collision_margin``, the workspace with ``workspace_margin``, the hitch bound
-   minus ``hitch_margin``) and the rollout reaches a state with small tracking
-   error (|e| ≤ ``tracking_tolerance``, |ė| ≤ ``tracking_rate_tolerance``) and y
-   deep enough inside V: ``viable_margin`` + ``viable_margin_gain`` × (2|e| + |ė|·1 s)
-   (at the paper's gains the error decays as e(t) = (e0 + (ė0 + e0)t)e^(−t), so the
-   trailer's remaining drift from the field, ∫|e| dt, is at most 2|e0| + |ė0|).
+2. rolls the backup out from the resulting state, again with the env's integrator, for at most
+   ``horizon`` seconds;
+3. accepts the action only if every RK4 substep of the step and of the rollout keeps, at both of its
+   ends, a clearance from the obstacles and the workspace walls and a hitch-angle margin at least the
+   substep's continuous-time motion bound (:func:`trailer_env.motion.substep_motion_row`, floored by
+   the ``ShieldConfig`` margins), and the rollout ends (after ``min_horizon``) with the tracking error
+   ξ = (e, ė) in the certificate's error set E and y in V.
 
-Otherwise it applies the backup's action at the current state — the next action
-of the last verified plan, which starts where the robot is (β is a feedback and
-the model deterministic, so following it reproduces the plan). Reset redraws
-the start (from the env's own generator) until the backup is verified from it.
-All of this is one compiled call per step (:mod:`trailer_env.shield_kernels`).
+Otherwise it applies the backup's input at the current state: the next input of the last verified plan
+(β is a feedback and the model deterministic, so following it reproduces the plan). Reset redraws the
+start (from the env's own generator) until the backup is verified from it. All of this is one compiled
+call per step (:mod:`trailer_env.shield_kernels`).
 
-## The guarantee and its assumptions
+## The theorem (design ``docs/design/shield_proof.md`` §1)
 
-No step of a shielded episode violates a constraint (the env's ``info["cost"]``
-is 0), whatever the agent does, provided
+**Theorem.** Let a ``TankTrailerEnv`` run map M with ``ActionLimits`` 𝓛 and ``SimConfig`` (h, n), and
+let this shield hold a certificate C verified for (M, 𝓛, v, k1, k0, h). Then for every sequence of
+agent actions, in every shielded episode:
 
-* the certificate's claims hold: the shield uses a certificate only after it was verified
-  from scratch against the env's map (:func:`followset.certificate.verify_certificate`), on
-  this machine, now or earlier as a local HMAC trust record proves
-  (:func:`followset.trust.trusted_certificate`; a file's own hashes prove nothing);
-* the simulated model is the true model (the env is: the shield uses its integrator
-  and its geometry, checked against pymunk by the tests);
-* violations are judged at the RK4 substeps, as the env judges them;
-* after the verified horizon, the robot on the backup with residual tracking
-  error below the tolerances stays in the follow set: V is invariant for the
-  exact Ψ-flow (proved by the certificate) and the end point's clearance inside V
-  is at least the residual drift bound times ``viable_margin_gain`` (plus
-  ``viable_margin``). V is invariant in the certificate's sense: from a V cell the
-  flow stays in the INSIDE paving and is back in V after every period/6 (22 s on
-  ``paper``), so between visits y may be outside V but never outside INSIDE.
+1. every applied flat input a_k lies in the agent's set A(z_k) = {envelope_row(z_k, (c0·J, c1·T)) :
+   c ∈ [−1, 1]²}, so ``info["shield"]["applied_action"]`` is an action of the agent's box
+   (``applied_normalized`` is the c that asks for it);
+2. the continuous-time solution of eq. (2) + (4) with a_k held on [kh, (k+1)h] satisfies every
+   constraint of M (no overlap with the obstacles, inside the workspace, |x3 − x4| ≤ hitch bound) for
+   all t ≥ 0,
 
-What it does not cover: a different model (real robot, other substeps than the
-certificate's env), the backup inputs exceeding the agent's envelope (the
-backup's flat input is applied unclipped, as the proof assumes).
+under the assumptions below. No tunable factor carries the proof: the former ``tracking_tolerance``,
+``tracking_rate_tolerance``, ``viable_margin`` and ``viable_margin_gain`` are removed, and the margins
+of ``ShieldConfig`` are floors of the computed ones.
+
+| # | assumption | how it is enforced or tested |
+|---|---|---|
+| A1 | C's claims hold | ``trusted_certificate``: verified from scratch on first use, then by an HMAC trust record the file does not control |
+| A2 | the model is eq. (2)+(4) integrated by the env's RK4; per substep (dt ≤ ``RK_DT_MAX`` = 0.1 s), the RK4 state differs from the continuous solution from the same state by ≤ ``RK_EPS`` (1 mm) in every robot point and ``RK_EPS_ANGLE`` (2 mrad) in the hitch angle | refused config: the shield uses the env's own (h, n) and refuses dt > ``RK_DT_MAX``; the bounds are added to every margin; tests: 20 000 random states against 64-substep re-integration (safety factor ≥ 16), and every shielded step re-integrated with 64 substeps |
+| A3 | C was made for 𝓛, v, k1, k0, h | refused config: ``sim.control_period`` must equal the certificate's, every envelope field of ``ActionLimits`` the certificate's (the message names the field and both values) |
+| A4 | actuator feasibility in the tail: β(Z(y, ξ)) ∈ int A(Z(y, ξ)) for y ∈ R, ξ ∈ E, so the applied input is β itself | interval proof in C: ``ActuatorEnvelope`` (steady backup, every INSIDE box) and ``followset.error_set.actuator_feasible`` per R cell (only when ``tail.proved``) |
+| A5 | E = {ξᵀ(P⊗I₂)ξ ≤ c} is forward invariant for the sampled loop while y ∈ R | interval proof in C (S-procedure in exact rationals; ZOH disturbance bound W_cell ≤ W_max per R cell): **does not close on the built-in maps yet** (``tail.proved`` false); tested: ``tests/test_tail_invariance.py`` (300 s backup rollouts from the boundary of E stay in E) |
+| A6 | robust follow set: y ∈ R, ξ ∈ E ⇒ x = Φ(y, Ψ + e, JΨ(Ψ + e) + ė) meets every constraint | interval proof in C (SIVIA with e, ė as interval inputs) |
+| A7 | robust viability: solutions of ẏ ∈ Ψ(y) + E_e from V stay in R | interval proof in C (Lohner enclosures with a bounded disturbance), only when ``tail.proved``; otherwise V is invariant for the exact flow and the test above covers the tail |
+| A8 | each substep's checks are sound for the continuous trajectory: margin ≥ ½·(path-length bound of every robot point) + ε_RK at both ends; hitch margin ≥ ½·(bound of the hitch-angle change) + ε_RK,angle | computed in the kernel per substep from the state and the held input (:func:`trailer_env.shield_kernels.substep_margins`, :mod:`trailer_env.motion`); a substep asking more than the broad phase allows is refused (``motion_bound``); tests: sampled point paths never exceed the bounds |
+| A9 | rollout end: ξ_end ∈ E (P-norm, float slack 1e-9·c) and y_end in a pixel of V's raster | :func:`trailer_env.shield_kernels.end_ok`, simulated with the env's kernel |
+| A10 | no config value used by the proof is outside what it covers: ``sim.min_speed`` < v − e_max (the stall branch is never taken in the tail) | refused config |
+
+``unverified=True`` (``ShieldConfig``) accepts a config that breaks A2, A3 or A10: a WARNING at
+construction names each assumption that is off and ``info["shield"]["verified"]`` is False. It is also
+False, with a WARNING naming the reason, when the certificate does not prove the tail (its manifest's
+``tail.proved`` is false: A4, A5 or A7 does not close for the map at its control period; see
+:mod:`followset.certificate`). The shield then still applies only inputs of the agent's set, checks every
+step in continuous time and ends every plan with ξ ∈ E, y ∈ V, but the forever-after part (2) of the
+theorem is not proved.
+
+*Proof.* The shield applies the agent's input only when the simulated step plus the backup rollout
+pass every check (A8, A2) and end with ξ ∈ E and y ∈ V (A9); otherwise it applies the next input of the
+last verified plan. Every applied input, agent's or backup's, is envelope_row(z, ·) of an input in the
+agent's box, hence in A(z): (1). Between the checks A8 with A2 covers the continuous trajectory. After
+the end of a plan, let T* be the first time y leaves R or ξ leaves E: on [t_end, T*) A4 makes the
+applied input β unsaturated, A5 keeps ξ in int E and A7 keeps y in int R; the proofs are strict
+(outward rounding), so T* = ∞, and A6 makes x(t) safe for all t: (2). ∎
+
+What it does not cover: a real robot (model error other than ε_RK) and the accumulation of the RK4
+defect over many substeps (A2 is per substep; the tests measure the global deviation); in
+``velocity`` action mode the agent's own input is not passed through the envelope (design S8).
 
 ## What it adds to ``info`` and the reward
 
-``info["shield"]``: ``intervened`` (bool), ``agent_action`` (the proposed flat
-input a, (2,)), ``applied_action`` (the flat input applied), ``reason`` ("" when
-accepted, else what failed and where, e.g. ``"backup_rollout: collision at
-t=+3.2 s"``), ``time`` (seconds spent deciding), ``plan_steps`` (control periods
-of the verified backup plan from the new state).
+``info["shield"]``: ``intervened`` (bool), ``agent_action`` (the proposed flat input a, (2,)),
+``applied_action`` (the flat input applied: exactly what the rollout simulated), ``applied_normalized``
+(the normalized action in [−1, 1]² that produces it in flat mode), ``reason`` ("" when accepted, else
+what failed and where, e.g. ``"backup_rollout: collision at t=+3.2 s"``), ``time`` (seconds spent
+deciding), ``plan_steps`` (control periods of the verified backup plan from the new state),
+``verified`` (False under ``unverified=True`` or when the certificate does not prove the tail).
 
-Reward terms (:class:`~trailer_env.config.ShieldConfig` weights), added to the
-reward and to ``info["rewards"]``: ``intervention`` = −intervention_penalty on a
-step the shield overrides; ``follow_set`` = −follow_set_penalty on a step that
-ends with y outside the INSIDE paving (raster lookup: pixels fully covered by
-INSIDE boxes; conservative on the boundary).
+Reward terms (:class:`~trailer_env.config.ShieldConfig` weights), added to the reward and to
+``info["rewards"]``: ``intervention`` = −intervention_penalty on a step the shield overrides;
+``follow_set`` = −follow_set_penalty on a step that ends with y outside the INSIDE paving (raster
+lookup: pixels fully covered by INSIDE boxes; conservative on the boundary).
 
 ## Rendering
 
-The INSIDE paving (green) and V (blue) are drawn under the robot, interventions
-are marked with red crosses at the trailer centre and a red frame border.
+The INSIDE paving (green) and V (blue) are drawn under the robot, interventions are marked with red
+crosses at the trailer centre and a red frame border.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import time
@@ -96,12 +119,72 @@ from .config import ShieldConfig, coerce
 from .env import TankTrailerEnv, check_action
 from .geometry import MapGeometry
 
-__all__ = ["FollowSetShield", "ShieldConfig", "SHIELD_REWARD_TERMS", "depth_raster", "make_env"]
+__all__ = ["FollowSetShield", "ShieldConfig", "SHIELD_REWARD_TERMS", "depth_raster", "make_env", "ProofTerms",
+           "ErrorSetTerms", "proof_terms", "ENVELOPE_FIELDS"]
 
 logger = logging.getLogger(__name__)
 
 #: the reward terms the shield adds to ``info["rewards"]`` (weights in :class:`ShieldConfig`)
 SHIELD_REWARD_TERMS = ("intervention", "follow_set")
+
+#: the fields of ``followset.envelope.Envelope`` that must equal the env's ``ActionLimits`` (A3)
+ENVELOPE_FIELDS = ("min_speed", "max_speed", "max_accel", "max_turn_rate", "max_jerk", "max_turn_accel",
+                   "envelope_gain", "tracking_k1", "tracking_k0")
+
+
+@dataclasses.dataclass(frozen=True)
+class ErrorSetTerms:
+    """The error set E = {ξ = (e, ė) : ξᵀ(P⊗I₂)ξ ≤ c} the end test reads (units: e [m/s], ė [m/s²])."""
+
+    P11: float      #: P[0, 0]
+    P12: float      #: P[0, 1] = P[1, 0]
+    P22: float      #: P[1, 1]
+    c: float        #: level (> 0)
+    e_max: float    #: [m/s] largest |e| on E
+    ed_max: float   #: [m/s²] largest |ė| on E
+
+
+@dataclasses.dataclass(frozen=True)
+class ProofTerms:
+    """What the shield's proof reads from a certificate (:func:`proof_terms`, the one place it is read)."""
+
+    envelope: Any               #: the envelope the certificate was made for (the :data:`ENVELOPE_FIELDS`)
+    speed: float                #: [m/s] backup speed v (trailer speed along the streamlines)
+    control_period: float       #: [s] h the tail was proved for
+    error_set: ErrorSetTerms    #: E
+    field: Any                  #: the backup field Ψ (a :class:`followset.fields.VectorField`)
+    tail_proved: bool = False   #: the certificate proves the tail (A4, A5, A7) for this map
+    tail_reason: str = ""       #: why not, when it does not
+
+
+def proof_terms(cert) -> ProofTerms:
+    """The proof terms of certificate ``cert`` (format 2): the ONLY place the shield reads them.
+
+    ``cert.envelope`` (``followset.envelope.Envelope``), ``cert.backup`` (``followset.envelope.Backup``: the
+    certified speed v [m/s], control_period [s]), ``cert.error_set`` (``followset.error_set.ErrorSet``: P11,
+    P12, P22, c, e_max, ed_max), ``cert.backup_field`` (Ψ_v) and the manifest's ``tail`` claim: whether the
+    tail (A4, A5, A7) is proved for this map, and if not, why.
+    """
+    tail = cert.manifest.get("tail", {})
+    return ProofTerms(envelope=cert.envelope, speed=float(cert.backup.speed),
+                      control_period=float(cert.backup.control_period),
+                      error_set=_error_set_terms(cert.error_set), field=cert.backup_field,
+                      tail_proved=bool(tail.get("proved", False)), tail_reason=str(tail.get("reason", "")))
+
+
+def _error_set_terms(es) -> ErrorSetTerms:
+    """:class:`ErrorSetTerms` of a ``followset.error_set.ErrorSet`` (its float level ``c_float`` when ``c`` is
+    an exact rational; the end test's 1e-9·c slack covers the rounding to the nearest float)."""
+    c = getattr(es, "c_float", es.c)
+    terms = ErrorSetTerms(float(es.P11), float(es.P12), float(es.P22), float(c), float(es.e_max), float(es.ed_max))
+    for k in ("P11", "P22", "c", "e_max", "ed_max"):
+        v = getattr(terms, k)
+        if not (math.isfinite(v) and v > 0):
+            raise CertificateError(f"proof_terms: error_set.{k} must be a finite number > 0, got {v!r}", 4)
+    if not (math.isfinite(terms.P12) and terms.P12 * terms.P12 < terms.P11 * terms.P22):
+        raise CertificateError(f"proof_terms: error_set P = [[{terms.P11}, {terms.P12}], [{terms.P12}, "
+                               f"{terms.P22}]] is not positive definite", 4)
+    return terms
 
 
 class FollowSetShield(gym.Wrapper):
@@ -124,10 +207,13 @@ class FollowSetShield(gym.Wrapper):
             be for the env's map; else, or if it fails, CertificateError (code 3 other
             map, 4 altered or malformed, 5 a claim does not hold).
         config : ShieldConfig or dict
-            Rollout horizon, tolerances, margins and reward weights.
+            Rollout horizon, margin floors, reward weights, ``unverified``.
         cache_dir : path
             Certificate cache and trust store (default ``$FOLLOWSET_CACHE`` or
             ``~/.cache/followset``).
+
+        Raises ValueError (naming both values) when the env's configuration is outside what the
+        certificate proves (A2, A3, A10 of the module docstring), unless ``config.unverified``.
         """
         super().__init__(env)
         base = env.unwrapped
@@ -151,44 +237,86 @@ class FollowSetShield(gym.Wrapper):
             raise CertificateError(f"FollowSetShield: the certificate of map {spec.name!r} has an empty viable "
                                    f"set: no backup is verified anywhere", 5)
         self.certificate = cert
-        self.field = cert.paving.field
+        self.proof = pt = proof_terms(cert)
+        self.field = pt.field
         self._base = base
+        off = self._assumptions_off(base, pt)
+        if off and not cfg.unverified:
+            raise ValueError("FollowSetShield: the env's configuration is outside what the certificate proves: "
+                             + "; ".join(off) + " (or pass shield={'unverified': True} for an unverified shield)")
+        if off:
+            logger.warning("FollowSetShield: UNVERIFIED shield (unverified=True); assumptions off: %s",
+                           "; ".join(off))
+        if not pt.tail_proved:
+            logger.warning("FollowSetShield: the certificate of map %r does not prove the tail after a backup "
+                           "plan (%s): the end test (tracking error in E, y in V) is checked in the model but "
+                           "is not a proof; info['shield']['verified'] is False", spec.name, pt.tail_reason)
+        self.assumptions_off = tuple(off)
+        self.verified = not off and pt.tail_proved
         self._params = base.step_params                     # the env's own integrator and flat input
-        self._geom = kernels.robot_geometry(MapGeometry(spec), collision_margin=cfg.collision_margin,
-                                            workspace_margin=cfg.workspace_margin)
-        self._tape = sk.field_tape(self.field.tape(("psi", "jacobian", "hessian")))
+        geo = MapGeometry(spec)
+        max_margin = max(sk.MAX_MOTION_MARGIN, cfg.collision_margin, cfg.workspace_margin)
+        # the broad phase sized for the largest per-substep margin; the workspace box is not shrunk
+        self._geom = kernels.robot_geometry(geo, collision_margin=max_margin, workspace_margin=0.0)
+        self._tape = self._field_tape(self.field)
         root = np.asarray(cert.paving.box, dtype=float)
         lim = base.limits
+        robot = spec.robot
         self._vok, v_x0, v_y0, v_gx, v_gy = depth_raster(cert.viable_cells, root)
         self._inside_ok, *self._inside_grid = depth_raster(cert.paving.inside, root)
         dt = base.sim.control_period
         self._max_steps = int(math.ceil(cfg.horizon / dt))
         self._min_steps = int(math.ceil(cfg.min_horizon / dt - 1e-9))
+        es = pt.error_set
         self._sp = sk.shield_params(
-            k1=lim.tracking_k1, k0=lim.tracking_k0, min_z3=1e-6, hitch_limit=base.hitch_bound - cfg.hitch_margin,
-            e_tol=cfg.tracking_tolerance, ed_tol=cfg.tracking_rate_tolerance, v_x0=v_x0, v_y0=v_y0, v_gx=v_gx,
-            v_gy=v_gy, margin_base=cfg.viable_margin, margin_gain=cfg.viable_margin_gain,
-            pole=math.sqrt(lim.tracking_k0), collision_margin=cfg.collision_margin, max_steps=self._max_steps,
-            min_steps=self._min_steps)
-        self._out = np.empty(6)
+            k1=lim.tracking_k1, k0=lim.tracking_k0, min_z3=1e-6, hitch_bound=base.hitch_bound,
+            hitch_margin=cfg.hitch_margin, collision_margin=cfg.collision_margin,
+            workspace_margin=cfg.workspace_margin, max_margin=max_margin, robot_reach=geo.reach,
+            r_trailer=max(math.hypot(robot.trailer[0] / 2, robot.trailer[1] / 2), robot.hitch),   # + hitch bar
+            r_tank=math.hypot(robot.tank[0] / 2, robot.tank[1] / 2), rk_eps=sk.RK_EPS,
+            rk_eps_angle=sk.RK_EPS_ANGLE, P11=es.P11, P12=es.P12, P22=es.P22, c=es.c, v_x0=v_x0, v_y0=v_y0,
+            v_gx=v_gx, v_gy=v_gy, max_steps=self._max_steps, min_steps=self._min_steps)
+        self._out = np.empty(sk.OUT_SIZE)
         self._zero2 = np.zeros(2)
         self._plan_left = 0
         self._n_steps = 0
         self._n_interventions = 0
         self._overlays_added = False
-        self.field_speed_check = self._field_speed_report()
 
     # ------------------------------------------------------------ helpers
-    def _field_speed_report(self) -> dict:
-        """Largest |Ψ| on V's cell centres against the env's speed band (the backup is applied unclipped)."""
-        c = self.certificate.viable_cells.mean(axis=2)
-        v = float(np.max(np.linalg.norm(self.field(c), axis=1))) if len(c) else 0.0
-        lim = self._base.limits
-        rep = {"max_field_speed_on_V": v, "env_max_speed": lim.max_speed}
-        if v > lim.max_speed:
-            logger.info("shield: the backup field reaches %.2f m/s on V, above the agent's speed cap %.2f m/s; "
-                        "the backup input is applied unclipped (the guarantee holds for the model)", v, lim.max_speed)
-        return rep
+    @staticmethod
+    def _field_tape(field) -> sk.FieldTape:
+        """The kernels' tape of the backup field: for Ψ_v = ConstantSpeed(Ψ, v), Ψ's tape with the chain rule
+        in the kernel (:func:`trailer_env.shield_kernels.constant_speed_row`, the same values as Ψ_v's own
+        symbolic tape to rounding, at half the cost); any other field: its own tape."""
+        from followset import fields as _fields
+        cs = getattr(_fields, "ConstantSpeed", None)
+        if cs is not None and isinstance(field, cs):
+            return sk.field_tape(field.base.tape(("psi", "jacobian", "hessian")), speed=field.speed)
+        return sk.field_tape(field.tape(("psi", "jacobian", "hessian")))
+
+    @staticmethod
+    def _assumptions_off(base: TankTrailerEnv, pt: ProofTerms) -> list[str]:
+        """One message per assumption of the theorem the env's configuration breaks (A2, A3, A10)."""
+        off = []
+        sim, lim = base.sim, base.limits
+        if sim.control_period != pt.control_period:
+            off.append(f"A3: the certificate proves the tail for control_period {pt.control_period!r} s; the env "
+                       f"has sim.control_period {sim.control_period!r} s (re-certify for it)")
+        for name in ENVELOPE_FIELDS:
+            want, have = getattr(pt.envelope, name), getattr(lim, name)
+            if float(want) != float(have):
+                off.append(f"A3: the certificate was made for envelope {name} = {want!r}; the env's ActionLimits "
+                           f"has {name} = {have!r}")
+        if sim.dt > sk.RK_DT_MAX:
+            n = int(math.ceil(sim.control_period / sk.RK_DT_MAX - 1e-12))
+            off.append(f"A2: the RK4 substep control_period/substeps = {sim.dt!r} s exceeds {sk.RK_DT_MAX} s, "
+                       f"the longest for which the RK4 defect bound RK_EPS = {sk.RK_EPS} m was measured "
+                       f"(use substeps >= {n})")
+        if sim.min_speed >= pt.speed - pt.error_set.e_max:
+            off.append(f"A10: sim.min_speed {sim.min_speed!r} m/s must be < backup speed - e_max = {pt.speed!r} - "
+                       f"{pt.error_set.e_max!r} m/s (the stall branch must never be taken in the tail)")
+        return off
 
     def _rollout(self, s: np.ndarray) -> tuple[int, int]:
         q = np.array(s, dtype=float)
@@ -203,7 +331,7 @@ class FollowSetShield(gym.Wrapper):
         return sk.STATUS[st], int(k)
 
     def backup_trajectory(self, s, seconds: float) -> np.ndarray:
-        """States (n + 1, 6) of the backup from s every control period for ``seconds`` (no checks)."""
+        """States (n + 1, 6) of the backup (enveloped input) from s every control period for ``seconds`` (no checks)."""
         n = int(math.ceil(seconds / self._base.sim.control_period))
         out = np.empty((n + 1, 6))
         sk.rollout_states(np.asarray(s, dtype=float), self._params, self._sp, n, self._tape, out)
@@ -242,7 +370,7 @@ class FollowSetShield(gym.Wrapper):
             b.add_render_overlay(self.certificate.viable_cells, (31, 79, 255, 60))
             self._overlays_added = True
         info = dict(info)
-        info["shield"] = {"start_draws": tries, "plan_steps": int(k)}
+        info["shield"] = {"start_draws": tries, "plan_steps": int(k), "verified": self.verified}
         return obs, info
 
     def step(self, action):
@@ -264,7 +392,8 @@ class FollowSetShield(gym.Wrapper):
         intervened = st != sk.OK
         agent_a = out[0:2].copy()
         if intervened:
-            applied = out[2:4].copy()
+            applied = out[2:4].copy()                       # exactly what the rollouts simulate (enveloped β)
+            applied_norm = out[6:8].copy()
             reason = f"{sk.PHASES[phase]}: {sk.STATUS[st]}"
             if phase == 1:
                 reason += f" at t=+{(k + 1) * b.sim.control_period:.1f} s"
@@ -274,21 +403,26 @@ class FollowSetShield(gym.Wrapper):
             self._plan_left -= 1
         else:
             applied, reason = agent_a, ""
+            if flat_mode:
+                applied_norm = np.clip(act, -1.0, 1.0)
+            else:                                           # velocity mode: the flat action asking for a_in
+                lim = b.limits
+                applied_norm = np.clip(agent_a / (lim.max_jerk, lim.max_turn_accel), -1.0, 1.0)
             self._plan_left = int(k)
         b.render_alert = intervened
         decide_s = time.perf_counter() - t0
         obs, reward, terminated, truncated, info = self.env.step(action)
         left = self._plan_left
         if intervened and not terminated and (left == self._min_steps - 1 or (left < 0 and left % 10 == 0)):
-            # Past its end the plan needs no extension: its end point was deep enough in V with small
-            # tracking error, which V's invariance covers. Re-verifying (now and then, not every step)
-            # restores a model-checked look-ahead; it may fail while y is between two visits of V.
+            # Past its end the plan needs no extension: it ended with ξ in E and y in V, from where the
+            # certificate proves the tail (A4-A7). Re-verifying (now and then, not every step) restores a
+            # model-checked look-ahead; it may fail while y is between two visits of V.
             s2 = b.full_state
             st2, k2 = self._rollout(s2)
             if st2 == sk.OK:
                 self._plan_left = int(k2)
             else:
-                logger.debug("shield: following the backup past its verified plan (in V's certificate); "
+                logger.debug("shield: following the backup past its verified plan (the certificate's tail); "
                              "re-verification from %s: %s", s2[:5], sk.STATUS[st2])
         cfg = self.config
         terms = {"intervention": -cfg.intervention_penalty if intervened else 0.0,
@@ -298,8 +432,9 @@ class FollowSetShield(gym.Wrapper):
         self._n_steps += 1
         self._n_interventions += int(intervened)
         info["shield"] = {"intervened": intervened, "agent_action": agent_a, "applied_action": applied,
-                          "reason": reason, "time": time.perf_counter() - t0, "decide_time": decide_s,
-                          "plan_steps": max(self._plan_left, 0)}
+                          "applied_normalized": applied_norm, "reason": reason,
+                          "time": time.perf_counter() - t0, "decide_time": decide_s,
+                          "plan_steps": max(self._plan_left, 0), "verified": self.verified}
         return obs, reward, terminated, truncated, info
 
 

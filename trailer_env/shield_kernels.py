@@ -5,13 +5,37 @@ elsewhere: the closed loop :func:`followset.model.advance_row` (the env's own
 RK4), eq. (5) :func:`followset.model.flat_coordinates_row`, the field Ψ, JΨ, HΨ as a
 :class:`followset.tape.Tape` (:func:`followset.tape.eval_tape`), the tracking
 controller :func:`followset.controller.beta_row`, the flat-mode envelope
-:func:`trailer_env.kernels.envelope_row` and the geometry
-:func:`trailer_env.geometry.collision_row` / :func:`~trailer_env.geometry.workspace_row`
-(kept consistent with pymunk by ``tests/test_env_geometry.py`` and ``tests/test_shield.py``).
+:func:`trailer_env.kernels.envelope_row`, the continuous-time motion bound
+:func:`trailer_env.motion.substep_motion_row` and the geometry
+:func:`trailer_env.geometry.collision_row` (kept consistent with pymunk by
+``tests/test_env_geometry.py`` and ``tests/test_shield.py``).
 
 Parameters are named structures: the env's :data:`trailer_env.kernels.STEP_PARAMS` record,
 this module's :data:`SHIELD_PARAMS` record (:func:`shield_params`), the field's
-:class:`FieldTape` and the map's :class:`trailer_env.kernels.RobotGeometry`.
+:class:`FieldTape` and the map's :class:`trailer_env.kernels.RobotGeometry`, whose ``reach``
+is the robot's reach plus the largest margin a substep may ask (``max_margin``) and whose
+``workspace`` is the map's box, not shrunk (the margins are per substep).
+
+## What every rollout does (design ``docs/design/shield_proof.md`` §1, §3.4, §4)
+
+* **One envelope** (claim 1 of the theorem in :mod:`trailer_env.shield`): the backup's input is
+  applied the way the agent's is, a = envelope_row(z, clip(β1, ±max_jerk), clip(β2, ±max_turn_accel))
+  (:func:`enveloped_backup`, the env's :data:`~trailer_env.kernels.STEP_PARAMS` limits), so every
+  applied input is one of the agent's set A(z).
+* **Continuous time** (A8): before each RK4 substep, from the flat state at its start and the held input,
+  :func:`~trailer_env.motion.substep_motion_row` bounds the path length s of every robot point and the
+  hitch-angle change Δ over the substep. The substep is checked at BOTH ends with
+
+      collision clearance ≥ m = max(collision_margin, max(s_trailer, s_tank)/2 + rk_eps)
+      workspace clearance ≥ m_w = max(workspace_margin, same)
+      |x3 − x4| ≤ hitch_bound − max(hitch_margin, Δ/2 + rk_eps_angle)
+
+  (a point whose path has length ≤ s is, at every intermediate time, within s/2 of its position at one
+  end; clearances are lower bounds of the Euclidean distance: the separating-axis gap along a unit axis
+  is ≤ the distance). A substep whose margin exceeds ``max_margin`` (the broad phase's allowance) or is
+  infinite is refused (status ``motion_bound``); an RK4 stage at the singular speed is ``singular``.
+* **Proven end test** (A9): verified after at least ``min_steps`` periods when the tracking error
+  ξ = (e, ė) satisfies ξᵀ(P⊗I₂)ξ ≤ c·(1 − 1e-9) and y lies in a pixel of V's depth raster (depth ≥ 0).
 
 Outcomes (:data:`STATUS`): what a rollout proves about the *simulated model*.
 """
@@ -30,31 +54,61 @@ from followset.raster import chebyshev_depth   # re-exported: the depth of :func
 from followset.tape import Tape, eval_tape
 
 from . import geometry, kernels
+from .motion import substep_motion_row
 
 __all__ = ["STATUS", "PHASES", "SHIELD_PARAMS", "shield_params", "FieldTape", "field_tape", "violation_code",
-           "backup_rollout", "shield_check", "rollout_states", "depth_at", "required_margin", "chebyshev_depth"]
+           "clearance_row", "substep_margins", "constant_speed_row", "enveloped_backup", "end_ok", "backup_rollout",
+           "shield_check",
+           "rollout_states", "depth_at", "chebyshev_depth", "RK_EPS", "RK_EPS_ANGLE", "RK_DT_MAX",
+           "MAX_MOTION_MARGIN", "END_SLACK", "OUT_SIZE"]
 
 _JIT = dict(cache=True, nogil=True)
 
 #: status codes of a check, by what they show
-STATUS = ("verified", "collision", "workspace", "hitch", "singular", "no_convergence", "non_finite")
+STATUS = ("verified", "collision", "workspace", "hitch", "singular", "no_convergence", "non_finite", "motion_bound")
 #: where a check failed: the proposed step itself, or the backup rollout after it
 PHASES = ("agent_step", "backup_rollout")
 
-#: The shield's parameters (numpy record dtype; build them with :func:`shield_params`): the tracking
-#: gains ``k1`` [1/s], ``k0`` [1/s²] and ``min_z3`` [m/s] (β singular below), ``hitch_limit`` [rad]
-#: (map bound − margin), the end tolerances ``e_tol`` [m/s], ``ed_tol`` [m/s²], the raster of V
-#: (origin ``v_x0``, ``v_y0``, pixel ``v_gx``, ``v_gy`` [m]), the end clearance ``margin_base`` [m]
-#: + ``margin_gain`` × drift bound at the error pole ``pole`` [1/s] (:func:`required_margin`),
-#: ``collision_margin`` [m] and the rollout length bounds ``max_steps``, ``min_steps`` (control periods).
-SHIELD_PARAMS = np.dtype([("k1", np.float64), ("k0", np.float64), ("min_z3", np.float64),
-                          ("hitch_limit", np.float64), ("e_tol", np.float64), ("ed_tol", np.float64),
-                          ("v_x0", np.float64), ("v_y0", np.float64), ("v_gx", np.float64), ("v_gy", np.float64),
-                          ("margin_base", np.float64), ("margin_gain", np.float64), ("pole", np.float64),
-                          ("collision_margin", np.float64), ("max_steps", np.int64), ("min_steps", np.int64)],
-                         align=True)
+OK, COLLISION, WORKSPACE, HITCH, SINGULAR, NO_CONVERGENCE, NON_FINITE, MOTION_BOUND = range(8)
 
-OK, COLLISION, WORKSPACE, HITCH, SINGULAR, NO_CONVERGENCE, NON_FINITE = range(7)
+#: [m] assumption A2: bound on |RK4 state − continuous solution| of every robot point (position of the tank
+#: and trailer centres + r × heading error) after one RK4 substep of length dt ≤ :data:`RK_DT_MAX`, from the
+#: same state, inputs in the agent's set, z3 ∈ [min_speed, max_speed + 0.1], |z4| ≤ max_accel,
+#: |z6| ≤ max_turn_rate
+#: (ActionLimits defaults). Measured (tests/test_shield_proof.py::test_rk_eps_bounds_the_rk4_defect, 20 000 random
+#: states and enveloped inputs, reference 64 substeps of dt/64): worst 4.6e-5 m at dt = 0.1 s (6.1e-5 m on a second
+#: sample of 20 000 with z3 up to max_speed + 0.1 and 30% action-box corners); this is ≥ 16× the larger.
+RK_EPS = 1e-3
+#: [rad] the same for the hitch angle x3 − x4: measured worst 3.9e-5 rad (9.5e-5 rad on the second sample) at
+#: dt = 0.1 s: ≥ 21× the larger.
+RK_EPS_ANGLE = 2e-3
+#: [s] the longest RK4 substep (control_period / substeps) for which :data:`RK_EPS` was measured; the shield
+#: refuses a longer one (at dt = 0.2 s the defect is already 2.0e-3 m, at 0.5 s 0.27 m).
+RK_DT_MAX = 0.1
+#: [m] the largest per-substep motion margin allowed by default (the broad phase is sized for it)
+MAX_MOTION_MARGIN = 0.5
+#: [-] relative float slack of the end test ξᵀ(P⊗I₂)ξ ≤ c·(1 − END_SLACK)
+END_SLACK = 1e-9
+#: length of :func:`shield_check`'s ``out`` array
+OUT_SIZE = 8
+
+#: The shield's parameters (numpy record dtype; build them with :func:`shield_params`): the tracking
+#: gains ``k1`` [1/s], ``k0`` [1/s²] and ``min_z3`` [m/s] (β singular below); the map's ``hitch_bound``
+#: [rad] and the user floors ``hitch_margin`` [rad], ``collision_margin``, ``workspace_margin`` [m];
+#: ``max_margin`` [m] (largest per-substep margin, the broad-phase allowance of the geometry's ``reach``),
+#: ``robot_reach`` [m] (the robot lies within this of the tank centre, no margin), the motion radii
+#: ``r_trailer`` (trailer parts and hitch bar around the trailer centre) and ``r_tank`` [m], the RK4
+#: defect bounds ``rk_eps`` [m], ``rk_eps_angle`` [rad]; the error set E = {ξᵀ(P⊗I₂)ξ ≤ c}: ``P11``,
+#: ``P12``, ``P22`` [s², s³, s⁴ units of e, ė], ``c``; the raster of V (origin ``v_x0``, ``v_y0``,
+#: pixel ``v_gx``, ``v_gy`` [m]) and the rollout length bounds ``max_steps``, ``min_steps`` (control periods).
+SHIELD_PARAMS = np.dtype([("k1", np.float64), ("k0", np.float64), ("min_z3", np.float64),
+                          ("hitch_bound", np.float64), ("hitch_margin", np.float64),
+                          ("collision_margin", np.float64), ("workspace_margin", np.float64),
+                          ("max_margin", np.float64), ("robot_reach", np.float64), ("r_trailer", np.float64),
+                          ("r_tank", np.float64), ("rk_eps", np.float64), ("rk_eps_angle", np.float64),
+                          ("P11", np.float64), ("P12", np.float64), ("P22", np.float64), ("c", np.float64),
+                          ("v_x0", np.float64), ("v_y0", np.float64), ("v_gx", np.float64), ("v_gy", np.float64),
+                          ("max_steps", np.int64), ("min_steps", np.int64)], align=True)
 
 
 def shield_params(**fields) -> np.ndarray:
@@ -77,17 +131,67 @@ def shield_params(**fields) -> np.ndarray:
 
 
 class FieldTape(NamedTuple):
-    """A field's Ψ, JΨ, HΨ tape as :func:`followset.tape.eval_tape` reads it (:func:`field_tape`)."""
+    """A field's Ψ, JΨ, HΨ tape as :func:`followset.tape.eval_tape` reads it (:func:`field_tape`).
+
+    ``speed`` > 0: the tape is the base field Ψ's and the kernels evaluate the constant-speed field
+    Ψ_v = v·Ψ/|Ψ| from it by the chain rule (:func:`constant_speed_row`); 0: the tape's field as is."""
 
     code: np.ndarray     #: (L, 4) int64 instructions
     consts: np.ndarray   #: constants the instructions load
     outs: np.ndarray     #: (14,) int64 registers of Ψ (2), JΨ (4), HΨ (8)
     n_regs: int          #: registers the tape needs (regs[0], regs[1] = y)
+    speed: float = 0.0   #: [m/s] v of Ψ_v = v·Ψ/|Ψ| applied on top of the tape, or 0
 
 
-def field_tape(tape: Tape) -> FieldTape:
-    """:class:`FieldTape` of a :class:`followset.tape.Tape` (``field.tape(("psi", "jacobian", "hessian"))``)."""
-    return FieldTape(tape.code, tape.consts, tape.outs, int(tape.n_regs))
+def field_tape(tape: Tape, speed: float = 0.0) -> FieldTape:
+    """:class:`FieldTape` of a :class:`followset.tape.Tape` (``field.tape(("psi", "jacobian", "hessian"))``).
+
+    ``speed`` [m/s] (finite, ≥ 0): > 0 makes the kernels use Ψ_v = v·Ψ/|Ψ| of the tape's field Ψ (the
+    symbolic tape of Ψ_v is 2-3× longer than Ψ's; the chain rule costs ~40 flops)."""
+    speed = float(speed)
+    if not (math.isfinite(speed) and speed >= 0.0):
+        raise ValueError(f"field_tape: parameter 'speed' must be a finite number >= 0 [m/s], got {speed!r}")
+    return FieldTape(tape.code, tape.consts, tape.outs, int(tape.n_regs), speed)
+
+
+@numba.njit(**_JIT, _nrt=False)
+def constant_speed_row(f, v):
+    """In place on f (14,) = Ψ (2), JΨ (4, row-major), HΨ (8, [i, j, k] at 6 + 4i + 2j + k) at one point:
+    the same of Ψ_v = v·Ψ/n, n = |Ψ| (chain rule; inf/NaN where Ψ = 0, which β then flags):
+
+        n_j = Ψ_k J_kj / n,   n_jl = (J_kj J_kl + Ψ_k H_kjl)/n − n_j n_l / n
+        ∂_j(Ψ_i/n) = J_ij/n − Ψ_i n_j/n²
+        ∂_jl(Ψ_i/n) = H_ijl/n − (J_ij n_l + J_il n_j + Ψ_i n_jl)/n² + 2 Ψ_i n_j n_l/n³
+    """
+    p0, p1 = f[0], f[1]
+    n = math.sqrt(p0 * p0 + p1 * p1)
+    inv = 1.0 / n
+    J00, J01, J10, J11 = f[2], f[3], f[4], f[5]
+    nj0 = (p0 * J00 + p1 * J10) * inv
+    nj1 = (p0 * J01 + p1 * J11) * inv
+    n00 = (J00 * J00 + J10 * J10 + p0 * f[6] + p1 * f[10]) * inv - nj0 * nj0 * inv
+    n01 = (J00 * J01 + J10 * J11 + p0 * f[7] + p1 * f[11]) * inv - nj0 * nj1 * inv
+    n11 = (J01 * J01 + J11 * J11 + p0 * f[9] + p1 * f[13]) * inv - nj1 * nj1 * inv
+    inv2 = inv * inv
+    inv3 = inv2 * inv
+    nj = (nj0, nj1)
+    for i in range(2):
+        pi = f[i]
+        for j in range(2):
+            for l in range(j, 2):
+                Jij = f[2 + 2 * i + j]
+                Jil = f[2 + 2 * i + l]
+                njl_ = n00 if (j == 0 and l == 0) else (n11 if j == 1 else n01)
+                h = (f[6 + 4 * i + 2 * j + l] * inv - (Jij * nj[l] + Jil * nj[j] + pi * njl_) * inv2
+                     + 2.0 * pi * nj[j] * nj[l] * inv3)
+                f[6 + 4 * i + 2 * j + l] = v * h
+                f[6 + 4 * i + 2 * l + j] = v * h
+    for i in range(2):
+        pi = f[i]
+        for j in range(2):
+            f[2 + 2 * i + j] = v * (f[2 + 2 * i + j] * inv - pi * nj[j] * inv2)
+    f[0] = v * p0 * inv
+    f[1] = v * p1 * inv
 
 
 # _nrt=False: takes arrays but allocates none, so a call does no reference counting
@@ -107,50 +211,36 @@ def depth_at(y0, y1, depth, x0, yy0, gx, gy):
 
 
 @numba.njit(**_JIT, _nrt=False)
-def required_margin(e, ed, sp):
-    """Clearance [m] inside V asked of a rollout's end point with tracking errors |e| = e, |ė| = ed.
-
-    With ë + k1·ė + k0·e = 0 critically damped at pole p (paper: k1 = 2, k0 = 1, p = 1),
-    e(t) = (e0 + (ė0 + p·e0)·t)·e^(−pt), so the trailer's remaining drift from the field,
-    ∫|e| dt, is at most 2|e0|/p + |ė0|/p². The margin is base + gain × that bound.
-    ``sp``: one :data:`SHIELD_PARAMS` record (``shield_params(...)[0]``).
-    """
-    p = sp.pole
-    return sp.margin_base + sp.margin_gain * (2.0 * e / p + ed / (p * p))
+def end_ok(z0, z1, e0, e1, ed0, ed1, vdepth, sp):
+    """The end test of a rollout (A9): ξᵀ(P⊗I₂)ξ ≤ c·(1 − END_SLACK) for ξ = (e, ė) and y = (z0, z1) in a
+    pixel of V's depth raster (depth ≥ 0). ``sp``: one :data:`SHIELD_PARAMS` record."""
+    v = sp.P11 * (e0 * e0 + e1 * e1) + 2.0 * sp.P12 * (e0 * ed0 + e1 * ed1) + sp.P22 * (ed0 * ed0 + ed1 * ed1)
+    if not v <= sp.c * (1.0 - END_SLACK):
+        return False
+    return depth_at(z0, z1, vdepth, sp.v_x0, sp.v_y0, sp.v_gx, sp.v_gy) >= 0
 
 
 @numba.njit(**_JIT, _nrt=False)
-def _end_ok(z0, z1, e, ed, vdepth, sp):
-    """The end condition of a backup rollout: small tracking errors and y deep enough inside V."""
-    if e > sp.e_tol or ed > sp.ed_tol:
-        return False
-    d = depth_at(z0, z1, vdepth, sp.v_x0, sp.v_y0, sp.v_gx, sp.v_gy)
-    if d < 0:
-        return False
-    return d * min(sp.v_gx, sp.v_gy) >= required_margin(e, ed, sp)
+def clearance_row(q, sp, geom, P, Pn):
+    """(collision clearance [m], workspace clearance [m], |hitch angle| [rad]) of state q (6,) (finite).
 
-
-@numba.njit(**_JIT, _nrt=False)
-def violation_code(q, sp, geom, P, Pn):
-    """What is violated at state q (6,) with the safety margins: 0 nothing, else COLLISION / WORKSPACE / HITCH.
-
-    ``sp``: one :data:`SHIELD_PARAMS` record (hitch limit, collision margin); ``geom``: the
-    :class:`~trailer_env.kernels.RobotGeometry` whose ``reach`` already includes the collision
-    margin (broad phase) and whose ``workspace`` is shrunk by its margin. P, Pn: (10, 2) work arrays.
+    Collision clearance: the smallest separating-axis gap of any robot part from any obstacle piece within
+    ``geom.reach`` of the tank centre (a lower bound of the Euclidean distance; < 0: overlap; inf if no piece
+    is that near, then the true clearance exceeds ``geom.reach − sp.robot_reach`` = the largest margin).
+    Workspace clearance: min over the tank and trailer corners of the distance to the walls (< 0: outside);
+    when the robot's reach disc is far from every wall and piece, the lower bound
+    (distance of the tank centre to the walls) − robot_reach. P, Pn: (10, 2) work arrays.
     """
-    for j in range(6):
-        if not math.isfinite(q[j]):
-            return NON_FINITE
     d = q[2] - q[3]
-    lim = sp.hitch_limit
-    if abs(d) > lim and abs(model.wrap_angle_row(d)) > lim:     # wrap only when needed (the modulo is slow)
-        return HITCH
-    # broad phase: the robot lies in the disc of radius reach − margin around the tank centre
+    hd = abs(d)
+    if hd > math.pi:
+        hd = abs(model.wrap_angle_row(d))               # wrap only when needed (the modulo is slow)
     x0, x1 = q[0], q[1]
     reach = geom.reach
     ws = geom.workspace
     bbox = geom.bboxes
-    near = not (x0 - reach >= ws[0] and x0 + reach <= ws[1] and x1 - reach >= ws[2] and x1 + reach <= ws[3])
+    far_ws = min(min(x0 - ws[0], ws[1] - x0), min(x1 - ws[2], ws[3] - x1))
+    near = far_ws < reach
     if not near:
         for j in range(bbox.shape[0]):
             if x0 + reach >= bbox[j, 0] and x0 - reach <= bbox[j, 1] and x1 + reach >= bbox[j, 2] \
@@ -158,34 +248,74 @@ def violation_code(q, sp, geom, P, Pn):
                 near = True
                 break
     if not near:
-        return OK
+        return math.inf, far_ws - sp.robot_reach, hd
     depth = geometry.collision_row(x0, x1, q[2], q[3], geom.footprint, reach, geom.points, geom.normals,
-                                   geom.starts, bbox, P, Pn)
-    if depth < sp.collision_margin:
+                                   geom.starts, bbox, P, Pn)                  # fills P with the parts
+    cw = math.inf
+    for v in range(8):
+        cw = min(cw, min(min(P[v, 0] - ws[0], ws[1] - P[v, 0]), min(P[v, 1] - ws[2], ws[3] - P[v, 1])))
+    return depth, cw, hd
+
+
+@numba.njit(**_JIT, _nrt=False)
+def _verdict(cc, cw, hd, m, mw, mh, sp):
+    """COLLISION / WORKSPACE / HITCH if a clearance is below its margin, else OK (hitch checked first)."""
+    if not hd <= sp.hitch_bound - mh:
+        return HITCH
+    if not cc >= m:
         return COLLISION
-    if geometry.workspace_row(P, ws):
+    if not cw >= mw:
         return WORKSPACE
     return OK
 
 
 @numba.njit(**_JIT, _nrt=False)
-def _beta(q, p, sp, tape, regs, f, z, b):
-    """b (6,) = β(φ(q)) and the tracking errors for state q; returns True if β is singular."""
-    z[0], z[1], z[2], z[3], z[4], z[5] = model.flat_coordinates_row(q[0], q[1], q[2], q[3], q[4], q[5],
-                                                                    p.hitch)         # eq. (5)
-    regs[0] = z[0]
-    regs[1] = z[1]
-    eval_tape(tape.code, tape.consts, regs, tape.outs, f)        # Ψ, JΨ, HΨ at y
-    return beta_row(z, f, sp.k1, sp.k0, sp.min_z3, b)
+def violation_code(q, sp, geom, P, Pn, margin, ws_margin, hitch_margin):
+    """What is violated at state q (6,) with these margins: OK, else COLLISION / WORKSPACE / HITCH / NON_FINITE.
+
+    ``margin`` [m]: collision clearance asked (≤ geom.reach − sp.robot_reach, the broad phase's allowance);
+    ``ws_margin`` [m]: workspace clearance asked; ``hitch_margin`` [rad]: |x3 − x4| ≤ sp.hitch_bound − this.
+    ``sp``: one :data:`SHIELD_PARAMS` record; ``geom``: :class:`~trailer_env.kernels.RobotGeometry`.
+    """
+    for j in range(6):
+        if not math.isfinite(q[j]):
+            return NON_FINITE
+    cc, cw, hd = clearance_row(q, sp, geom, P, Pn)
+    return _verdict(cc, cw, hd, margin, ws_margin, hitch_margin, sp)
 
 
 @numba.njit(**_JIT, _nrt=False)
-def _checked_period(q, a1, a2, p, sp, geom, P, Pn):
-    """One control period of the env's RK4 with (a1, a2) held, in place on q, every substep checked
-    (:func:`violation_code`); headings wrapped at the end as the env does. Returns the first violation or OK."""
+def substep_margins(q, a1, a2, p, sp):
+    """(collision margin, workspace margin [m], hitch margin [rad]) a substep from state q (6,) with (a1, a2)
+    held must keep at both ends (design §4; :func:`trailer_env.motion.substep_motion_row` at the flat state of q)."""
+    d = q[2] - q[3]
+    z3 = q[4] * math.cos(d)                             # eq. (5)
+    z6 = q[4] * math.sin(d) / p.hitch
+    s_tr, s_tk, d_h = substep_motion_row(z3, q[5], z6, a1, a2, p.dt, p.hitch, sp.r_trailer, sp.r_tank)
+    half = 0.5 * max(s_tr, s_tk) + sp.rk_eps
+    return (max(sp.collision_margin, half), max(sp.workspace_margin, half),
+            max(sp.hitch_margin, 0.5 * d_h + sp.rk_eps_angle))
+
+
+@numba.njit(**_JIT, _nrt=False)
+def _checked_period(q, a1, a2, p, sp, geom, P, Pn, clr):
+    """One control period of the env's RK4 with (a1, a2) held, in place on q, every substep checked at both
+    ends with its own margins (:func:`substep_margins`); headings wrapped at the end as the env does.
+    ``clr`` (3,): :func:`clearance_row` of q on entry, of the new q on return. Returns the first failure or OK."""
     for _ in range(p.substeps):
-        model.advance_row(q, a1, a2, p.hitch, p.dt, 1, p.sim_min_speed, p.stall_accel, False)   # one env substep
-        c = violation_code(q, sp, geom, P, Pn)
+        m, mw, mh = substep_margins(q, a1, a2, p, sp)
+        if not (m <= sp.max_margin and mw <= sp.max_margin and mh < sp.hitch_bound):
+            return MOTION_BOUND
+        c = _verdict(clr[0], clr[1], clr[2], m, mw, mh, sp)                  # the substep's start
+        if c != OK:
+            return c
+        if model.advance_row(q, a1, a2, p.hitch, p.dt, 1, p.sim_min_speed, p.stall_accel, False):
+            return SINGULAR                                                  # not the flat chain: no bound
+        for j in range(6):
+            if not math.isfinite(q[j]):
+                return NON_FINITE
+        clr[0], clr[1], clr[2] = clearance_row(q, sp, geom, P, Pn)
+        c = _verdict(clr[0], clr[1], clr[2], m, mw, mh, sp)                  # the substep's end
         if c != OK:
             return c
     q[2] = model.wrap_angle_row(q[2])
@@ -193,9 +323,38 @@ def _checked_period(q, a1, a2, p, sp, geom, P, Pn):
     return OK
 
 
+@numba.njit(**_JIT, _nrt=False)
+def enveloped_backup(z3, z4, z6, b1, b2, p):
+    """(a1, a2, c0, c1): the backup input applied as the agent's is, a = envelope_row(z, clip(b1, ±max_jerk),
+    clip(b2, ±max_turn_accel)) with the env's limits ``p`` (one STEP_PARAMS record), and the normalized action
+    c = (clip(b1)/max_jerk, clip(b2)/max_turn_accel) ∈ [−1, 1]² that asks for it in flat mode."""
+    j = p.max_jerk
+    t = p.max_turn_accel
+    u1 = min(max(b1, -j), j)
+    u2 = min(max(b2, -t), t)
+    a1, a2 = kernels.envelope_row(z3, z4, z6, u1, u2, p.min_speed, p.max_speed, p.max_accel, p.max_turn_rate,
+                                  p.envelope_gain)
+    return a1, a2, u1 / j, u2 / t
+
+
+@numba.njit(**_JIT, _nrt=False)
+def _beta(q, p, sp, tape, regs, f, z, b):
+    """b (6,) = β(φ(q)) and the tracking errors for state q; returns True if β is singular or not finite."""
+    z[0], z[1], z[2], z[3], z[4], z[5] = model.flat_coordinates_row(q[0], q[1], q[2], q[3], q[4], q[5],
+                                                                    p.hitch)         # eq. (5)
+    regs[0] = z[0]
+    regs[1] = z[1]
+    eval_tape(tape.code, tape.consts, regs, tape.outs, f)        # Ψ, JΨ, HΨ at y
+    if tape.speed > 0.0:
+        constant_speed_row(f, tape.speed)                        # Ψ_v = v·Ψ/|Ψ|
+    sing = beta_row(z, f, sp.k1, sp.k0, sp.min_z3, b)
+    return sing or not (math.isfinite(b[0]) and math.isfinite(b[1]))
+
+
 @numba.njit(**_JIT)
-def _backup(q, p, sp, tape, vok, geom):
-    """:func:`backup_rollout` on the records p (:data:`~trailer_env.kernels.STEP_PARAMS`), sp (:data:`SHIELD_PARAMS`)."""
+def _backup(q, p, sp, tape, vok, geom, clr):
+    """:func:`backup_rollout` on the records p (:data:`~trailer_env.kernels.STEP_PARAMS`), sp (:data:`SHIELD_PARAMS`);
+    ``clr``: :func:`clearance_row` of q."""
     regs = np.zeros(tape.n_regs)
     f = np.empty(tape.outs.shape[0])
     z = np.empty(6)
@@ -206,12 +365,12 @@ def _backup(q, p, sp, tape, vok, geom):
     for k in range(max_steps + 1):
         if _beta(q, p, sp, tape, regs, f, z, b):
             return SINGULAR, k
-        if k >= min_steps and _end_ok(z[0], z[1], math.sqrt(b[2] * b[2] + b[3] * b[3]),
-                                      math.sqrt(b[4] * b[4] + b[5] * b[5]), vok, sp):
+        if k >= min_steps and end_ok(z[0], z[1], b[2], b[3], b[4], b[5], vok, sp):
             return OK, k
         if k == max_steps:
             break
-        c = _checked_period(q, b[0], b[1], p, sp, geom, P, Pn)
+        a1, a2, _, _ = enveloped_backup(z[2], z[3], z[5], b[0], b[1], p)
+        c = _checked_period(q, a1, a2, p, sp, geom, P, Pn, clr)
         if c != OK:
             return c, k + 1
     return NO_CONVERGENCE, max_steps
@@ -219,18 +378,23 @@ def _backup(q, p, sp, tape, vok, geom):
 
 @numba.njit(**_JIT)
 def backup_rollout(q, params, sparams, tape, vok, geom):
-    """Follow the backup β for the field Ψ from q (6,) (changed in place) with the env's integrator.
+    """Follow the backup β for the field Ψ from q (6,) (changed in place) with the env's integrator, its
+    input applied through the agent's envelope (:func:`enveloped_backup`).
 
-    Every RK4 substep is checked (:func:`violation_code`). Verified once, after at
-    least ``min_steps`` control periods, the tracking errors are small
-    (|e| ≤ e_tol, |ė| ≤ ed_tol) and y lies at least :func:`required_margin` inside V
-    (``vok``: :func:`followset.raster.depth_raster` of V, in pixels);
-    NO_CONVERGENCE after ``max_steps``. params: the env's :data:`trailer_env.kernels.STEP_PARAMS`
-    record, sparams: the :data:`SHIELD_PARAMS` record, tape: :class:`FieldTape`,
-    geom: :class:`~trailer_env.kernels.RobotGeometry` with the shield's margins.
-    Returns (status, control periods simulated).
+    Every RK4 substep is checked at both ends with its continuous-time margins (:func:`substep_margins`).
+    Verified once, after at least ``min_steps`` control periods, ξ = (e, ė) is in the error set and y in V
+    (:func:`end_ok`; ``vok``: :func:`followset.raster.depth_raster` of V); NO_CONVERGENCE after ``max_steps``.
+    params: the env's :data:`trailer_env.kernels.STEP_PARAMS` record, sparams: the :data:`SHIELD_PARAMS`
+    record, tape: :class:`FieldTape`, geom: :class:`~trailer_env.kernels.RobotGeometry` (reach with the
+    ``max_margin`` allowance, workspace not shrunk). Returns (status, control periods simulated).
     """
-    return _backup(q, params[0], sparams[0], tape, vok, geom)
+    sp = sparams[0]
+    for j in range(6):
+        if not math.isfinite(q[j]):
+            return NON_FINITE, 0
+    clr = np.empty(3)
+    clr[0], clr[1], clr[2] = clearance_row(q, sp, geom, np.empty((10, 2)), np.empty((10, 2)))
+    return _backup(q, params[0], sp, tape, vok, geom, clr)
 
 
 @numba.njit(**_JIT)
@@ -240,42 +404,49 @@ def shield_check(s, act, a_in, flat_mode, params, sparams, tape, vok, geom, out)
     The proposed flat input is the env's (``flat_mode``: the clipped action through
     the envelope, as :func:`trailer_env.kernels.single_step`; else ``a_in``). It is
     simulated for one control period (every substep checked), then the backup
-    rollout runs from the resulting state (arguments as :func:`backup_rollout`). out (6,) =
-    (agent a1, a2, backup a1, a2, e1, e2 at s); the backup is β at s, the next action of the
-    last verified plan. Returns (status, phase, periods of the backup plan after the step).
+    rollout runs from the resulting state (arguments as :func:`backup_rollout`). out (:data:`OUT_SIZE`,) =
+    (agent a1, a2, backup a1, a2, e1, e2 at s, backup normalized c0, c1); the backup is the enveloped β at s
+    (:func:`enveloped_backup`), the next input of the last verified plan. Returns (status, phase, periods of
+    the backup plan after the step).
     """
     p = params[0]
     sp = sparams[0]
-    if flat_mode:
-        c0 = min(max(act[0], -1.0), 1.0)
-        c1 = min(max(act[1], -1.0), 1.0)
-        zz = np.empty(6)
-        zz[0], zz[1], zz[2], zz[3], zz[4], zz[5] = model.flat_coordinates_row(s[0], s[1], s[2], s[3], s[4], s[5],
-                                                                              p.hitch)
-        a1, a2 = kernels.envelope_row(zz[2], zz[3], zz[5], c0 * p.max_jerk, c1 * p.max_turn_accel, p.min_speed,
-                                      p.max_speed, p.max_accel, p.max_turn_rate, p.envelope_gain)
-    else:
-        a1, a2 = a_in[0], a_in[1]
-    out[0], out[1] = a1, a2
     regs = np.zeros(tape.n_regs)
     f = np.empty(tape.outs.shape[0])
     z = np.empty(6)
     b = np.empty(6)
-    _beta(s, p, sp, tape, regs, f, z, b)
-    out[2], out[3], out[4], out[5] = b[0], b[1], b[2], b[3]
+    _beta(s, p, sp, tape, regs, f, z, b)                        # z = φ(s) (eq. (5)), b = β(z)
+    if flat_mode:
+        c0 = min(max(act[0], -1.0), 1.0)
+        c1 = min(max(act[1], -1.0), 1.0)
+        a1, a2 = kernels.envelope_row(z[2], z[3], z[5], c0 * p.max_jerk, c1 * p.max_turn_accel, p.min_speed,
+                                      p.max_speed, p.max_accel, p.max_turn_rate, p.envelope_gain)
+    else:
+        a1, a2 = a_in[0], a_in[1]
+    out[0], out[1] = a1, a2
+    out[2], out[3], out[6], out[7] = enveloped_backup(z[2], z[3], z[5], b[0], b[1], p)
+    out[4], out[5] = b[2], b[3]
     if not (math.isfinite(a1) and math.isfinite(a2)):
         return NON_FINITE, 0, 0
+    for j in range(6):
+        if not math.isfinite(s[j]):
+            return NON_FINITE, 0, 0
     q = s.copy()
-    c = _checked_period(q, a1, a2, p, sp, geom, np.empty((10, 2)), np.empty((10, 2)))
+    P = np.empty((10, 2))
+    Pn = np.empty((10, 2))
+    clr = np.empty(3)
+    clr[0], clr[1], clr[2] = clearance_row(q, sp, geom, P, Pn)
+    c = _checked_period(q, a1, a2, p, sp, geom, P, Pn, clr)
     if c != OK:
         return c, 0, 0
-    status, steps = _backup(q, p, sp, tape, vok, geom)
+    status, steps = _backup(q, p, sp, tape, vok, geom, clr)
     return status, 1, steps
 
 
 @numba.njit(**_JIT)
 def rollout_states(s, params, sparams, n_steps, tape, out):
-    """out (n_steps + 1, 6): the backup's states every control period from s (no checks; for plots and tests)."""
+    """out (n_steps + 1, 6): the backup's states every control period from s, its input enveloped as in the
+    rollouts (:func:`enveloped_backup`); no checks (for plots and tests)."""
     p = params[0]
     sp = sparams[0]
     regs = np.zeros(tape.n_regs)
@@ -286,5 +457,6 @@ def rollout_states(s, params, sparams, n_steps, tape, out):
     out[0] = q
     for k in range(n_steps):
         _beta(q, p, sp, tape, regs, f, z, b)
-        model.advance_row(q, b[0], b[1], p.hitch, p.dt, p.substeps, p.sim_min_speed, p.stall_accel, True)
+        a1, a2, _, _ = enveloped_backup(z[2], z[3], z[5], b[0], b[1], p)
+        model.advance_row(q, a1, a2, p.hitch, p.dt, p.substeps, p.sim_min_speed, p.stall_accel, True)
         out[k + 1] = q

@@ -12,9 +12,12 @@ Sub-env i is seeded with ``seed + i`` and draws its goal and start exactly as
 (``AutoresetMode.NEXT_STEP``: the step after an episode ends returns the reset
 observation with reward 0 and ``terminated = truncated = False``).
 
+Every RK4 substep end is judged (collision, workspace, hitch: the cost channels) and
+``info["swept"]`` is the single env's continuous-time flag (:func:`trailer_env.kernels.checked_period`).
+
 ``info`` holds arrays (and ``_key`` masks, Gymnasium's vector convention):
 ``rewards`` (dict of terms), ``cost``, ``costs`` (dict of channels),
-``is_success``, ``distance``, ``singular``; on autoreset rows ``goal_index``.
+``is_success``, ``distance``, ``singular``, ``swept``; on autoreset rows ``goal_index``.
 """
 
 from __future__ import annotations
@@ -44,7 +47,8 @@ __all__ = ["TankTrailerVectorEnv"]
 #: terms', "_rewards", "_cost", the cost channels' (keyed "_<channel>_cost" here: two names are shared
 #: with the reward terms), "_costs", "_is_success", "_singular", all the live rows; "_distance": all True
 _MASK_ROWS = (*("_" + k for k in rewards.REWARD_TERMS), "_rewards", "_cost",
-              *("_" + k + "_cost" for k in rewards.COST_CHANNELS), "_costs", "_is_success", "_singular", "_distance")
+              *("_" + k + "_cost" for k in rewards.COST_CHANNELS), "_costs", "_is_success", "_singular", "_swept",
+              "_distance")
 _MASK = {k: i for i, k in enumerate(_MASK_ROWS)}
 _COST = {k: i for i, k in enumerate(kernels.COST_ROWS)}
 _FLAG = {k: i for i, k in enumerate(kernels.FLAG_ROWS)}
@@ -104,6 +108,8 @@ class TankTrailerVectorEnv(VectorEnv):
         self._params = kernels.step_params(self.limits, self.sim, self.hitch, self.lidar.max_range,
                                            float(self.map_spec.hitch_bound), self.terminate_on_violation)
         self._robot_geometry = kernels.robot_geometry(self.geometry)
+        self._body = kernels.check_body(self._robot_geometry)
+        self._clear = np.full((N, len(kernels.CLEAR_ROWS)), np.nan)   # clearance lower bounds of each state
         self._lidar_geometry = kernels.lidar_geometry(self.geometry)
         self._rw = reward_weights(self.reward_config)
         self._zero_a = np.zeros((N, 2))
@@ -132,6 +138,7 @@ class TankTrailerVectorEnv(VectorEnv):
         self._z[rows] = z
         self._dist[rows] = np.hypot(*(z[:, :2] - self._goal_centers[self._goal[rows]]).T)
         self._ranges[rows] = self.geometry.lidar_ranges(s[:, :5])
+        self._clear[rows] = np.nan                 # measured on the next step (kernels.checked_period)
 
     def _obs(self) -> np.ndarray:
         out = np.empty((self.num_envs, self._lo.shape[0]), dtype=np.float32)
@@ -191,7 +198,8 @@ class TankTrailerVectorEnv(VectorEnv):
         # arithmetic per robot, with the numpy geometry's compiled rows instead of pymunk)
         ok, reward = kernels.vector_step(
             self._s, self._z, act, a_in, self.action_mode == "flat", self._params, self._gc, self._gr, live,
-            self._dist, self._ranges, self._rw, self._robot_geometry, self._lidar_geometry, terms, costs, flags)
+            self._dist, self._ranges, self._rw, self._robot_geometry, self._lidar_geometry, terms, costs, flags,
+            self._clear)
         if not ok:
             check_action(actions, (N, 2))                 # non-finite: raises, nothing was changed
         steps = self._steps + 1
@@ -213,7 +221,8 @@ class TankTrailerVectorEnv(VectorEnv):
                           **{key: m[row] for _, key, row, _ in _CHANNEL_KEYS}}, "_costs": m[_MASK["_costs"]],
                 "is_success": flags[_FLAG["is_success"]], "_is_success": m[_MASK["_is_success"]],
                 "distance": self._dist.copy(), "_distance": m[_MASK["_distance"]],
-                "singular": flags[_FLAG["singular"]], "_singular": m[_MASK["_singular"]]}
+                "singular": flags[_FLAG["singular"]], "_singular": m[_MASK["_singular"]],
+                "swept": flags[_FLAG["swept"]], "_swept": m[_MASK["_swept"]]}
         if rows.size:
             info["goal_index"] = self._goal.copy()
             info["_goal_index"] = done.copy()

@@ -836,20 +836,7 @@ def _zoh_forward(field, y1, y2, err: ErrorSet, envelope, h: float, splits: int =
     hI = ia.Interval(h)
     # a-priori box: y(t) ∈ cell ⊕ [−ρ, ρ]² on the period if h·sup|ẏ| < ρ over it (S5)
     E, ED = _err_box(err, n)
-    speed = flat_box(field, y1, y2, E, ED, 1)["z3"].hi
-    rho = up(up(h * speed) * 1.25)
-    ok = np.isfinite(rho)
-    rho = np.where(ok, rho, 0.0)
-    for _ in range(4):
-        b1, b2 = _inflate(y1, rho), _inflate(y2, rho)
-        S = flat_box(field, b1, b2, E, ED, 1)["z3"].hi
-        hs = up(h * S)
-        good = np.isfinite(hs) & (hs < rho)
-        if np.all(good | ~ok):
-            break
-        rho = np.where(good | ~ok, rho, up(hs * 1.25))
-        rho = np.where(np.isfinite(rho), rho, 0.0)
-    ok &= good
+    rho, ok = _a_priori_rho(field, y1, y2, err, h)
     b1, b2 = _inflate(y1, rho), _inflate(y2, rho)
     J, T = env["max_jerk"], env["max_turn_accel"]
 

@@ -108,6 +108,7 @@ Not covered here: the RK4 and float error of the env (A2, its ε_RK); R's invari
 from __future__ import annotations
 
 import dataclasses
+import functools
 import logging
 import math
 import re
@@ -290,6 +291,13 @@ def design_ellipsoid(k1: float = 2.0, k0: float = 1.0) -> Ellipsoid:
     K1, K0 = _frac("k1", k1), _frac("k0", k0)
     if K1 <= 0 or K0 <= 0:
         raise ValueError(f"design_ellipsoid: gains must be > 0 (Hurwitz), got k1={k1!r}, k0={k0!r}")
+    return _design(K1, K0)
+
+
+@functools.lru_cache(maxsize=16)
+def _design(K1: Fraction, K0: Fraction) -> Ellipsoid:
+    """:func:`design_ellipsoid` for checked exact gains; cached (deterministic, and the result is frozen):
+    a certificate's load, map match and verification each ask for the same one."""
     f1, f0 = float(K1), float(K0)
     disc = f1 * f1 - 4 * f0
     sigma = (f1 - math.sqrt(disc)) / 2 if disc >= 0 else f1 / 2        # min −Re λ(A_c)
@@ -300,7 +308,8 @@ def design_ellipsoid(k1: float = 2.0, k0: float = 1.0) -> Ellipsoid:
             if g < best[0]:
                 best = (g, (alpha, q))
     if best[1] is None:
-        raise EllipsoidError(f"design_ellipsoid: no alpha, q gives P > 0 for k1={k1!r}, k0={k0!r}")
+        raise EllipsoidError(f"design_ellipsoid: no alpha, q gives P > 0 "
+                             f"for k1={float(K1)!r}, k0={float(K0)!r}")
     a0, q0 = best[1]
     ex_best = None
     for j in range(-6, 7):
@@ -318,10 +327,11 @@ def design_ellipsoid(k1: float = 2.0, k0: float = 1.0) -> Ellipsoid:
             if ex_best is None or ell.gamma_e_sq < ex_best.gamma_e_sq:
                 ex_best = ell
     if ex_best is None:
-        raise EllipsoidError(f"design_ellipsoid: the exact search found no P > 0 for k1={k1!r}, k0={k0!r}")
-    log.debug("design_ellipsoid(k1=%s, k0=%s): alpha %s, q %s, gamma_e %.4f, gamma_ed %.4f", k1, k0,
+        raise EllipsoidError(f"design_ellipsoid: the exact search found no P > 0 "
+                             f"for k1={float(K1)!r}, k0={float(K0)!r}")
+    log.debug("design_ellipsoid(k1=%s, k0=%s): alpha %s, q %s, gamma_e %.4f, gamma_ed %.4f", float(K1), float(K0),
               ex_best.alpha, ex_best.q[1], ex_best.gamma_e, ex_best.gamma_ed)
-    return check_ellipsoid(ex_best, k1, k0)
+    return check_ellipsoid(ex_best, K1, K0)
 
 
 def _build(k1: Fraction, k0: Fraction, alpha: Fraction, q: tuple[Fraction, Fraction]) -> Ellipsoid:

@@ -257,13 +257,36 @@ def test_actuator_feasible_refuses_what_does_not_fit(err):
 
 
 # ------------------------------------------------------------------------------------ the ZOH bound
+def _held_period(ctrl, err, z0, a, b0, h, m, field=None):
+    """One control period of the float closed loop from flat states z0 (n, 6) with the input a held, in m
+    sub-samples of 4 RK4 substeps: (ξ(t) stayed in E(c⁺) (bool (n,)), max |M(z(t))·(b0 − β(z(t)))| (n,), and with
+    ``field`` max |D′| along the period (:func:`dprime_float`), else None)."""
+    cp = float(err.c_plus)
+    n = len(z0)
+    x, v1 = model.state_from_flat(z0, 1.0)
+    s = np.concatenate([x, v1[:, None]], 1)
+    inside = np.ones(n, bool)
+    wmax = np.zeros(n)
+    dmax = None if field is None else np.zeros(n)
+    for _ in range(m):
+        s, _ = model.advance(s, a, 1.0, h / (4 * m), 4, wrap=False)   # dt is per RK4 substep
+        z = model.flat_from_state(s[:, :5], s[:, 5], 1.0)
+        b, _ = ctrl(z)
+        ee, eed = ctrl.errors(z)
+        inside &= err.V(ee, eed) <= cp
+        d = b0 - b
+        wmax = np.maximum(wmax, np.sqrt(d[:, 0] ** 2 + (z[:, 2] * d[:, 1]) ** 2))
+        if field is not None:
+            dmax = np.maximum(dmax, np.linalg.norm(dprime_float(field, z, a), axis=1))
+    return inside, wmax, dmax
+
+
 def _zoh_measure(err, y1, y2, held, h, rng, n_per=10, m=40):
     """Float closed-loop periods started in each box with ξ0 ∈ E(0.8c): (max measured |w|, fraction of runs whose
     ξ(t) stayed in E(c⁺), as the bound assumes) per box. held 'beta': a = β(z0) (the tail); 'box': a random in
     the action box and w measured as |M(z(t))·(β(z0) − β(z(t)))|."""
     ctrl = TrackingController(FIELD, k1=K1, k0=K0)
     J, T = LIMITS.max_jerk, LIMITS.max_turn_accel
-    cp = float(err.c_plus)
     sup, kept = np.zeros(len(y1)), np.zeros(len(y1))
     for i in range(len(y1)):
         y = np.stack([rng.uniform(y1.lo[i], y1.hi[i], n_per), rng.uniform(y2.lo[i], y2.hi[i], n_per)], 1)
@@ -271,18 +294,7 @@ def _zoh_measure(err, y1, y2, held, h, rng, n_per=10, m=40):
         z0 = flat_state(FIELD, y, e, ed)
         b0, _ = ctrl(z0)
         a = b0 if held == "beta" else np.stack([rng.uniform(-J, J, n_per), rng.uniform(-T, T, n_per)], 1)
-        x, v1 = model.state_from_flat(z0, 1.0)
-        s = np.concatenate([x, v1[:, None]], 1)
-        inside = np.ones(n_per, bool)
-        wmax = np.zeros(n_per)
-        for _ in range(m):
-            s, _ = model.advance(s, a, 1.0, h / (4 * m), 4, wrap=False)   # dt is per RK4 substep
-            z = model.flat_from_state(s[:, :5], s[:, 5], 1.0)
-            b, _ = ctrl(z)
-            ee, eed = ctrl.errors(z)
-            inside &= err.V(ee, eed) <= cp
-            d = b0 - b
-            wmax = np.maximum(wmax, np.sqrt(d[:, 0] ** 2 + (z[:, 2] * d[:, 1]) ** 2))
+        inside, wmax, _ = _held_period(ctrl, err, z0, a, b0, h, m)
         sup[i] = wmax[inside].max(initial=0.0)
         kept[i] = inside.mean()
     return sup, kept
@@ -415,26 +427,13 @@ def test_structured_zoh_bound_holds_simulations_and_encloses_D(err, field):
     W, D = out["W"], out["D"]
     assert np.all(np.isfinite(W)) and np.all(W > 0)
     ctrl = TrackingController(field, k1=K1, k0=K0)
-    cp = float(err.c_plus)
     n_per, m = 24, 40
     for i in range(len(y1)):
         y = np.stack([rng.uniform(y1.lo[i], y1.hi[i], n_per), rng.uniform(y2.lo[i], y2.hi[i], n_per)], 1)
         e, ed = sample_in_E(err, n_per, rng, level=0.95)
         z0 = flat_state(field, y, e, ed)
         a, _ = ctrl(z0)
-        x, v1 = model.state_from_flat(z0, 1.0)
-        s = np.concatenate([x, v1[:, None]], 1)
-        inside = np.ones(n_per, bool)
-        wmax, dmax = np.zeros(n_per), np.zeros(n_per)
-        for _ in range(m):
-            s, _ = model.advance(s, a, 1.0, h / (4 * m), 4, wrap=False)   # dt is per RK4 substep
-            z = model.flat_from_state(s[:, :5], s[:, 5], 1.0)
-            b, _ = ctrl(z)
-            ee, eed = ctrl.errors(z)
-            inside &= err.V(ee, eed) <= cp
-            d = a - b
-            wmax = np.maximum(wmax, np.sqrt(d[:, 0] ** 2 + (z[:, 2] * d[:, 1]) ** 2))
-            dmax = np.maximum(dmax, np.linalg.norm(dprime_float(field, z, a), axis=1))
+        inside, wmax, dmax = _held_period(ctrl, err, z0, a, a, h, m, field=field)
         assert inside.mean() > 0.5                                  # the hypothesis ξ(t) ∈ E(c⁺) mostly holds
         assert np.all(wmax[inside] <= W[i]), (wmax.max(), W[i])
         assert np.all(dmax[inside] <= D[i]), (dmax.max(), D[i])      # the interval D̄ encloses the float D'

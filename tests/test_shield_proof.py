@@ -10,8 +10,8 @@ independent float check:
 * the end test (A9) and the per-substep margins as the kernels compute them;
 * the config refusals (removed tolerances, another control period or envelope, min_speed, unverified).
 
-The tests read the proof terms from ``shield.proof`` (:func:`trailer_env.shield.proof_terms`), never the
-stand-in's numbers.
+The tests read the proof terms from ``shield.proof`` (:func:`trailer_env.shield.proof_terms`), never
+hard-coded numbers.
 """
 
 import logging

@@ -110,6 +110,7 @@ import gymnasium as gym
 import numpy as np
 
 from followset.certificate import Certificate, CertificateError
+from followset.fields import ConstantSpeed
 from followset.raster import depth_raster   # re-exported: the raster of V and INSIDE the shield reads
 from followset.trust import trusted_certificate
 
@@ -175,8 +176,8 @@ def proof_terms(cert) -> ProofTerms:
 def _error_set_terms(es) -> ErrorSetTerms:
     """:class:`ErrorSetTerms` of a ``followset.error_set.ErrorSet`` (its float level ``c_float`` when ``c`` is
     an exact rational; the end test's 1e-9·c slack covers the rounding to the nearest float)."""
-    c = getattr(es, "c_float", es.c)
-    terms = ErrorSetTerms(float(es.P11), float(es.P12), float(es.P22), float(c), float(es.e_max), float(es.ed_max))
+    terms = ErrorSetTerms(float(es.P11), float(es.P12), float(es.P22), float(es.c_float), float(es.e_max),
+                          float(es.ed_max))
     for k in ("P11", "P22", "c", "e_max", "ed_max"):
         v = getattr(terms, k)
         if not (math.isfinite(v) and v > 0):
@@ -289,9 +290,7 @@ class FollowSetShield(gym.Wrapper):
         """The kernels' tape of the backup field: for Ψ_v = ConstantSpeed(Ψ, v), Ψ's tape with the chain rule
         in the kernel (:func:`trailer_env.shield_kernels.constant_speed_row`, the same values as Ψ_v's own
         symbolic tape to rounding, at half the cost); any other field: its own tape."""
-        from followset import fields as _fields
-        cs = getattr(_fields, "ConstantSpeed", None)
-        if cs is not None and isinstance(field, cs):
+        if isinstance(field, ConstantSpeed):
             return sk.field_tape(field.base.tape(("psi", "jacobian", "hessian")), speed=field.speed)
         return sk.field_tape(field.tape(("psi", "jacobian", "hessian")))
 

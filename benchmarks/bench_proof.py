@@ -9,10 +9,13 @@ Side by side, with the same code and resolution (eps 0.1, cells 0.5 m):
   (what format-1 certificates held);
 * **after**: the certificate of format 2 (:func:`followset.certificate.certify`): the robust follow set
   (γ enclosed for every tracking error in E's box, the actuator envelope of the steady backup at the
-  certified speed v) and its viable set, with the tail proof's outcome (``tail.proved``, and the ZOH bound
-  against W_max when it does not close).
+  certified speed v) and its viable set, with the tail proof's outcome (``tail.proved``, and the smallest
+  held-input mismatch bound D̄ against D_max when it does not close).
 
-Prints INSIDE and V areas [m²], their ratio, the backup speed, the tail verdict and the times.
+Prints INSIDE and V areas [m²], their ratio, the backup speed, the tail verdict and the times; then, on the
+cells of the limit cycle (the ones any proved tail must keep), the share that passes the ZOH proof by the
+continuous-time bound of S5' (W_cell ≤ W_max) and by the sampled-data bound of S6 (D̄ ≤ D_max), same cells,
+same error radius, same run (``followset.error_set``).
 """
 
 from __future__ import annotations
@@ -40,7 +43,29 @@ def measure(name: str, eps: float = 0.1, cell_size: float = 0.5) -> dict:
     return {"map": name, "inside_before": pav.inside_area, "v_before": V.area, "s_before": before_s,
             "inside_after": cert.paving.inside_area, "v_after": float(cert.manifest["viable"]["area"]),
             "s_after": after_s, "speed": cert.backup_speed, "tail_proved": tail["proved"],
-            "zoh_min": tail["zoh_min"], "W_max": tail["W_max"]}
+            "zoh_min": tail["zoh_min"], "D_max": tail["D_max"], "cert": cert, "spec": spec}
+
+
+def zoh_routes(spec, cert, cell_size: float = 0.5) -> dict:
+    """Share of the limit cycle's cells passing the ZOH proof by S5' and by S6 (same cells, same r, h)."""
+    import numpy as np
+    from followset import interval as ia
+    from followset.certificate import TAIL_REFINE, TAIL_SPLITS, TAIL_Y_SPLITS, _cycle_cells, tail_problem
+    from followset.error_set import sampled_zoh_bound, zoh_terms
+    from followset.viability import split_cells
+    tp = tail_problem(spec, cert.backup_speed)
+    ses = tp["error_set"]
+    cells = split_cells(cert.paving.inside, cell_size)
+    cells = cells[_cycle_cells(spec.field, cells)]
+    if len(cells) == 0:
+        return {"cells": 0}
+    y1 = ia.Interval(cells[:, 0, 0].copy(), cells[:, 0, 1].copy())
+    y2 = ia.Interval(cells[:, 1, 0].copy(), cells[:, 1, 1].copy())
+    W = zoh_terms(tp["field"], y1, y2, ses.region, tp["envelope"], float(ses.h), TAIL_SPLITS,
+                  y_splits=TAIL_Y_SPLITS)["W"]
+    D = sampled_zoh_bound(tp["field"], y1, y2, ses, tp["envelope"], TAIL_SPLITS, TAIL_Y_SPLITS, refine=TAIL_REFINE)
+    return {"cells": len(cells), "s5": float(np.mean(W <= ses.region.W_max)), "s6": float(np.mean(D <= ses.D_max)),
+            "W_max": ses.region.W_max, "D_max": ses.D_max, "r": float(ses.r)}
 
 
 def main(argv=None) -> None:
@@ -50,15 +75,25 @@ def main(argv=None) -> None:
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
     print("| map | INSIDE before → after [m²] | V before → after [m²] | V after/before | backup v [m/s] | "
-          "tail proved (min ZOH bound / W_max) | seconds before, after |")
+          "tail proved (min D̄ / D_max [m/s³]) | seconds before, after |")
     print("|---|---|---|---|---|---|---|")
+    rows = []
     for name in args.map or ["paper", "harbor", "islands:3"]:
         r = measure(name, args.eps)
-        zoh = "—" if r["zoh_min"] is None else f"{r['zoh_min']:.3g} / {r['W_max']:.3g}"
+        rows.append(r)
+        zoh = "—" if r["zoh_min"] is None else f"{r['zoh_min']:.3g} / {r['D_max']:.3g}"
         print(f"| {r['map']} | {r['inside_before']:.0f} → {r['inside_after']:.0f} | {r['v_before']:.0f} → "
               f"{r['v_after']:.0f} | {r['v_after'] / max(r['v_before'], 1e-9):.3f} | {r['speed']:.2f} | "
               f"{'yes' if r['tail_proved'] else 'no'} ({zoh}) | {r['s_before']:.1f}, {r['s_after']:.1f} |",
               flush=True)
+    print()
+    print("| map | error radius r [m/s] | limit-cycle cells | pass S5' (W ≤ W_max) | pass S6 (D̄ ≤ D_max) |")
+    print("|---|---|---|---|---|")
+    for r in rows:
+        z = zoh_routes(r["spec"], r["cert"])
+        if z["cells"]:
+            print(f"| {r['map']} | {z['r']:.3g} | {z['cells']} | {100 * z['s5']:.0f}% (W_max {z['W_max']:.3g} m/s²) | "
+                  f"{100 * z['s6']:.0f}% (D_max {z['D_max']:.3g} m/s³) |", flush=True)
 
 
 if __name__ == "__main__":

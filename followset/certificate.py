@@ -5,19 +5,21 @@ A certificate for a map (:class:`followset.mapspec.MapSpec`) proves what the shi
 the trailer centre y follow Ψ_v = v·Ψ/|Ψ| — the map's field Ψ at a constant trailer
 speed v [m/s] (same streamlines), with the flat input held over each control period h
 and clipped to the agent's actuator envelope (the map's ``envelope``, =
-``trailer_env.config.ActionLimits``). Format 2 (``followset.certificate/2``) holds
+``trailer_env.config.ActionLimits``). Format 3 (``followset.certificate/3``) holds
 
 * the speed v (the map's ``backup.speed``, or "auto": the largest 0.05 m/s step at which
   the steady inputs along the limit cycle fit the envelope minus the reserve) and the
-  tracking-error set E = {ξᵀ(P⊗I₂)ξ ≤ c} (:mod:`followset.error_set`; exact rationals,
-  |e| ≤ e_max, |ė| ≤ ed_max, invariant while the zero-order-hold disturbance is ≤ W_max);
+  sampled-data tracking-error set (:class:`followset.error_set.SampledErrorSet`, S6; exact
+  rationals): E = {ξᵀ(P⊗I₂)ξ ≤ c} at the sampling instants and a region E(c_i) ⊃ E
+  between them, |e| ≤ e_max (the map's error radius), |ė| ≤ ed_max at every time, invariant
+  while the held-input mismatch |D'| ≤ D_max;
 * the robust follow set — a :class:`Paving` of γ for Ψ_v with every tracking error in
   E's bounding box (A6), under the map's constraints (obstacles, workspace, hitch bound)
   and :class:`~followset.constraints.ActuatorEnvelope` (the steady backup's speed, turn
   rate and flat inputs fit the envelope minus the reserve);
 * R (``robust``): the INSIDE cells where, for every error in E, β lies in the interior
-  of the agent's input set (A4: the envelope leaves it unchanged) and the zero-order-hold
-  disturbance bound W_cell ≤ W_max (A5: E stays invariant);
+  of the agent's input set (A4: the envelope leaves it unchanged) and the enclosure D̄ of
+  the held-input mismatch over a control period is ≤ D_max (A5: E stays invariant, S6);
 * V ⊂ R (``viable``): cells from which every solution of ẏ = Ψ_v(y) + e, |e| ≤ e_max,
   stays in R forever (A7, :func:`followset.viability.viable_set` with a disturbance);
 * a validated check that Ψ's limit cycle lies in V (a validated tube of one
@@ -26,7 +28,7 @@ and clipped to the agent's actuator envelope (the map's ``envelope``, =
 
 Together (the theorem in :mod:`trailer_env.shield`): a robot in V with ξ ∈ E, following
 the backup, satisfies every constraint of the map for all time, with inputs the agent
-could have applied. Format 1 files are refused with a message to re-certify.
+could have applied. Format 1 and 2 files are refused with a message to re-certify.
 
 File format: one ``.npz`` with the arrays (``inside``, ``undecided``, ``outside``,
 ``viable``, ``robust``; float64 (K, 2, 2) boxes [box, axis, (lo, hi)]) and a JSON manifest
@@ -105,9 +107,11 @@ __all__ = ["Certificate", "CertificateError", "certify", "verify", "verify_certi
 
 log = logging.getLogger(__name__)
 
-CERT_FORMAT = "followset.certificate/2"
+CERT_FORMAT = "followset.certificate/3"
 #: formats that are refused with a message to re-certify (never misread)
-OLD_FORMATS = {"followset.certificate/1": "it predates the actuator-envelope and tail proofs (issue #12)"}
+OLD_FORMATS = {"followset.certificate/1": "it predates the actuator-envelope and tail proofs (issue #12)",
+               "followset.certificate/2": "its tail proof used the continuous-time ZOH bound, replaced by the "
+                                          "sampled-data error set (followset.error_set/2)"}
 ARRAY_NAMES = ("inside", "undecided", "outside", "viable", "robust")
 
 # Bounds on what a file may ask the verifier to do (checked before anything is allocated).
@@ -127,11 +131,11 @@ _REQUIRED = ("format", "followset_version", "numpy_version", "map_name", "map_sh
              "constraints", "box", "eps", "paving_stats", "viable", "cycle", "seconds", "envelope", "backup",
              "error_set", "tail")
 _TAIL_KEYS = ("proved", "reason", "splits", "checked_cells", "robust_cells", "dropped_actuator", "dropped_zoh",
-              "zoh_min", "zoh_sup", "W_max", "disturbance")
+              "zoh_min", "zoh_sup", "D_max", "disturbance")
 MAX_SPLITS = 4                 # bisections per error axis in the tail's per-cell proofs (cost 4^splits)
 _HASHES = ("arrays_sha256", "manifest_sha256")
 _VIABLE_KEYS = ("cell_size", "horizon", "dt", "order", "candidate_cells", "kept_cells", "iterations", "raster",
-                "area")
+                "area", "time")
 
 
 class CertificateError(ValueError):
@@ -249,7 +253,7 @@ def _check_manifest(man: Any, where: str, require_hashes: bool) -> None:
     for k in ("zoh_min", "zoh_sup"):
         if tail[k] is not None:
             _number(tail[k], where, f"tail.{k}", lo=0.0, hi=math.inf)
-    _number(tail["W_max"], where, "tail.W_max", lo=0.0, hi=1e3)
+    _number(tail["D_max"], where, "tail.D_max", lo=0.0, hi=1e6)
     _number(tail["disturbance"], where, "tail.disturbance", lo=0.0, hi=1e3)
     if not isinstance(man["constraints"], list):
         raise _bad(where, f"manifest key 'constraints' must be a list, got {jsoncheck.brief(man['constraints'])}")
@@ -288,6 +292,11 @@ def _check_manifest(man: Any, where: str, require_hashes: bool) -> None:
         raise _bad(where, f"manifest keys 'viable.horizon' = {horizon!r} / 'viable.dt' = {dt!r} ask for "
                           f"{horizon / dt:.4g} Taylor steps, more than {MAX_STEPS}")
     _integer(vm["order"], where, "viable.order", MIN_ORDER, MAX_ORDER)
+    if vm["time"] not in ("rescaled", "real"):
+        raise _bad(where, f"manifest key 'viable.time' must be 'rescaled' or 'real', got {jsoncheck.brief(vm['time'])}")
+    if vm["time"] == "real" and not tail["proved"]:
+        raise _bad(where, "manifest key 'viable.time' = 'real' needs a proved tail (the undisturbed V is computed "
+                          "in the field's own time)")
     raster = vm["raster"]
     if not (isinstance(raster, list) and len(raster) == 2):
         raise _bad(where, f"manifest key 'viable.raster' must be 2 integers, got {jsoncheck.brief(raster)}")
@@ -488,9 +497,10 @@ class Certificate:
 
     @property
     def error_set(self):
-        """The tracking-error set E (:class:`followset.error_set.ErrorSet`) proved invariant on R."""
-        from .error_set import ErrorSet
-        return ErrorSet.from_dict(self.manifest["error_set"])
+        """The sampled-data tracking-error set (:class:`followset.error_set.SampledErrorSet`): E(c) at the
+        sampling instants and its region between them, proved invariant on R when the tail is proved."""
+        from .error_set import SampledErrorSet
+        return SampledErrorSet.from_dict(self.manifest["error_set"])
 
     @property
     def viable(self):
@@ -620,6 +630,10 @@ def built_in_this_process(cert: Certificate) -> bool:
 
 #: bisections per error axis of the tail's per-cell proofs (A4 actuator feasibility, A5 ZOH bound)
 TAIL_SPLITS = 2
+#: pieces per y axis of each cell in the ZOH proof (the inflated cell cut into TAIL_Y_SPLITS² boxes), and the
+#: refinement of the cells that fail (:func:`followset.error_set.sampled_zoh_bound`'s ``refine``)
+TAIL_Y_SPLITS = 2
+TAIL_REFINE = (2, 2)
 #: cells probed first when the field has no known limit cycle (the tail proof stops if none passes)
 PROBE_CELLS = 256
 
@@ -661,7 +675,7 @@ def tail_problem(map_spec, speed: float) -> dict:
     ``control_period``, ``speed``. Deterministic: certify and verify compute the same.
     """
     from .constraints import ActuatorEnvelope
-    from .error_set import design_ellipsoid, error_set
+    from .error_set import design_ellipsoid, sampled_error_set
     from .fields import ConstantSpeed
     env, bk = map_spec.envelope, map_spec.backup
     if isinstance(speed, bool) or not (math.isfinite(speed) and speed > 0):
@@ -670,23 +684,26 @@ def tail_problem(map_spec, speed: float) -> dict:
     return {"field": ConstantSpeed(map_spec.field, speed),
             "constraints": list(map_spec.constraints)
             + [ActuatorEnvelope(env, speed, bk.reserve, bk.error_radius)],
-            "ellipsoid": ell, "error_set": error_set(ell, bk.error_radius), "envelope": env,
+            "ellipsoid": ell, "error_set": sampled_error_set(ell, bk.error_radius, bk.control_period), "envelope": env,
             "control_period": float(bk.control_period), "speed": float(speed)}
 
 
 def tail_cell_checks(tp: dict, cells: np.ndarray, splits: int = TAIL_SPLITS) -> dict:
-    """Per cell (K, 2, 2): ``actuator`` (A4: β over the cell × E inside the interior of the agent's set) and
-    ``zoh`` (the bound W_cell on the zero-order-hold disturbance, A5; E is invariant while W_cell ≤ W_max)."""
+    """Per cell (K, 2, 2): ``actuator`` (A4: β over the cell × the error region inside the interior of the agent's
+    set) and ``zoh`` (D̄ [m/s³] ≥ sup|D'| over a held period from the cell, A5 by S6 of
+    :mod:`followset.error_set`: E(c) is invariant at the samples, and the region between them, while
+    D̄ ≤ D_max)."""
     from . import interval as ia
-    from .error_set import actuator_feasible, zoh_bound
+    from .error_set import actuator_feasible, sampled_zoh_bound
     if len(cells) == 0:
         return {"actuator": np.zeros(0, bool), "zoh": np.zeros(0)}
     y1 = ia.Interval(cells[:, 0, 0].copy(), cells[:, 0, 1].copy())
     y2 = ia.Interval(cells[:, 1, 0].copy(), cells[:, 1, 1].copy())
     err, env = tp["error_set"], tp["envelope"]
-    act = np.asarray(actuator_feasible(tp["field"], y1, y2, err, env, splits), bool)
-    W = np.asarray(zoh_bound(tp["field"], y1, y2, err, env, tp["control_period"], splits), float)
-    return {"actuator": act, "zoh": W}
+    act = np.asarray(actuator_feasible(tp["field"], y1, y2, err.region, env, splits), bool)
+    D = np.asarray(sampled_zoh_bound(tp["field"], y1, y2, err, env, splits, TAIL_Y_SPLITS, refine=TAIL_REFINE),
+                   float)
+    return {"actuator": act, "zoh": D}
 
 
 def _cycle_cells(field, cells: np.ndarray) -> np.ndarray:
@@ -726,10 +743,10 @@ def _prove_tail(tp: dict, paving: Paving, cell_size: float, progress) -> dict:
     cells must pass the per-cell checks (V_r must hold the cycle), so they are checked before all the others."""
     from .viability import split_cells, viable_set
     err = tp["error_set"]
-    W_max = float(err.W_max)
+    D_max = float(err.D_max)
     cells = split_cells(paving.inside, cell_size)
     out = {"proved": False, "reason": "", "splits": TAIL_SPLITS, "checked_cells": 0, "robust_cells": 0,
-           "dropped_actuator": 0, "dropped_zoh": 0, "zoh_min": None, "zoh_sup": None, "W_max": W_max,
+           "dropped_actuator": 0, "dropped_zoh": 0, "zoh_min": None, "zoh_sup": None, "D_max": D_max,
            "disturbance": float(err.e_max)}
     robust = np.zeros((0, 2, 2))
     first = _cycle_cells(paving.field, cells)
@@ -740,7 +757,7 @@ def _prove_tail(tp: dict, paving: Paving, cell_size: float, progress) -> dict:
         parts = [(False, probe), (False, np.setdiff1d(np.arange(len(cells)), probe))]
     for k, (on_cycle, part) in enumerate(parts):
         chk = tail_cell_checks(tp, cells[part])
-        ok_zoh = chk["zoh"] <= W_max
+        ok_zoh = chk["zoh"] <= D_max
         keep = chk["actuator"] & ok_zoh
         out["checked_cells"] += int(len(part))
         out["dropped_actuator"] += int((~chk["actuator"]).sum())
@@ -761,7 +778,7 @@ def _prove_tail(tp: dict, paving: Paving, cell_size: float, progress) -> dict:
             out["reason"] = (f"the tail proof does not close on the limit cycle's cells: {int((~keep).sum())} of "
                              f"{len(part)} fail (actuator feasibility {int((~chk['actuator']).sum())}, ZOH bound "
                              f"{int((chk['actuator'] & ~ok_zoh).sum())}; smallest ZOH bound {zmin:.3g} vs "
-                             f"W_max {W_max:.3g} m/s² at control period {tp['control_period']} s)")
+                             f"D_max {D_max:.3g} m/s³ at control period {tp['control_period']} s)")
             return {"tail": out, "robust": np.zeros((0, 2, 2)), "V": None}
     out["robust_cells"] = int(len(robust))
     if len(robust) == 0:
@@ -770,17 +787,24 @@ def _prove_tail(tp: dict, paving: Paving, cell_size: float, progress) -> dict:
     R = Paving(box=np.asarray(paving.box, float), eps=float(paving.eps), inside=robust,
                undecided=np.zeros((0, 2, 2)), outside=np.zeros((0, 2, 2)), field=paving.field,
                robot=paving.robot, constraints=tuple(paving.constraints))
-    V = viable_set(R, field=paving.field, cell_size=cell_size, progress=progress, disturbance=float(err.e_max),
-                   speed=tp["speed"], **_abstraction_horizon(R, cell_size))
-    if len(V.cells) == 0:
-        out["reason"] = f"the robust viable set in R ({len(robust)} cells) is empty"
-        return {"tail": out, "robust": robust, "V": None}
-    cycle = check_cycle_in_viable(paving.field, V)
-    if cycle.get("checked") and not cycle.get("inside_V"):
-        out["reason"] = "the limit cycle is not inside the robust viable set"
-        return {"tail": out, "robust": robust, "V": None}
-    out["proved"] = True
-    return {"tail": out, "robust": robust, "V": V}
+    # A7 by either sound route (followset.viability): the field's own time with the relative disturbance ε/v
+    # (cheaper; the larger V at small ε/v), then real time with the absolute ε (the larger V at large ε/v)
+    why = []
+    for mode in ("rescaled", "real"):
+        extra = _abstraction_horizon(R, cell_size) if mode == "rescaled" else {}
+        V = viable_set(R, field=paving.field, cell_size=cell_size, progress=progress, disturbance=float(err.e_max),
+                       speed=tp["speed"], time=mode, **extra)
+        if len(V.cells) == 0:
+            why.append(f"{mode} time: empty")
+            continue
+        cycle = check_cycle_in_viable(paving.field, V)
+        if cycle.get("checked") and not cycle.get("inside_V"):
+            why.append(f"{mode} time: the limit cycle is not inside it ({V.area:.0f} m²)")
+            continue
+        out["proved"] = True
+        return {"tail": out, "robust": robust, "V": V}
+    out["reason"] = f"the robust viable set in R ({len(robust)} cells) does not hold the cycle: " + "; ".join(why)
+    return {"tail": out, "robust": robust, "V": None}
 
 
 def certify(map_spec, eps: float = 0.1, cell_size: float = 0.5, progress: bool | None = None,
@@ -793,7 +817,7 @@ def certify(map_spec, eps: float = 0.1, cell_size: float = 0.5, progress: bool |
     2. the robust follow set: SIVIA of γ for Ψ_v with every tracking error in E's bounding box (A6) under
        the map's constraints and the actuator envelope of the steady backup;
     3. the tail proof (``tail.proved``): R, the INSIDE cells where β stays in the interior of the agent's set
-       for every error in E (A4) and the ZOH disturbance is at most W_max (A5), and V ⊂ R viable for
+       for every error in E (A4) and the held-input mismatch D̄ is at most D_max (A5, S6), and V ⊂ R viable for
        ẏ = Ψ_v(y) + e, |e| ≤ e_max (A7), holding the limit cycle. When it does not close (the manifest says
        why), V is the viable set of the exact Ψ-flow in the robust follow set (no tail claim);
     4. the validated limit cycle of Ψ lies in V.
@@ -846,7 +870,8 @@ def certify(map_spec, eps: float = 0.1, cell_size: float = 0.5, progress: bool |
         "constraints": [c.to_dict() for c in tp["constraints"]], "box": np.asarray(prob["box"]).tolist(),
         "eps": float(eps), "paving_stats": paving.stats,
         "viable": {k: V.stats[k] for k in ("cell_size", "horizon", "dt", "order", "candidate_cells",
-                                           "kept_cells", "iterations", "raster")} | {"area": V.area},
+                                           "kept_cells", "iterations", "raster")}
+        | {"area": V.area, "time": V.stats.get("time", "rescaled")},
         "cycle": cycle, "seconds": 0.0,
         "envelope": tp["envelope"].to_dict(),
         "backup": {"map": map_spec.backup.to_dict(), "speed": speed, "field": tp["field"].to_dict()},
@@ -904,9 +929,9 @@ def verify_certificate(cert: Certificate, map_spec, where: str | None = None) ->
     error = (float(err.e_max), float(err.ed_max))
     tail = cert.manifest["tail"]
     proved = bool(tail["proved"])
-    if float(tail["disturbance"]) != error[0] or float(tail["W_max"]) != float(err.W_max):
-        raise CertificateError(f"{where}: manifest 'tail.disturbance' / 'tail.W_max' = {tail['disturbance']!r} / "
-                               f"{tail['W_max']!r} are not E's bounds {error[0]!r} / {float(err.W_max)!r}", 5)
+    if float(tail["disturbance"]) != error[0] or float(tail["D_max"]) != float(err.D_max):
+        raise CertificateError(f"{where}: manifest 'tail.disturbance' / 'tail.D_max' = {tail['disturbance']!r} / "
+                               f"{tail['D_max']!r} are not E's bounds {error[0]!r} / {float(err.D_max)!r}", 5)
     verdicts = classify_boxes(tp["field"], p.robot, list(p.constraints), p.inside, error=error) \
         if len(p.inside) else np.zeros(0)
     bad = np.nonzero(verdicts != Verdict.INSIDE)[0]
@@ -915,7 +940,7 @@ def verify_certificate(cert: Certificate, map_spec, where: str | None = None) ->
                                f"first {p.inside[bad[0]].tolist()}", 5)
     split = split_cells(p.inside, man["cell_size"])
     if proved:
-        # R: cells of the split INSIDE boxes (exactly), each re-proved (A4, ZOH bound <= W_max)
+        # R: cells of the split INSIDE boxes (exactly), each re-proved (A4, ZOH bound D̄ <= D_max)
         if len(robust) == 0:
             raise CertificateError(f"{where}: the tail is claimed proved but R is empty", 5)
         known = {c.tobytes() for c in np.ascontiguousarray(split)}
@@ -924,12 +949,12 @@ def verify_certificate(cert: Certificate, map_spec, where: str | None = None) ->
             raise CertificateError(f"{where}: robust cell {robust[stray[0]].tolist()} is not a cell of the INSIDE "
                                    f"paving", 5)
         checks = tail_cell_checks(tp, robust, int(tail["splits"]))
-        fail = np.nonzero(~checks["actuator"] | ~(checks["zoh"] <= float(err.W_max)))[0]
+        fail = np.nonzero(~checks["actuator"] | ~(checks["zoh"] <= float(err.D_max)))[0]
         if fail.size:
             i = int(fail[0])
             raise CertificateError(f"{where}: robust cell {robust[i].tolist()} fails the tail proof on "
                                    f"re-evaluation (actuator feasible: {bool(checks['actuator'][i])}, ZOH bound "
-                                   f"{checks['zoh'][i]:.4g} vs W_max {float(err.W_max):.4g})", 5)
+                                   f"{checks['zoh'][i]:.4g} vs D_max {float(err.D_max):.4g})", 5)
         base_cells, what, dist = split_cells(robust, man["cell_size"]), "the robust cells R", error[0]
     else:
         base_cells, what, dist = split, "the INSIDE paving", 0.0
@@ -945,7 +970,8 @@ def verify_certificate(cert: Certificate, map_spec, where: str | None = None) ->
         i = int(np.nonzero(~raster.covered_cells(cells))[0][0])
         raise CertificateError(f"{where}: viable cell {cells[i].tolist()} is not inside {what}", 5)
     fe = flow_enclosures(p.field, cells, man["horizon"], man["dt"], man["order"], tubes=False,
-                         disturbance=dist, speed=speed if dist > 0 else None)
+                         disturbance=dist, speed=speed if dist > 0 or man["time"] == "real" else None,
+                         time=man["time"])
     if not fe.ok.all():
         raise CertificateError(f"{where}: flow enclosure failed for {(~fe.ok).sum()} viable cell(s)", 5)
     owner, C0, C1, QQ, EE = fe.sweep_queries()

@@ -100,9 +100,35 @@ exist). ``W`` is the smaller of the two valid bounds. Measured looseness: the in
 is 2–15× the float sup|D'| (e.g. harbor-like Loiter at v = 2, r = 0.1: float sup|D'| ≈ 0.30 m/s³, interval
 median ≈ 2–4), so most cells of harbor do not close; see the report of task H2b.
 
-The certificate keeps a cell in the robust set R only if :func:`actuator_feasible` and
-W_cell ≤ W_max (:attr:`ErrorSet.W_max`); with S2 (and R's own invariance, A7) E is then invariant.
-Not covered here: the RK4 and float error of the env (A2, its ε_RK); R's invariance (A7).
+**S6 (the sampled loop, what the certificate uses; :class:`SampledErrorSet`, :func:`sampled_zoh_bound`).**
+S5' treats the stale part of the held input as a disturbance of the continuous loop; most of its bound is the
+stale feedback S_ℓ, which is not a disturbance at all but the exact linear effect of holding the feedback. S6
+keeps it exact. Assume on [t_k, t_k + h] the held input is a_k = β(z(t_k)) (A4), so y⃛(t_k) = y⃛*(z(t_k)). With
+Ψ₂ = HΨ[ẏ, ẏ] + JΨ·ÿ (ë = y⃛ − Ψ₂, S1) and dΨ₂/dt = ∂³Ψ[ẏ³] + 3HΨ[ẏ, ÿ] + JΨ·y⃛, for s ∈ [0, h]
+
+    ë(t_k + s) = −k1·ė_k − k0·e_k + δ(s),   δ(s) = ∫₀ˢ D'(t_k + σ) dσ   (D' of S5', exact),
+
+    ξ(t_k + s) = (F(s) ⊗ I₂)·ξ_k + d(s),   F(s) = [[1 − k0s²/2, s − k1s²/2], [−k0s, 1 − k1s]],
+    d(s) = (∫₀ˢ (s − σ)δ(σ)dσ, ∫₀ˢ δ(σ)dσ),   so |D'| ≤ D̄ gives |d_e| ≤ D̄s³/6, |d_ė| ≤ D̄s²/2 and
+    ‖d(s)‖_P ≤ D̄·N,  N² = P11(h³/6)² + 2|P12|(h³/6)(h²/2) + P22(h²/2)²   (increasing in s).
+
+Proved exactly (Fractions) for the P of (L): ‖F(h)‖_P ≤ ρ̄ < 1 (ρ̄²P − F(h)ᵀPF(h) ⪰ 0) and ‖F(s)‖_P ≤ 1 for
+s ∈ [0, h] (P − F(s)ᵀPF(s) = s·G(s) by (L), G(s) ⪰ 0 on 64 pieces of [0, h] in rational interval arithmetic).
+Let c = c_i/(2 − ρ̄)² with c_i = r²/(P⁻¹)₁₁ (the region E(c_i) has e-radius r, the map's ``error_radius``),
+and D_max with N·D_max ≤ (1 − ρ̄)√c. **Statement: if ξ(t_k) ∈ E(c), y(t_k) is in a cell whose D̄ (an enclosure
+of |D'| over the cell inflated by the a-priori ρ, every ξ ∈ E(c_i⁺) and the held a_k ∈ β(cell × E(c_i⁺))) is
+≤ D_max, then ξ(t) ∈ E(c_i) on [t_k, t_k + h] and ξ(t_k + h) ∈ E(c).** Proof: let t* be the first time in the
+period at which ξ leaves E(c_i⁺) or y the inflated cell (none: t* = t_k + h). On [t_k, t*], |D'| ≤ D̄, so
+‖ξ(t)‖_P ≤ ‖ξ_k‖_P + D̄N ≤ √c + (1 − ρ̄)√c = √c_i < √c_i⁺ and y moves less than ρ (S5); by continuity
+t* = t_k + h, and ‖ξ(t_k + h)‖_P ≤ ρ̄√c + (1 − ρ̄)√c = √c. ∎ (The same holds from any ξ_k ∈ E(c′) with
+c ≤ c′ ≤ c(1 + 2⁻²¹), which covers float rounding of the end test.) By induction over the periods, while y
+stays in R (A7, driven by |e| ≤ r at every time): ξ ∈ E(c) at every sample and ξ ∈ E(c_i) always. The
+budget D_max is linear in r and ~1/h: 6.9·r m/s³ at h = 0.1 s and gains (2, 1), against the ≈ 2.7·r left by
+S5' after the stale-feedback term (measured on the built-in maps: ``benchmarks/bench_proof.py``).
+
+The certificate keeps a cell in the robust set R only if :func:`actuator_feasible` (over the region E(c_i⁺),
+which holds E(c)) and D̄ ≤ D_max (:func:`sampled_zoh_bound`, S6). Not covered here: the RK4 and float error of
+the env (A2, its ε_RK; the applied β's float error enters as ``beta_error``, 0 by default); R's invariance (A7).
 """
 
 from __future__ import annotations
@@ -122,7 +148,7 @@ from .interval.rounding import down, up, widen_up
 
 __all__ = ["Ellipsoid", "EllipsoidError", "design_ellipsoid", "check_ellipsoid", "ErrorSet", "error_set",
            "flat_box", "beta_box", "actuator_feasible", "zoh_bound", "zoh_terms", "ell_feedback_sup", "E_MARGIN",
-           "FORMAT"]
+           "FORMAT", "SampledErrorSet", "sampled_error_set", "sampled_matrix", "sampled_zoh_bound", "SAMPLED_FORMAT"]
 
 log = logging.getLogger(__name__)
 
@@ -1328,3 +1354,295 @@ def zoh_bound(field, y1, y2, err: ErrorSet, envelope, h: float, splits: int = 2,
         raise ValueError(f"zoh_bound: parameter 'method' must be 'structured' or 'forward', got {method!r}")
     return zoh_terms(field, y1, y2, err, envelope, h, splits=splits, y_splits=y_splits, held=held,
                      beta_error=beta_error)["W"]
+
+
+# ============================================================================ S6: the sampled-data error set
+#: manifest format of :meth:`SampledErrorSet.to_dict`
+SAMPLED_FORMAT = "followset.error_set/2"
+#: pieces of [0, h] on which the intersample check G(s) ⪰ 0 is evaluated (exact rational intervals)
+_MU_PIECES = 64
+
+
+def _mat_mul(X, Y):
+    return tuple(tuple(sum(X[i][k] * Y[k][j] for k in range(2)) for j in range(2)) for i in range(2))
+
+
+def _mat_t(X):
+    return ((X[0][0], X[1][0]), (X[0][1], X[1][1]))
+
+
+def _mat_add(*Xs):
+    return tuple(tuple(sum(X[i][j] for X in Xs) for j in range(2)) for i in range(2))
+
+
+def _sym_P(ell: Ellipsoid):
+    P11, P12, P22 = ell.P
+    return ((P11, P12), (P12, P22))
+
+
+def sampled_matrix(s: Fraction, k1: Fraction, k0: Fraction):
+    """F(s) (exact): the error map over a held period of length s ≥ 0 with no disturbance (S6),
+    (e, ė)(t_k + s) = F(s)·(e, ė)(t_k) per axis; F(s) = I + s·A_c + s²·B, B = [[−k0/2, −k1/2], [0, 0]]."""
+    return ((1 - k0 * s * s / 2, s - k1 * s * s / 2), (-k0 * s, 1 - k1 * s))
+
+
+def _psd2(M) -> bool:
+    """M (2×2 symmetric Fractions) ⪰ 0, exactly."""
+    return M[0][0] >= 0 and M[1][1] >= 0 and M[0][0] * M[1][1] - M[0][1] * M[1][0] >= 0
+
+
+def _contraction(ell: Ellipsoid, h: Fraction) -> Fraction:
+    """ρ̄ (exact rational, 6 significant digits, rounded up and checked): F(h)ᵀPF(h) ⪯ ρ̄²P, i.e. ‖F(h)ξ‖_P ≤ ρ̄‖ξ‖_P."""
+    P = _sym_P(ell)
+    F = sampled_matrix(h, ell.k1, ell.k0)
+    FPF = _mat_mul(_mat_t(F), _mat_mul(P, F))
+    Pf = np.array([[float(x) for x in row] for row in P])
+    L = np.linalg.cholesky(Pf)
+    Ff = np.array([[float(x) for x in row] for row in F])
+    rho_f = float(np.linalg.norm(L.T @ Ff @ np.linalg.inv(L.T), 2))
+    rho = Fraction(math.ceil(rho_f * 1e6 + 1), 10**6)
+    for _ in range(60):
+        if _psd2(_mat_add(tuple(tuple(rho * rho * x for x in row) for row in P),
+                          tuple(tuple(-x for x in row) for row in FPF))):
+            return rho
+        rho += Fraction(1, 10**6)
+    raise EllipsoidError(f"sampled error set: no contraction bound found for F(h) at h = {float(h)} s")
+
+
+def _riv_mul(a, b):
+    p = (a[0] * b[0], a[0] * b[1], a[1] * b[0], a[1] * b[1])
+    return (min(p), max(p))
+
+
+def _intersample_check(ell: Ellipsoid, h: Fraction, pieces: int = _MU_PIECES) -> bool:
+    """True if ‖F(s)ξ‖_P ≤ ‖ξ‖_P for every s ∈ [0, h] (μ = 1, S6), proved exactly: with (L),
+    P − F(s)ᵀPF(s) = s·G(s), G(s) = Q + αP − s·C2 − s²·C3 − s³·C4 (C2 = AᵀPA + BᵀP + PB, C3 = AᵀPB + BᵀPA,
+    C4 = BᵀPB, A = A_c), and G(s) ⪰ 0 is checked on ``pieces`` sub-intervals of [0, h] in exact rational
+    interval arithmetic (G11 > 0 and det G ≥ 0 on each)."""
+    k1, k0 = ell.k1, ell.k0
+    P = _sym_P(ell)
+    A = ((Fraction(0), Fraction(1)), (-k0, -k1))
+    B = ((-k0 / 2, -k1 / 2), (Fraction(0), Fraction(0)))
+    At, Bt = _mat_t(A), _mat_t(B)
+    C2 = _mat_add(_mat_mul(At, _mat_mul(P, A)), _mat_mul(Bt, P), _mat_mul(P, B))
+    C3 = _mat_add(_mat_mul(At, _mat_mul(P, B)), _mat_mul(Bt, _mat_mul(P, A)))
+    C4 = _mat_mul(Bt, _mat_mul(P, B))
+    G0 = _mat_add(((ell.q[0], Fraction(0)), (Fraction(0), ell.q[1])),
+                  tuple(tuple(ell.alpha * x for x in row) for row in P))
+    for j in range(pieces):
+        lo, hi = h * j / pieces, h * (j + 1) / pieces
+        pw = [(lo ** k, hi ** k) for k in (1, 2, 3)]            # s^k over [lo, hi], s ≥ 0: monotone
+        g = [[None, None], [None, None]]
+        for i in range(2):
+            for k in range(2):
+                acc = (G0[i][k], G0[i][k])
+                for C, (pl, ph) in zip((C2, C3, C4), pw):
+                    t = _riv_mul((-C[i][k], -C[i][k]), (pl, ph))
+                    acc = (acc[0] + t[0], acc[1] + t[1])
+                g[i][k] = acc
+        if not g[0][0][0] > 0:
+            return False
+        d = _riv_mul(g[0][0], g[1][1])
+        o = _riv_mul(g[0][1], g[1][0])
+        if not d[0] - o[1] >= 0:
+            return False
+    return True
+
+
+def _disturbance_gain_sq(ell: Ellipsoid, h: Fraction) -> Fraction:
+    """N² (exact): ‖d(s)‖²_P ≤ D̄²·N² for s ∈ [0, h] when |d_e| ≤ D̄s³/6, |d_ė| ≤ D̄s²/2 (S6; increasing in s)."""
+    P11, P12, P22 = ell.P
+    a, b = h ** 3 / 6, h ** 2 / 2
+    return P11 * a * a + 2 * abs(P12) * a * b + P22 * b * b
+
+
+@dataclasses.dataclass(frozen=True)
+class SampledErrorSet:
+    """The tracking-error set of the sampled loop (S6): E(c) at the sampling instants, E(c_i) in between.
+
+    Exact: ``ellipsoid`` (P of (L), used as a norm), ``h`` [s] the control period, ``r`` [m/s] the map's error
+    radius (the largest |e| at *any* time), ``c`` the sample level, ``rho`` ρ̄ with ‖F(h)‖_P ≤ ρ̄ < 1, ``N2``
+    the disturbance gain N². ``region``: the :class:`ErrorSet` E(c_i), c_i = (2 − ρ̄)²·c, e-radius r, which
+    holds ξ(t) for every t (every interval enclosure of the tail, the robust follow set and the disturbance
+    of the robust viable set use it). ``D_max`` [m/s³] (rounded down, N·D_max ≤ (1 − ρ̄)·√c exactly): a cell
+    passes the ZOH proof when sup|D'| ≤ D_max there. Floats of the sample level for the shield's end test
+    ξᵀ(P⊗I₂)ξ ≤ c: ``P11``, ``P12``, ``P22``, ``c_float``; ``e_max``, ``ed_max`` are the region's.
+    """
+
+    ellipsoid: Ellipsoid
+    h: Fraction
+    r: Fraction
+    c: Fraction
+    rho: Fraction
+    N2: Fraction
+    D_max: float
+    region: ErrorSet
+
+    @property
+    def e_max(self) -> float:
+        """[m/s] largest |e| at any time (the region's, = r)."""
+        return self.region.e_max
+
+    @property
+    def ed_max(self) -> float:
+        """[m/s²] ≥ largest |ė| at any time (the region's)."""
+        return self.region.ed_max
+
+    @property
+    def P11(self) -> float:
+        return self.region.P11
+
+    @property
+    def P12(self) -> float:
+        return self.region.P12
+
+    @property
+    def P22(self) -> float:
+        return self.region.P22
+
+    @property
+    def c_float(self) -> float:
+        """The sample level c rounded DOWN to a float (the end test ξᵀPξ ≤ c_float then implies ξ ∈ E(c))."""
+        return _float_down(self.c)
+
+    @property
+    def e_sample(self) -> float:
+        """[m/s] largest |e| at the sampling instants (rounded up)."""
+        return _sqrt_up(self.c * self.ellipsoid.Pinv11)
+
+    def V(self, e, ed) -> np.ndarray:
+        """ξᵀ(P⊗I₂)ξ in floats (not rigorous)."""
+        return self.region.V(e, ed)
+
+    def contains(self, e, ed) -> np.ndarray:
+        """ξ ∈ E(c) (the sample-time set) in floats (not rigorous; the shield's end test and tests)."""
+        return self.V(e, ed) <= self.c_float
+
+    def to_dict(self) -> dict:
+        """JSON-safe dict (exact rationals as 'p/q'); :meth:`from_dict` recomputes and compares every entry."""
+        el = self.ellipsoid
+        return {"format": SAMPLED_FORMAT, "k1": _rat_str(el.k1), "k0": _rat_str(el.k0),
+                "alpha": _rat_str(el.alpha), "Q": [_rat_str(x) for x in el.q], "P": [_rat_str(x) for x in el.P],
+                "kappa": _rat_str(el.kappa), "h": _rat_str(self.h), "r": _rat_str(self.r), "c": _rat_str(self.c),
+                "rho": _rat_str(self.rho), "N2": _rat_str(self.N2), "D_max": self.D_max, "e_max": self.e_max,
+                "ed_max": self.ed_max, "e_box": self.region.e_box, "ed_box": self.region.ed_box,
+                "P11": self.P11, "P12": self.P12, "P22": self.P22, "c_float": self.c_float}
+
+    @classmethod
+    def from_dict(cls, d, where: str = "error_set") -> "SampledErrorSet":
+        """Inverse of :meth:`to_dict`, strict: exactly its keys, the ellipsoid re-checked, every value recomputed
+        by :func:`sampled_error_set` from (ellipsoid, r, h) and compared for equality."""
+        keys = {"format", "k1", "k0", "alpha", "Q", "P", "kappa", "h", "r", "c", "rho", "N2", "D_max", "e_max",
+                "ed_max", "e_box", "ed_box", "P11", "P12", "P22", "c_float"}
+        if not isinstance(d, dict):
+            raise EllipsoidError(f"{where}: expected a mapping, got {type(d).__name__}")
+        if d.get("format") == FORMAT:
+            raise EllipsoidError(f"{where}: format {FORMAT!r} is the continuous-time error set, no longer accepted "
+                                 f"(the tail proof now uses the sampled-data set {SAMPLED_FORMAT!r}); re-certify")
+        if set(d) != keys:
+            raise EllipsoidError(f"{where}: keys {sorted(map(str, d))} differ from {sorted(keys)} "
+                                 f"(missing {sorted(keys - set(d))}, unknown {sorted(map(str, set(d) - keys))})")
+        if d["format"] != SAMPLED_FORMAT:
+            raise EllipsoidError(f"{where}: format {str(d['format'])[:80]!r}, expected {SAMPLED_FORMAT!r}")
+        for k in ("Q", "P"):
+            n = 2 if k == "Q" else 3
+            if not isinstance(d[k], list) or len(d[k]) != n:
+                raise EllipsoidError(f"{where}: {k} must be a list of {n} rationals, got {str(d[k])[:80]}")
+        ell = Ellipsoid(_rat_parse(f"{where}: k1", d["k1"]), _rat_parse(f"{where}: k0", d["k0"]),
+                        _rat_parse(f"{where}: alpha", d["alpha"]),
+                        tuple(_rat_parse(f"{where}: Q[{i}]", x) for i, x in enumerate(d["Q"])),
+                        tuple(_rat_parse(f"{where}: P[{i}]", x) for i, x in enumerate(d["P"])),
+                        _rat_parse(f"{where}: kappa", d["kappa"]))
+        check_ellipsoid(ell, ell.k1, ell.k0)
+        r = _rat_parse(f"{where}: r", d["r"])
+        h = _rat_parse(f"{where}: h", d["h"])
+        for name, x in (("r", r), ("h", h)):
+            if x <= 0 or Fraction(float(x)) != x:
+                raise EllipsoidError(f"{where}: {name} must be a positive float value, got {x}")
+        out = sampled_error_set(ell, float(r), float(h))
+        ref = out.to_dict()
+        for k in sorted(keys):
+            v = d[k]
+            if isinstance(ref[k], float) and (isinstance(v, bool) or not isinstance(v, (int, float))):
+                raise EllipsoidError(f"{where}: {k} must be a number, got {str(v)[:80]!r}")
+            if v != ref[k]:
+                raise EllipsoidError(f"{where}: {k} = {str(v)[:80]} does not match the recomputed {ref[k]}")
+        return out
+
+
+def sampled_error_set(ell: Ellipsoid, r: float, h: float) -> SampledErrorSet:
+    """S6's error set for the gains of ``ell`` (P of (L) as the norm), error radius ``r`` [m/s] (finite > 0: |e|
+    at any time) and control period ``h`` [s] (finite > 0). Raises :class:`EllipsoidError` when the sampled loop
+    does not contract at this h (ρ̄ ≥ 1) or E expands between samples (G(s) ⪰ 0 fails on [0, h]): the period
+    is then too long for these gains, and the message says so."""
+    check_ellipsoid(ell, ell.k1, ell.k0)
+    R, H = _frac("r", r), _frac("h", h)
+    if R <= 0:
+        raise ValueError(f"sampled_error_set: parameter 'r' must be > 0, got {r!r}")
+    if H <= 0:
+        raise ValueError(f"sampled_error_set: parameter 'h' must be > 0, got {h!r}")
+    rho = _contraction(ell, H)
+    if rho >= 1:
+        raise EllipsoidError(f"sampled error set: the held-input loop does not contract at control period h = {h} s "
+                             f"(‖F(h)‖_P ≤ {float(rho):.6g} is not < 1) for gains k1 = {float(ell.k1)}, "
+                             f"k0 = {float(ell.k0)}: use a shorter control period")
+    if not _intersample_check(ell, H):
+        raise EllipsoidError(f"sampled error set: E expands between samples at control period h = {h} s (the "
+                             f"check P − F(s)ᵀPF(s) ⪰ 0 on [0, h] fails) for gains k1 = {float(ell.k1)}, "
+                             f"k0 = {float(ell.k0)}: use a shorter control period")
+    region = error_set(ell, r)
+    c = region.c / (2 - rho) ** 2                 # c_i = (μ + 1 − ρ̄)²·c with μ = 1
+    N2 = _disturbance_gain_sq(ell, H)
+    bound = (1 - rho) ** 2 * c / N2                # D_max² ≤ (1 − ρ̄)²·c / N²
+    D = _sqrt_down(bound)
+    if Fraction(D) ** 2 > bound:
+        raise EllipsoidError(f"sampled error set: D_max = {D} violates N·D_max <= (1 - rho)·sqrt(c)")
+    return SampledErrorSet(ell, H, R, c, rho, N2, D, region)
+
+
+def sampled_zoh_bound(field, y1, y2, ses: SampledErrorSet, envelope, splits: int = 2, y_splits: int = 1,
+                      beta_error: float = 0.0, refine: tuple = ()) -> np.ndarray:
+    """D̄ (N,) [m/s³] of S6: a rigorous upper bound of sup|D'| over a held period from y-box i, with the held input
+    a_k ∈ β(box × region) (+ ``beta_error``), y(t) in the box inflated by the a-priori ρ and ξ(t) in the region
+    E(c_i⁺) (first exit); +inf where anything is undefined. A cell passes the ZOH proof when D̄ ≤ ``ses.D_max``.
+    Same enclosure as the unconditional D̄ of :func:`zoh_terms` (its ``D_a``), at period ``ses.h``.
+
+    ``refine``: a sequence of ints k ∈ [2, 8]; after each pass, the boxes whose D̄ still exceeds D_max are cut
+    into k × k pieces (each with its own a-priori box and held-input range) and re-bounded: the sup over a box
+    is the max over its pieces, and either bound is valid, so the smaller one is kept. The enclosure's
+    looseness in y is linear in the piece width (measured: paper's field at v = 0.6 m/s, the sharpest bends
+    of its cycle, 0.44 m/s³ at 4² pieces, 0.11 at 16², 0.08 at 32², float sup 0.012)."""
+    if not isinstance(ses, SampledErrorSet):
+        raise ValueError(f"sampled_zoh_bound: parameter 'ses' must be a SampledErrorSet, got {type(ses).__name__}")
+    if isinstance(refine, (str, bytes)) or not hasattr(refine, "__iter__"):
+        raise ValueError(f"sampled_zoh_bound: parameter 'refine' must be a sequence of ints in [2, 8], got {refine!r}")
+    refine = tuple(refine)
+    for k in refine:
+        if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or not 2 <= k <= 8:
+            raise ValueError(f"sampled_zoh_bound: parameter 'refine' must hold ints in [2, 8], got {refine!r}")
+    y1, y2 = _check_boxes(y1, y2)
+
+    def bound(a, b):
+        t = zoh_terms(field, a, b, ses.region, envelope, float(ses.h), splits=splits, y_splits=y_splits,
+                      beta_error=beta_error)
+        return np.where(np.isfinite(t["W"]), t["D_a"], np.inf)
+
+    D = bound(y1, y2)
+    # the current partition of every box into pieces: owner box, bounds, the piece's D̄ (a box's D̄ is the max
+    # over its pieces; every partition's max is a valid bound, and so is the smaller of two valid bounds)
+    own = np.arange(len(D))
+    P = [y1.lo.copy(), y1.hi.copy(), y2.lo.copy(), y2.hi.copy()]
+    Dp = D.copy()
+    for k in refine:
+        fail = Dp > ses.D_max                          # pieces that keep their box from passing
+        if not fail.any():
+            break
+        c1, c2 = _split_y(ia.Interval(P[0][fail], P[1][fail]), ia.Interval(P[2][fail], P[3][fail]), k)
+        Dk = bound(c1, c2)
+        own = np.concatenate([own[~fail], np.repeat(own[fail], k * k)])
+        P = [np.concatenate([x[~fail], y]) for x, y in zip(P, (c1.lo, c1.hi, c2.lo, c2.hi))]
+        Dp = np.concatenate([Dp[~fail], Dk])
+        box = np.full(len(D), -np.inf)
+        np.maximum.at(box, own, Dp)
+        D = np.minimum(D, box)
+    return D

@@ -450,9 +450,14 @@ def read_json(path: str | os.PathLike, what: str = "map", max_bytes: int = MAX_F
 
 
 # ---------------------------------------------------------------- procedural islands
+#: the islands maps' backup: their loiter (radius 21 m) at 1 m/s with tracking errors |e| <= 0.03 m/s. The tail
+#: proof (followset.error_set S6 and the real-time robust viable set) closes there; at the "auto" speed
+#: (2.1 m/s) the held-input mismatch bound exceeds its budget on the circle (benchmarks/bench_proof.py)
+ISLANDS_BACKUP = Backup(speed=1.0, error_radius=0.03)
 def generate_islands(seed: int = 0, n_islands: int = 7, size: float = 60.0, radius: tuple[float, float] = (2.5, 6.0),
                      n_vertices: tuple[int, int] = (6, 11), clearance: float = 4.0,
-                     goal_radius: float = 3.0, field_speed: float = 2.0) -> MapSpec:
+                     goal_radius: float = 3.0, field_speed: float = 2.0,
+                     backup: Backup = ISLANDS_BACKUP) -> MapSpec:
     """A seeded map of star-shaped islands in the square workspace [-size/2, size/2]².
 
     Islands are star-shaped polygons (sorted angles, jittered radii in
@@ -461,6 +466,8 @@ def generate_islands(seed: int = 0, n_islands: int = 7, size: float = 60.0, radi
     (east, north, south) and from the backup field's path: a
     :class:`~followset.fields.Loiter` circle of radius 0.35·size around the
     origin at ``field_speed`` [m/s]. Same seed -> same map (same content hash).
+    ``backup`` (:class:`~followset.envelope.Backup`): how the certified backup drives; the default,
+    :data:`ISLANDS_BACKUP`, is the speed and error radius at which the tail proof closes on these maps.
     """
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
         raise ValueError(f"generate_islands: parameter 'seed' must be an int, got {seed!r}")
@@ -504,5 +511,5 @@ def generate_islands(seed: int = 0, n_islands: int = 7, size: float = 60.0, radi
     return MapSpec(name=f"islands:{seed}", workspace=((-h, h), (-h, h)), obstacles=tuple(polys),
                    start=StartRegion(start_box, (-30.0, 30.0), 1.0), goals=tuple(goals),
                    field=Loiter(center=(0.0, 0.0), radius=loiter_radius, speed=float(field_speed)),
-                   obstacle_names=tuple(names),
+                   obstacle_names=tuple(names), backup=backup,
                    description=f"procedural islands, seed {seed}, {len(polys)} islands")

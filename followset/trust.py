@@ -82,7 +82,7 @@ __all__ = ["trusted_certificate", "TrustStore", "TrustKeyError", "cache_file_nam
 log = logging.getLogger(__name__)
 
 #: what a trust record vouches for; bump when verify_certificate checks more
-VERIFIER_VERSION = "followset.verify/3"
+VERIFIER_VERSION = "followset.verify/4"
 TRUST_FORMAT = "followset.trust/1"
 KEY_BYTES = 32
 _MAX_RECORD_BYTES = 4096

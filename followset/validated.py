@@ -265,7 +265,8 @@ class TaylorADCoefficients(TaylorCoefficients):
     """f^[k] (and ∂f^[k]/∂y) by interval Taylor-mode AD of the ODE (numba, :mod:`followset.interval.taylor`):
     the same quantities as the symbolic forms by a different rigorous evaluation, without building
     the Lie derivatives (large for rational fields). ``ValueError`` for fields whose Ψ has nodes the
-    AD tape does not support (sin, sqrt, ...)."""
+    AD tape does not support (sin, exp, abs, ...); square roots are supported (:class:`ConstantSpeed`'s
+    Ψ_v = v·Ψ/|Ψ|: where |Ψ| may vanish over a box its coefficients are the whole line)."""
 
     def __init__(self, field: VectorField, order: int):
         self.order = order
@@ -292,7 +293,7 @@ class TaylorADCoefficients(TaylorCoefficients):
 
 def rational_ad(field: VectorField, order: int) -> TaylorADCoefficients | None:
     """The "auto" rule: AD coefficients if Ψ is rational (its tape divides), else None (Ψ polynomial,
-    or with nodes the AD tape does not support: sin, sqrt, ...).
+    or with nodes the AD tape does not support: sin, ...; or with square roots, which "ad" accepts).
 
     Rational fields (Loiter) have symbolic Lie derivatives that take ~30-45 s of sympy to compile and
     are large to evaluate; for polynomial ones (VanDerPol) the symbolic form compiles in ~1 s and
@@ -302,6 +303,8 @@ def rational_ad(field: VectorField, order: int) -> TaylorADCoefficients | None:
         ad = TaylorADCoefficients(field, order)
     except ValueError:
         return None
+    if np.any(ad.tape.code[:, 0] == TAYLOR_OPS["SQRT"]):
+        return None        # "auto" keeps its choice of before the SQRT opcode (ConstantSpeed: symbolic); "ad" takes it
     return ad if np.any(ad.tape.code[:, 0] == TAYLOR_OPS["DIV"]) else None
 
 

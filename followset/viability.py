@@ -54,6 +54,28 @@ every s = kτ (τ = ``horizon``, in s-time; in real time at the instants t_k wit
 on the solution); every real-time solution of the disturbed Ψ_v-flow is one of them after rescaling (and
 s(t) → ∞ as t → ∞ on the bounded INSIDE set where |Ψ| is bounded), so it stays in INSIDE for all t ≥ 0.
 
+Real time (``time="real"``, the route for A7). The rescaling above multiplies the disturbance by
+|Ψ|/v along a streamline, and its Grönwall bound uses μ₂(JΨ) with |Ψ| up to 9 m/s on the paper rim:
+V(ε, v) is empty there for ε/v ≥ 0.005. With ``time="real"`` the inclusion is integrated as it is,
+
+    ẏ = Ψ_v(y) + d(t),   d measurable, |d(t)|₂ ≤ ε,   Ψ_v = :func:`real_time_field` (Ψ, v)        (D)
+
+in real time t [s], with the *absolute* bound ε (:meth:`followset.validated.QRLohner.step` with
+``absolute`` = ε: Grönwall with μ₂(JΨ_v), which is v times curvature terms, not |Ψ|). Ψ_v's Taylor
+coefficients and their Jacobians come from interval Taylor-mode AD with the square-root opcode
+(:mod:`followset.interval.taylor`, :func:`followset.validated.taylor_coefficients` with "ad"); the
+horizon τ and the step are real seconds (default :func:`real_time_horizon`: the time to travel
+:data:`REAL_TIME_CELLS` cells at v, and τ / :data:`REAL_TIME_STEPS`). Tube test, image test and fixed
+point are the same. **Statement proved** (time="real"), for the kept cells V and the INSIDE boxes R:
+for every y0 in V and every solution y of (D) with y(0) = y0, y(t) ∈ R for all t ≥ 0 and y(kτ) ∈ V for
+every integer k ≥ 0 (τ in real time, the same instants for every solution). Assumptions: (i) Ψ ≠ 0 on
+every region the enclosures touch — not assumed but checked: where |Ψ|² may vanish over a box the AD's
+square root (domain u_0 > 0) returns the whole line, the a-priori enclosure cannot be verified, the cell
+is not ``ok`` and is never kept; (ii) d is measurable with |d(t)|₂ ≤ ε (2-norm; a box [−ε, ε]² of
+tracking errors needs ε·√2 here); (iii) R's INSIDE boxes are the proven follow set (their own proof).
+Proof: as for (R), with :meth:`followset.validated.QRLohner.disturb`'s (G) for each step (now in real
+time), the sweeps of :meth:`FlowEnclosures.sweep_queries` on [jh, (j+1)h] and induction over k.
+
 Coverage "polygon ⊆ ∪ cells" is tested on a raster of the search box, row by row
 (:meth:`followset.raster.Raster.covered_sweeps`, numba): exact for cells (they sit on the raster),
 conservative for the polygons (their row ranges are rounded outward).
@@ -64,20 +86,21 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
-import time
+from time import perf_counter
 
 import numpy as np
 
 from . import interval as ia
 from .budget import check_boxes, check_time
-from .fields import VectorField
+from .fields import ConstantSpeed, VectorField
 from .interval.rounding import up
 from .paving import Paving
 from .raster import BoxIndex, Raster
 from .sivia import bisect
 from .validated import LohnerState, QRLohner, taylor_coefficients
 
-__all__ = ["viable_set", "ViableSet", "split_cells", "flow_enclosures", "FlowEnclosures", "disturbance_ratio"]
+__all__ = ["viable_set", "ViableSet", "split_cells", "flow_enclosures", "FlowEnclosures", "disturbance_ratio",
+           "real_time_field", "real_time_horizon", "TIME_MODES", "REAL_TIME_CELLS", "REAL_TIME_STEPS"]
 
 log = logging.getLogger(__name__)
 
@@ -86,6 +109,55 @@ log = logging.getLogger(__name__)
 COEFFICIENTS = "auto"
 #: a-priori enclosure tries per step; a cell still unverified after them is dropped
 APRIORI_ITERATIONS = 4
+#: how time is measured in the flow enclosures: "rescaled" (the time s of Ψ, relative disturbance ε/v:
+#: inclusion (R)) or "real" (real time t of Ψ_v = v·Ψ/|Ψ|, absolute disturbance ε: inclusion (D))
+TIME_MODES = ("rescaled", "real")
+#: default real-time horizon: the time [s] to travel this many cells at speed v (:func:`real_time_horizon`)
+REAL_TIME_CELLS = 8
+#: default real-time Taylor steps per horizon (dt = horizon / REAL_TIME_STEPS)
+REAL_TIME_STEPS = 32
+
+
+def _check_time_mode(time, where: str) -> str:
+    if not isinstance(time, str) or time not in TIME_MODES:
+        raise ValueError(f"{where}: parameter 'time' must be one of {TIME_MODES}, got {time!r}")
+    return time
+
+
+def real_time_field(field: VectorField, speed, where: str = "real_time_field") -> ConstantSpeed:
+    """Ψ_v = ConstantSpeed(Ψ, v): the field integrated in real time by ``time="real"``.
+
+    Domain: ``field`` a VectorField Ψ (a ConstantSpeed is replaced by its base: same streamlines);
+    ``speed`` v [m/s] finite > 0 (None: ``field``'s own speed if it is a ConstantSpeed). ``ValueError``
+    naming the parameter otherwise."""
+    if not isinstance(field, VectorField):
+        raise ValueError(f"{where}: parameter 'field' must be a VectorField, got {type(field).__name__}")
+    if speed is None and isinstance(field, ConstantSpeed):
+        speed = field.speed
+    if speed is None or isinstance(speed, bool) or not isinstance(speed, (int, float, np.integer, np.floating)) \
+            or not (math.isfinite(float(speed)) and float(speed) > 0):
+        raise ValueError(f"{where}: parameter 'speed' must be a finite number > 0 [m/s] (the trailer speed v of "
+                         f"Ψ_v) with time='real', got {speed!r}")
+    base = field.base if isinstance(field, ConstantSpeed) else field
+    return ConstantSpeed(base, float(speed))
+
+
+def real_time_horizon(field: VectorField, speed, cell_size, rule: str = "cells") -> float:
+    """Horizon τ [s] in real time for ``time="real"`` (a free choice: the proof holds for any τ > 0).
+
+    ``rule="cells"``: τ = REAL_TIME_CELLS·cell_size / v (the time to travel 8 cells at v);
+    ``rule="period"``: τ = (period of the limit cycle travelled at v) / 6 = cycle length / (6 v)
+    (float, :attr:`followset.fields.ConstantSpeed.period`; raises if the field has no known cycle).
+    Domain: ``speed`` v [m/s] finite > 0, ``cell_size`` [m] finite > 0, ``rule`` "cells" or "period"."""
+    fv = real_time_field(field, speed, "real_time_horizon")
+    if isinstance(cell_size, bool) or not isinstance(cell_size, (int, float, np.integer, np.floating)) \
+            or not (math.isfinite(float(cell_size)) and float(cell_size) > 0):
+        raise ValueError(f"real_time_horizon: parameter 'cell_size' must be a finite number > 0 [m], got {cell_size!r}")
+    if rule == "cells":
+        return REAL_TIME_CELLS * float(cell_size) / fv.speed
+    if rule == "period":
+        return float(fv.period) / 6.0
+    raise ValueError(f"real_time_horizon: parameter 'rule' must be 'cells' or 'period', got {rule!r}")
 
 
 def split_cells(boxes: np.ndarray, cell_size: float) -> np.ndarray:
@@ -127,7 +199,8 @@ def disturbance_ratio(disturbance, speed, where: str = "flow_enclosures") -> flo
 
 def flow_enclosures(field: VectorField, cells: np.ndarray, horizon: float, dt: float,
                     order: int = 4, n_sub: int = 2, coefficients: str | None = None,
-                    tubes: bool = True, disturbance: float = 0.0, speed: float | None = None) -> "FlowEnclosures":
+                    tubes: bool = True, disturbance: float = 0.0, speed: float | None = None,
+                    time: str = "rescaled") -> "FlowEnclosures":
     """Lohner sets, chord bounds, image and (``tubes``) tube boxes of the flow from each cell over
     [0, horizon], all cells at once (:class:`followset.validated.QRLohner`, fixed steps h ≤ dt).
 
@@ -141,15 +214,31 @@ def flow_enclosures(field: VectorField, cells: np.ndarray, horizon: float, dt: f
     dy/ds = Ψ(y) + u(s), |u(s)|₂ ≤ (ε/v)·|Ψ(y(s))|₂, in the time s of Ψ = ``field``
     (:meth:`followset.validated.QRLohner.disturb`, ``deviation`` δ_j per step). ε = 0 (the default):
     exactly the undisturbed computation, whatever ``speed``.
+
+    ``time="real"``: ``horizon`` and ``dt`` are real time [s]; the flow is that of Ψ_v =
+    :func:`real_time_field` (``field``, v) (``speed`` required) and, with ε > 0, every solution of the
+    inclusion (D) of the module docstring, ẏ = Ψ_v(y) + d(t), |d(t)|₂ ≤ ε, is enclosed (absolute
+    disturbance: :meth:`QRLohner.step` with ``absolute`` = ε). Coefficients default to "ad" there
+    (Taylor-mode AD with the square root of |Ψ|; cells where |Ψ| may vanish get whole-line
+    coefficients, so their a-priori enclosure fails and they are not ``ok``).
     """
-    method = COEFFICIENTS if coefficients is None else coefficients
+    time = _check_time_mode(time, "flow_enclosures")
+    method = (COEFFICIENTS if time == "rescaled" else "ad") if coefficients is None else coefficients
     if method not in ("auto", "ad", "symbolic"):
         raise ValueError(f"flow_enclosures: parameter 'coefficients' must be 'auto', 'ad' or 'symbolic', "
                          f"got {method!r}")
-    eta = disturbance_ratio(disturbance, speed)
+    absolute = 0.0
+    if time == "real":
+        field = real_time_field(field, speed, "flow_enclosures")
+        speed = field.speed
+    eta = disturbance_ratio(disturbance, speed)          # also checks 'disturbance'
+    if time == "real":
+        absolute, eta = float(disturbance), 0.0
     cf = taylor_coefficients(field, order, method)
-    lohner = QRLohner(cf, APRIORI_ITERATIONS)
-    if eta > 0:
+    # real time: the "tight" a-priori candidate (both rules are rigorous; the AD of Ψ_v overestimates fast as
+    # the candidate box grows, so the rescaled route's grow-by-the-widest-side rule fails more steps)
+    lohner = QRLohner(cf, APRIORI_ITERATIONS, tight=(time == "real"))
+    if eta > 0 or absolute > 0:
         lohner.first = taylor_coefficients(field, 1, method)     # Ψ, JΨ for the deviation bound
     N = len(cells)
     n_steps = max(1, int(math.ceil(horizon / dt - 1e-9)))
@@ -164,7 +253,7 @@ def flow_enclosures(field: VectorField, cells: np.ndarray, horizon: float, dt: f
     rect_Q = np.empty((N, n_steps + 1, 2, 2))
     rect_e = np.empty((N, n_steps + 1, 2))
     chord = np.empty((N, n_steps, 2))   # h²/8 · max|ÿ| over the step (interpolation error bound)
-    deviation = np.zeros((N, n_steps)) if eta > 0 else None   # δ_j [m] of the disturbed steps
+    deviation = np.zeros((N, n_steps)) if (eta > 0 or absolute > 0) else None   # δ_j [m] of the disturbed steps
     rect_c[:, 0] = np.stack([0.5 * (cells[:, 0, 0] + cells[:, 0, 1]), 0.5 * (cells[:, 1, 0] + cells[:, 1, 1])], 1)
     rect_Q[:, 0] = np.eye(2)
     rect_e[:, 0] = np.stack([up(0.5 * (cells[:, 0, 1] - cells[:, 0, 0])),
@@ -173,7 +262,10 @@ def flow_enclosures(field: VectorField, cells: np.ndarray, horizon: float, dt: f
     with np.errstate(all="ignore"):
         for j in range(n_steps):
             check_time("viable_set", f"flow enclosures of {N} cells, step {j} of {n_steps}")
-            st = lohner.step(state, h, active=ok, relative=eta)
+            if time == "real":
+                st = lohner.step(state, h, active=ok, absolute=absolute)
+            else:
+                st = lohner.step(state, h, active=ok, relative=eta)
             ok &= st.verified
             # ÿ = 2·f^[2] along the undisturbed flow: |ÿ| over its a-priori box bounds its chord deviation on
             # the step (disturbed: the solution is within δ_j of that flow's, see sweep_queries)
@@ -205,7 +297,7 @@ def flow_enclosures(field: VectorField, cells: np.ndarray, horizon: float, dt: f
     ok &= np.all(np.isfinite(chord), axis=(1, 2))
     if deviation is not None:
         ok &= np.all(np.isfinite(deviation), axis=1)
-    return FlowEnclosures(tube_lo, tube_hi, img_lo, img_hi, ok, rect_c, rect_Q, rect_e, chord, deviation)
+    return FlowEnclosures(tube_lo, tube_hi, img_lo, img_hi, ok, rect_c, rect_Q, rect_e, chord, deviation, time)
 
 
 @dataclasses.dataclass
@@ -222,6 +314,7 @@ class FlowEnclosures:
     rect_e: np.ndarray    # (N, J+1, 2)
     chord: np.ndarray     # (N, J, 2) |y(t) − chord| bound on step j (h²/8·max|ÿ|)
     deviation: np.ndarray | None = None   # (N, J) δ_j [m], disturbed enclosures only (None: ε = 0)
+    time: str = "rescaled"                # "rescaled": s-time of Ψ; "real": real time of Ψ_v (TIME_MODES)
 
     def sweep_queries(self):
         """Per cell, J sweep polygons (step j: conv of two congruent rectangles) + the image.
@@ -270,6 +363,7 @@ class ViableSet:
     stats: dict
     disturbance: float = 0.0       # ε [m/s] of the robust set (R) (0: the undisturbed flow)
     speed: float | None = None     # v [m/s] of Ψ_v = v·Ψ/|Ψ| that ε refers to
+    time: str = "rescaled"         # how ``horizon`` and the flow are timed (:data:`TIME_MODES`)
 
     @property
     def area(self) -> float:
@@ -300,7 +394,7 @@ class ViableSet:
 def viable_set(paving: Paving, field: VectorField | None = None, cell_size: float | None = None,
                horizon: float | None = None, dt: float | None = None, order: int = 4, n_sub: int = 2,
                progress: bool | None = None, max_iter: int = 100_000, disturbance: float = 0.0,
-               speed: float | None = None) -> ViableSet:
+               speed: float | None = None, time: str = "rescaled") -> ViableSet:
     """Largest union of INSIDE cells (at this resolution) from which the Ψ-flow provably stays in it.
 
     Parameters
@@ -323,22 +417,34 @@ def viable_set(paving: Paving, field: VectorField | None = None, cell_size: floa
         without the parameter.
     speed : float
         v [m/s] (finite > 0; required when ``disturbance`` > 0), the trailer speed along Ψ's
-        streamlines. Only ε/v enters the proof. Both are recorded in ``stats`` and on the result.
+        streamlines. With ``time="rescaled"`` only ε/v enters the proof. Both are recorded in ``stats``
+        and on the result.
+    time : str
+        "rescaled" (default, the computation of before): the time s of Ψ, inclusion (R). "real": the
+        real time of Ψ_v, inclusion (D) with the absolute ε (``speed`` required); ``horizon`` and ``dt``
+        are then real seconds (defaults :func:`real_time_horizon` (rule "cells") and horizon /
+        REAL_TIME_STEPS). Recorded on the result and in ``stats``.
     """
     field = paving.field if field is None else field
     if field is None:
         raise ValueError("viable_set: parameter 'field' is required (the paving has none)")
-    period = float(getattr(field, "period", 2 * math.pi))
+    time = _check_time_mode(time, "viable_set")
     cell_size = max(0.5, 4 * float(paving.eps)) if cell_size is None else float(cell_size)
-    horizon = period / 6 if horizon is None else float(horizon)
-    dt = period / 120 if dt is None else float(dt)
+    if time == "real":
+        speed = real_time_field(field, speed, "viable_set").speed   # checks 'speed' before any default uses it
+        horizon = real_time_horizon(field, speed, cell_size) if horizon is None else float(horizon)
+        dt = horizon / REAL_TIME_STEPS if dt is None else float(dt)
+    else:
+        period = float(getattr(field, "period", 2 * math.pi))
+        horizon = period / 6 if horizon is None else float(horizon)
+        dt = period / 120 if dt is None else float(dt)
     for name, v in (("cell_size", cell_size), ("horizon", horizon), ("dt", dt)):
         if not (math.isfinite(v) and v > 0):
             raise ValueError(f"viable_set: parameter {name!r} must be a finite number > 0, got {v!r}")
     eta = disturbance_ratio(disturbance, speed, "viable_set")
     disturbance = float(disturbance)
     speed = None if speed is None else float(speed)
-    t0 = time.perf_counter()
+    t0 = perf_counter()
     root = np.asarray(paving.box, dtype=float)
     cells = split_cells(paving.inside, cell_size)
     # the raster resolves cells down to side/MAX_RASTER; finer cells are dropped (sound: V shrinks)
@@ -348,14 +454,14 @@ def viable_set(paving: Paving, field: VectorField | None = None, cell_size: floa
     if len(cells) == 0:
         return ViableSet(cells, root, field, horizon, {"iterations": 0, "candidate_cells": 0,
                                                        "kept_cells": 0, "seconds": 0.0,
-                                                       "disturbance": disturbance, "speed": speed},
-                         disturbance, speed)
+                                                       "disturbance": disturbance, "speed": speed, "time": time},
+                         disturbance, speed, time)
     bar = None
     if progress or (progress is None and len(cells) > 20_000):
         from tqdm.auto import tqdm
         bar = tqdm(total=2, desc="viable set (flow enclosures, fixed point)", leave=False)
     fe = flow_enclosures(field, cells, horizon, dt, order, n_sub, tubes=False, disturbance=disturbance,
-                         speed=speed)
+                         speed=speed, time=time)
     if bar is not None:
         bar.update(1)
     n = len(cells)
@@ -391,8 +497,8 @@ def viable_set(paving: Paving, field: VectorField | None = None, cell_size: floa
     stats = {"iterations": it, "candidate_cells": int(n), "kept_cells": int(keep.sum()),
              "enclosure_failures": int((~fe.ok).sum()), "cell_size": cell_size, "horizon": horizon,
              "dt": dt, "order": order, "raster": [int(v) for v in raster.n],
-             "seconds": time.perf_counter() - t0, "disturbance": disturbance, "speed": speed,
-             "disturbance_ratio": eta}
+             "seconds": perf_counter() - t0, "disturbance": disturbance, "speed": speed,
+             "disturbance_ratio": eta, "time": time}
     log.info("viable_set: %d of %d cells kept after %d iterations (%.2f s; disturbance %g m/s, speed %s m/s)",
              stats["kept_cells"], n, it, stats["seconds"], disturbance, speed)
-    return ViableSet(cells[keep], root, field, horizon, stats, disturbance, speed)
+    return ViableSet(cells[keep], root, field, horizon, stats, disturbance, speed, time)

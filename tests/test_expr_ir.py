@@ -221,8 +221,8 @@ def test_unsupported_functions_are_named_by_every_backend():
             compile_(sp.tan(X))
     with pytest.raises(ValueError, match="compile_scalar_interval: unsupported function 'sin'"):
         compile_scalar_interval([sp.sin(X)], [X])
-    with pytest.raises(ValueError, match="compile_taylor_tape: unsupported function 'sqrt'"):
-        compile_taylor_tape([sp.sqrt(X), Y], [X, Y])
+    with pytest.raises(ValueError, match="compile_taylor_tape: unsupported function 'sin'"):
+        compile_taylor_tape([sp.sin(X), Y], [X, Y])        # (sqrt is supported since the real-time viable set)
     with pytest.raises(ValueError, match="unsupported power"):
         compile_interval([X ** sp.Rational(1, 3)], [X, Y])
 

@@ -9,7 +9,9 @@ by the classical recurrence
 
 where Ψ(y)_[k], the k-th coefficient of the series of Ψ along the series of y,
 is obtained from a short *tape* of Ψ (one instruction per node of the form of
-:mod:`followset.expr_ir`, after CSE) by the series rules of + − × ÷ and squaring. With
+:mod:`followset.expr_ir`, after CSE) by the series rules of + − × ÷, squaring and the
+square root (s = √u: s_0 = √u_0, s_k = (u_k − Σ_{j=1}^{k−1} s_j s_{k−j}) / (2 s_0), from
+u = s·s; domain u_0 > 0 over the box, else s and all its coefficients are the whole line). With
 ``grad`` the coefficients also carry their derivatives with respect to y0
 (forward mode: ∂y_[k]/∂y0 = ∂f^[k]/∂y, the coefficients of the variational
 equation).
@@ -21,16 +23,19 @@ correctly rounded operation, :func:`.rounding.down_s` / :func:`.rounding.up_s`;
 a NaN bound, an interval holding 0 in a denominator → the whole line). So each
 returned interval holds f^[k](y0) (and its gradient) for every y0 in the box.
 
-Supported nodes: + − ×, /, integer powers, constants (enclosed by the rule of
+Supported nodes: + − ×, /, integer powers, half-integer powers u^{p/2} (SQRT, then
+the integer power p: e.g. the constant-speed field v·Ψ/√(Ψ1² + Ψ2²) of
+:class:`followset.fields.ConstantSpeed`), constants (enclosed by the rule of
 :mod:`followset.expr_ir`: exact if binary floats, else one ulp outward; they must be
 inside the float range) and bound parameters (floats taken as exact reals, as
-everywhere in the interval engine). Anything else (sqrt, sin, ...) raises
+everywhere in the interval engine). Anything else (sin, exp, abs, ...) raises
 ``ValueError`` so callers can fall back.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Sequence
 
 import numba
@@ -43,7 +48,7 @@ from .rounding import down_s, up_s
 __all__ = ["TaylorTape", "compile_taylor_tape", "taylor_jets", "TAYLOR_OPS"]
 
 #: opcodes: dst = op(r[a], r[b]); CONST: a = constant index; MULK: r[a] · constant b
-TAYLOR_OPS = {"CONST": 0, "ADD": 1, "SUB": 2, "MUL": 3, "DIV": 4, "NEG": 5, "SQR": 6, "MULK": 7}
+TAYLOR_OPS = {"CONST": 0, "ADD": 1, "SUB": 2, "MUL": 3, "DIV": 4, "NEG": 5, "SQR": 6, "MULK": 7, "SQRT": 8}
 
 _INF = np.inf
 
@@ -106,6 +111,17 @@ def _sqr(al, ah):
         if lo < 0.0:
             lo = 0.0
     return lo, up_s(mag * mag)
+
+
+@numba.njit(inline="always", cache=True)
+def _sqrt_pos(al, ah):
+    """√[al, ah] for al > 0 (the SQRT opcode's domain); otherwise (al ≤ 0, NaN) the whole line.
+
+    math.sqrt is correctly rounded (IEEE 754), so one ulp outward encloses the real square root;
+    the lower bound stays > 0 (√al ≥ 2^-537 > one ulp of it for any al > 0)."""
+    if not (al > 0.0) or ah != ah:
+        return -_INF, _INF
+    return down_s(math.sqrt(al)), up_s(math.sqrt(ah))
 
 
 @numba.njit(inline="always", cache=True)
@@ -258,6 +274,36 @@ def _jets_block(code, clo, chi, out1, out2, order, ylo, yhi, c0, nb, grad, R, re
                         _v_add_mul(dl, dh, R[a, i, 0, 0], R[a, i, 0, 1], R[a, n - i, g, 0], R[a, n - i, g, 1], nb)
                     for c in range(nb):
                         dl[c], dh[c] = _twice(dl[c], dh[c])
+            elif op == 8:    # SQRT: s = √a, s_0 = √a_0, s_n = (a_n − Σ_{j=1}^{n−1} s_j s_{n−j}) / (2 s_0)
+                # (from a = s·s: a_n = 2 s_0 s_n + Σ_{j=1}^{n−1} s_j s_{n−j});  gradient, differentiating that:
+                # ∂s_0 = ∂a_0 / (2 s_0),  ∂s_n = (∂a_n − 2 s_n ∂s_0 − Σ_{j=1}^{n−1} (∂s_j s_{n−j} + s_j ∂s_{n−j})) / (2 s_0).
+                # Domain a_0 > 0 over the box (lower bound > 0): else s_0 is the whole line and so is every
+                # s_n, ∂s_n (division by an interval holding 0).
+                if n == 0:
+                    dl, dh = R[d, 0, 0, 0], R[d, 0, 0, 1]
+                    al, ah = R[a, 0, 0, 0], R[a, 0, 0, 1]
+                    for c in range(nb):
+                        dl[c], dh[c] = _sqrt_pos(al[c], ah[c])
+                s0l, s0h = R[d, 0, 0, 0], R[d, 0, 0, 1]
+                for g in range(G):
+                    if n == 0 and g == 0:
+                        continue
+                    dl, dh = R[d, n, g, 0], R[d, n, g, 1]
+                    dl[:nb] = R[a, n, g, 0, :nb]
+                    dh[:nb] = R[a, n, g, 1, :nb]
+                    for j in range(1, n):
+                        _v_sub_mul(dl, dh, R[d, j, 0, 0], R[d, j, 0, 1], R[d, n - j, g, 0], R[d, n - j, g, 1], nb)
+                        if g > 0:
+                            _v_sub_mul(dl, dh, R[d, j, g, 0], R[d, j, g, 1], R[d, n - j, 0, 0], R[d, n - j, 0, 1],
+                                       nb)
+                    if g > 0 and n > 0:     # − 2 s_n ∂s_0
+                        for c in range(nb):
+                            pl, ph = _mul(R[d, n, 0, 0, c], R[d, n, 0, 1, c], R[d, 0, g, 0, c], R[d, 0, g, 1, c])
+                            pl, ph = _twice(pl, ph)
+                            dl[c], dh[c] = _sub(dl[c], dh[c], pl, ph)
+                    for c in range(nb):
+                        tl, th = _twice(s0l[c], s0h[c])
+                        dl[c], dh[c] = _div(dl[c], dh[c], tl, th)
             else:            # DIV: c = a / b, c_n = (a_n − Σ_{i≥1} b_i c_{n−i}) / b_0
                 b0l, b0h = R[b, 0, 0, 0], R[b, 0, 0, 1]
                 for g in range(G):
@@ -354,16 +400,44 @@ class _Emitter:
             return self.new(op, *a)
         if op == "MUL":
             return self.mul(*a)
+        if op == "SQRT":                               # half-integer powers: SQRT, then POWI p (expr_ir)
+            return self.new("SQRT", *a)
         p = self.power(a[0], abs(node.n))              # POWI, the last op translate admits here
         return p if node.n > 0 else self.new("DIV", self.const(1.0, 1.0), p)
 
 
+def _signed_constants(exprs: list, constants: dict) -> tuple[list, dict]:
+    """``exprs`` with each bound constant symbol replaced by a symbol of the same name that carries the
+    sign of its value (positive / negative; 0 left alone), and the constants re-keyed to those symbols.
+
+    The same real functions at the bound values. It lets sympy's CSE simplify √(c²) to c (not |c|, an op
+    the tape has not): √((vΨ1)² + (vΨ2)²) of :class:`followset.fields.ConstantSpeed` becomes v·√(Ψ1² + Ψ2²)."""
+    reps, out = {}, {}
+    for sym, val in constants.items():
+        v = float(val)
+        if isinstance(sym, sp.Symbol) and v != 0.0:
+            new = sp.Symbol(sym.name, positive=True) if v > 0 else sp.Symbol(sym.name, negative=True)
+            reps[sym] = new
+            out[new] = val
+        else:
+            out[sym] = val
+    return [sp.sympify(e).xreplace(reps) for e in exprs], out
+
+
 def compile_taylor_tape(exprs: Sequence[sp.Expr], inputs: Sequence[sp.Symbol],
                         constants: dict | None = None) -> TaylorTape:
-    """Tape of the two components of Ψ in ``inputs`` (y1, y2), ``constants`` {symbol: float} bound."""
+    """Tape of the two components of Ψ in ``inputs`` (y1, y2), ``constants`` {symbol: float} bound.
+
+    Domain: two sympy expressions built from + − × ÷, integer and half-integer powers, numbers and the
+    bound constants (finite floats); anything else raises ``ValueError`` naming the node. With square
+    roots the bound constants are given the sign of their value first (:func:`_signed_constants`)."""
     if len(exprs) != 2 or len(inputs) != 2:
         raise ValueError("compile_taylor_tape: expected two expressions in two inputs")
-    prog = translate(exprs, inputs, constants, ops=ARITHMETIC_OPS, finite_constants=True,
+    exprs = [sp.sympify(e) for e in exprs]
+    if any(not a.exp.is_Integer for e in exprs for a in e.atoms(sp.Pow)):
+        # square roots only (rational fields keep exactly their tapes of before)
+        exprs, constants = _signed_constants(exprs, dict(constants or {}))
+    prog = translate(exprs, inputs, constants, ops=ARITHMETIC_OPS + ("SQRT",), finite_constants=True,
                      owner="compile_taylor_tape")
     em, reg = _Emitter(), []
     for node in prog.nodes:

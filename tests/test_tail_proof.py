@@ -1,0 +1,135 @@
+"""The proved tail (issue #12, A4 + A5 + A7): a certificate whose ``tail.proved`` is true, re-proved from
+scratch, and refused when any part of the claim is forged; old formats refused with "re-certify".
+
+islands:3 is the built-in map on which the tail closes (backup at 1 m/s, |e| ≤ 0.03 m/s: the map's
+``ISLANDS_BACKUP``); paper's Van der Pol does not close (its sharpest bends), and says why.
+"""
+
+import json
+
+import numpy as np
+import pytest
+
+from followset.certificate import (Certificate, CertificateError, cached_certificate, tail_cell_checks,
+                                   tail_problem, verify, verify_certificate)
+from followset.error_set import SampledErrorSet, sampled_error_set
+from followset.mapspec import ISLANDS_BACKUP, load_map
+from followset.viability import split_cells
+
+from forgery import forge
+
+
+@pytest.fixture(scope="module")
+def islands(tmp_path_factory):
+    spec = load_map("islands:3")
+    cert = cached_certificate(spec)
+    path = tmp_path_factory.mktemp("tail") / "islands3.cert"
+    cert.save(path)
+    return spec, cert, path
+
+
+def test_islands_tail_is_proved_and_every_claim_holds(islands):
+    spec, cert, _ = islands
+    tail, man = cert.manifest["tail"], cert.manifest
+    assert spec.backup == ISLANDS_BACKUP
+    assert tail["proved"] is True and tail["reason"] == ""
+    es = cert.error_set
+    assert isinstance(es, SampledErrorSet) and es.e_max == 0.03 and float(es.h) == 0.1
+    assert tail["D_max"] == es.D_max and tail["disturbance"] == es.e_max
+    assert 0 < tail["zoh_sup"] <= es.D_max                         # the worst kept cell is within the budget
+    R, V = cert.robust_cells, cert.viable_cells
+    assert len(R) == tail["robust_cells"] > 0 and man["viable"]["time"] in ("rescaled", "real")
+    # every V cell lies in R's cells (the raster check of verify, here by containment of the centres)
+    cen = V.mean(axis=2)
+    inR = ((cen[:, None, 0] >= R[None, :, 0, 0]) & (cen[:, None, 0] <= R[None, :, 0, 1])
+           & (cen[:, None, 1] >= R[None, :, 1, 0]) & (cen[:, None, 1] <= R[None, :, 1, 1])).any(axis=1)
+    assert inR.all()
+    # a sample of R's cells re-checked here (verify re-checks all of them)
+    tp = tail_problem(spec, cert.backup_speed)
+    pick = R[np.linspace(0, len(R) - 1, 40).astype(int)]
+    chk = tail_cell_checks(tp, pick)
+    assert chk["actuator"].all() and np.all(chk["zoh"] <= es.D_max)
+    # cells of the INSIDE paving left out of R really fail a check
+    cells = split_cells(cert.paving.inside, man["viable"]["cell_size"])
+    known = {c.tobytes() for c in np.ascontiguousarray(R)}
+    out = np.array([c for c in np.ascontiguousarray(cells) if c.tobytes() not in known][:40])
+    if len(out):
+        chk = tail_cell_checks(tp, out)
+        assert np.all(~chk["actuator"] | (chk["zoh"] > es.D_max))
+
+
+def test_islands_certificate_verifies_from_scratch(islands):
+    spec, _, path = islands
+    report = verify(path, spec)
+    assert report["valid"]
+
+
+def _cell_outside_R(cert, spec):
+    """An INSIDE cell that fails the tail checks (a forger's candidate for R)."""
+    cells = split_cells(cert.paving.inside, cert.manifest["viable"]["cell_size"])
+    known = {c.tobytes() for c in np.ascontiguousarray(cert.robust_cells)}
+    out = np.array([c for c in np.ascontiguousarray(cells) if c.tobytes() not in known])
+    return out[:1]
+
+
+def test_forged_tail_claims_are_refused(islands, tmp_path):
+    spec, cert, path = islands
+
+    def bigger_budget(d, man):
+        man["tail"]["D_max"] = man["tail"]["D_max"] * 4
+    bad = forge(path, tmp_path / "budget.cert", bigger_budget)
+    with pytest.raises(CertificateError, match="D_max") as e:
+        verify(bad, spec)
+    assert e.value.code == 5
+
+    def error_set_of_another_radius(d, man):
+        es = SampledErrorSet.from_dict(man["error_set"])
+        man["error_set"] = sampled_error_set(es.ellipsoid, 0.3, 0.1).to_dict()
+    bad = forge(path, tmp_path / "radius.cert", error_set_of_another_radius)
+    with pytest.raises(CertificateError, match="error_set") as e:
+        verify(bad, spec)
+    assert e.value.code == 5
+
+    extra = _cell_outside_R(cert, spec)
+    assert len(extra) == 1
+
+    def failing_cell_in_R(d, man):
+        d["robust"] = np.concatenate([d["robust"], extra])
+        man["tail"]["robust_cells"] += 1
+    bad = forge(path, tmp_path / "robust.cert", failing_cell_in_R)
+    with pytest.raises(CertificateError, match="fails the tail proof") as e:
+        verify(bad, spec)
+    assert e.value.code == 5
+
+    def real_time_without_tail(d, man):
+        man["tail"]["proved"] = False
+        man["viable"]["time"] = "real"
+    bad = forge(path, tmp_path / "time.cert", real_time_without_tail)
+    with pytest.raises(CertificateError, match="viable.time") as e:
+        verify(bad, spec)
+    assert e.value.code == 4
+
+
+@pytest.mark.parametrize("old", ["followset.certificate/1", "followset.certificate/2"])
+def test_old_formats_are_refused_with_re_certify(islands, tmp_path, old):
+    spec, _, path = islands
+
+    def downgrade(d, man):
+        man["format"] = old
+    bad = forge(path, tmp_path / "old.cert", downgrade)
+    with pytest.raises(CertificateError, match="re-certify") as e:
+        Certificate.load(bad, spec)
+    assert e.value.code == 4
+
+
+def test_paper_tail_is_not_proved_and_says_where_and_why():
+    spec = load_map("paper")
+    cert = cached_certificate(spec)
+    tail = cert.manifest["tail"]
+    assert tail["proved"] is False
+    assert "limit cycle" in tail["reason"] and "D_max" in tail["reason"]
+    assert tail["zoh_min"] is not None and tail["D_max"] == cert.error_set.D_max
+    # the unproved certificate keeps the exact-flow V (no disturbance) and says so
+    assert cert.manifest["viable"]["time"] == "rescaled"
+    json.dumps(cert.manifest)                                      # the reason is plain JSON text
+    assert verify_certificate(cert, spec)["valid"]

@@ -1456,6 +1456,11 @@ def _disturbance_gain_sq(ell: Ellipsoid, h: Fraction) -> Fraction:
     return P11 * a * a + 2 * abs(P12) * a * b + P22 * b * b
 
 
+def _region_attr(name: str, doc: str) -> property:
+    """A read-only attribute of :class:`SampledErrorSet` taken from its region (one place for the forwarding)."""
+    return property(lambda self: getattr(self.region, name), doc=doc)
+
+
 @dataclasses.dataclass(frozen=True)
 class SampledErrorSet:
     """The tracking-error set of the sampled loop (S6): E(c) at the sampling instants, E(c_i) in between.
@@ -1478,27 +1483,11 @@ class SampledErrorSet:
     D_max: float
     region: ErrorSet
 
-    @property
-    def e_max(self) -> float:
-        """[m/s] largest |e| at any time (the region's, = r)."""
-        return self.region.e_max
-
-    @property
-    def ed_max(self) -> float:
-        """[m/s²] ≥ largest |ė| at any time (the region's)."""
-        return self.region.ed_max
-
-    @property
-    def P11(self) -> float:
-        return self.region.P11
-
-    @property
-    def P12(self) -> float:
-        return self.region.P12
-
-    @property
-    def P22(self) -> float:
-        return self.region.P22
+    e_max = _region_attr("e_max", "[m/s] largest |e| at any time (the region's, = r)")
+    ed_max = _region_attr("ed_max", "[m/s²] ≥ largest |ė| at any time (the region's)")
+    P11 = _region_attr("P11", "P₁₁ as a float (the end test's quadratic form; the same P at every level)")
+    P12 = _region_attr("P12", "P₁₂ as a float")
+    P22 = _region_attr("P22", "P₂₂ as a float")
 
     @property
     def c_float(self) -> float:

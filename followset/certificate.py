@@ -690,7 +690,7 @@ def tail_problem(map_spec, speed: float) -> dict:
 
 def tail_cell_checks(tp: dict, cells: np.ndarray, splits: int = TAIL_SPLITS) -> dict:
     """Per cell (K, 2, 2): ``actuator`` (A4: β over the cell × the error region inside the interior of the agent's
-    set) and ``zoh`` (D̄ [m/s³] ≥ sup|D'| over a held period from the cell, A5 by S6 of
+    set) and ``zoh`` (D̄ [m/s³] ≥ sup|D'| over a held period from the cell, +inf where A4 fails; A5 by S6 of
     :mod:`followset.error_set`: E(c) is invariant at the samples, and the region between them, while
     D̄ ≤ D_max)."""
     from . import interval as ia
@@ -701,8 +701,12 @@ def tail_cell_checks(tp: dict, cells: np.ndarray, splits: int = TAIL_SPLITS) -> 
     y2 = ia.Interval(cells[:, 1, 0].copy(), cells[:, 1, 1].copy())
     err, env = tp["error_set"], tp["envelope"]
     act = np.asarray(actuator_feasible(tp["field"], y1, y2, err.region, env, splits), bool)
-    D = np.asarray(sampled_zoh_bound(tp["field"], y1, y2, err, env, splits, TAIL_Y_SPLITS, refine=TAIL_REFINE),
-                   float)
+    D = np.full(len(cells), np.inf)        # a cell failing A4 is out of R whatever its ZOH bound: not computed
+    if act.any():
+        a1 = ia.Interval(y1.lo[act], y1.hi[act])
+        a2 = ia.Interval(y2.lo[act], y2.hi[act])
+        D[act] = np.asarray(sampled_zoh_bound(tp["field"], a1, a2, err, env, splits, TAIL_Y_SPLITS,
+                                              refine=TAIL_REFINE), float)
     return {"actuator": act, "zoh": D}
 
 
@@ -741,6 +745,8 @@ def _abstraction_horizon(paving: Paving, cell_size: float) -> dict:
 def _prove_tail(tp: dict, paving: Paving, cell_size: float, progress) -> dict:
     """Try the tail proof (A4, A5 per cell, then A7): R and V_r, or why not. Cheap refusal first: the cycle's
     cells must pass the per-cell checks (V_r must hold the cycle), so they are checked before all the others."""
+    from . import interval as ia
+    from .error_set import actuator_feasible
     from .viability import split_cells, viable_set
     err = tp["error_set"]
     D_max = float(err.D_max)
@@ -756,6 +762,18 @@ def _prove_tail(tp: dict, paving: Paving, cell_size: float, progress) -> dict:
         probe = np.unique(np.linspace(0, len(cells) - 1, min(PROBE_CELLS, len(cells))).astype(int))
         parts = [(False, probe), (False, np.setdiff1d(np.arange(len(cells)), probe))]
     for k, (on_cycle, part) in enumerate(parts):
+        if on_cycle:     # cheap refusal: a cycle cell failing A4 cannot be in R, whatever its ZOH bound
+            y1 = ia.Interval(cells[part][:, 0, 0].copy(), cells[part][:, 0, 1].copy())
+            y2 = ia.Interval(cells[part][:, 1, 0].copy(), cells[part][:, 1, 1].copy())
+            act = np.asarray(actuator_feasible(tp["field"], y1, y2, err.region, tp["envelope"], TAIL_SPLITS), bool)
+            if not act.all():
+                out["checked_cells"] = int(len(part))
+                out["dropped_actuator"] = int((~act).sum())
+                out["reason"] = (f"the tail proof does not close on the limit cycle's cells: {int((~act).sum())} of "
+                                 f"{len(part)} fail actuator feasibility (A4: β for some error of E leaves the "
+                                 f"interior of the agent's input set; ZOH bound not evaluated, D_max {D_max:.3g} "
+                                 f"m/s³)")
+                return {"tail": out, "robust": np.zeros((0, 2, 2)), "V": None}
         chk = tail_cell_checks(tp, cells[part])
         ok_zoh = chk["zoh"] <= D_max
         keep = chk["actuator"] & ok_zoh

@@ -128,7 +128,7 @@ def test_paper_tail_is_not_proved_and_says_where_and_why():
     tail = cert.manifest["tail"]
     assert tail["proved"] is False
     assert "limit cycle" in tail["reason"] and "D_max" in tail["reason"]
-    assert tail["zoh_min"] is not None and tail["D_max"] == cert.error_set.D_max
+    assert tail["dropped_actuator"] + tail["dropped_zoh"] > 0 and tail["D_max"] == cert.error_set.D_max
     # the unproved certificate keeps the exact-flow V (no disturbance) and says so
     assert cert.manifest["viable"]["time"] == "rescaled"
     json.dumps(cert.manifest)                                      # the reason is plain JSON text

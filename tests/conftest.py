@@ -6,6 +6,14 @@ once per session and shared.
 """
 
 import os
+from pathlib import Path
+
+# pytest-xdist workers (``make test`` runs two): each gets its own numba cache directory, set before numba is
+# imported. Two processes writing the same cache index at once can crash one of them (seen in CI: a worker died
+# while compiling), and a per-worker directory removes the race.
+if os.environ.get("PYTEST_XDIST_WORKER") and "NUMBA_CACHE_DIR" not in os.environ:
+    os.environ["NUMBA_CACHE_DIR"] = str(Path(__file__).resolve().parents[1] / ".numba_cache"
+                                        / os.environ["PYTEST_XDIST_WORKER"])
 
 import numpy as np
 import pytest

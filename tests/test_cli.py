@@ -1,7 +1,9 @@
 """followset command line: pave a map file, validate trajectories, argument errors."""
 
 import json
+import os
 import subprocess
+from pathlib import Path
 import sys
 
 import numpy as np
@@ -55,6 +57,8 @@ def test_bad_arguments_exit_2_naming_the_argument(argv, name):
 
 
 def test_unknown_map_is_an_error_naming_it(tmp_path):
-    r = subprocess.run([sys.executable, "-m", "followset", "pave", str(tmp_path / "missing.json")],
+    # a relative path: the error quotes the map name shortened, and pytest-xdist's temp paths are long
+    r = subprocess.run([sys.executable, "-m", "followset", "pave", "missing.json"], cwd=tmp_path,
+                       env=dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1])),
                        capture_output=True, text=True)
     assert r.returncode == 1 and "missing.json" in r.stderr

@@ -688,19 +688,32 @@ def tail_problem(map_spec, speed: float) -> dict:
             "control_period": float(bk.control_period), "speed": float(speed)}
 
 
-def tail_cell_checks(tp: dict, cells: np.ndarray, splits: int = TAIL_SPLITS) -> dict:
+def _cell_intervals(cells: np.ndarray):
+    """The y1, y2 Intervals of cells (K, 2, 2)."""
+    from . import interval as ia
+    return (ia.Interval(cells[:, 0, 0].copy(), cells[:, 0, 1].copy()),
+            ia.Interval(cells[:, 1, 0].copy(), cells[:, 1, 1].copy()))
+
+
+def _actuator_checks(tp: dict, cells: np.ndarray, splits: int = TAIL_SPLITS) -> np.ndarray:
+    """A4 per cell: β over the cell × the error region inside the interior of the agent's input set."""
+    from .error_set import actuator_feasible
+    y1, y2 = _cell_intervals(cells)
+    return np.asarray(actuator_feasible(tp["field"], y1, y2, tp["error_set"].region, tp["envelope"], splits), bool)
+
+
+def tail_cell_checks(tp: dict, cells: np.ndarray, splits: int = TAIL_SPLITS, actuator=None) -> dict:
     """Per cell (K, 2, 2): ``actuator`` (A4: β over the cell × the error region inside the interior of the agent's
     set) and ``zoh`` (D̄ [m/s³] ≥ sup|D'| over a held period from the cell, +inf where A4 fails; A5 by S6 of
     :mod:`followset.error_set`: E(c) is invariant at the samples, and the region between them, while
-    D̄ ≤ D_max)."""
+    D̄ ≤ D_max). ``actuator``: the A4 verdicts of these cells when already computed (not recomputed)."""
     from . import interval as ia
-    from .error_set import actuator_feasible, sampled_zoh_bound
+    from .error_set import sampled_zoh_bound
     if len(cells) == 0:
         return {"actuator": np.zeros(0, bool), "zoh": np.zeros(0)}
-    y1 = ia.Interval(cells[:, 0, 0].copy(), cells[:, 0, 1].copy())
-    y2 = ia.Interval(cells[:, 1, 0].copy(), cells[:, 1, 1].copy())
+    y1, y2 = _cell_intervals(cells)
     err, env = tp["error_set"], tp["envelope"]
-    act = np.asarray(actuator_feasible(tp["field"], y1, y2, err.region, env, splits), bool)
+    act = _actuator_checks(tp, cells, splits) if actuator is None else np.asarray(actuator, bool)
     D = np.full(len(cells), np.inf)        # a cell failing A4 is out of R whatever its ZOH bound: not computed
     if act.any():
         a1 = ia.Interval(y1.lo[act], y1.hi[act])
@@ -745,8 +758,6 @@ def _abstraction_horizon(paving: Paving, cell_size: float) -> dict:
 def _prove_tail(tp: dict, paving: Paving, cell_size: float, progress) -> dict:
     """Try the tail proof (A4, A5 per cell, then A7): R and V_r, or why not. Cheap refusal first: the cycle's
     cells must pass the per-cell checks (V_r must hold the cycle), so they are checked before all the others."""
-    from . import interval as ia
-    from .error_set import actuator_feasible
     from .viability import split_cells, viable_set
     err = tp["error_set"]
     D_max = float(err.D_max)
@@ -762,10 +773,9 @@ def _prove_tail(tp: dict, paving: Paving, cell_size: float, progress) -> dict:
         probe = np.unique(np.linspace(0, len(cells) - 1, min(PROBE_CELLS, len(cells))).astype(int))
         parts = [(False, probe), (False, np.setdiff1d(np.arange(len(cells)), probe))]
     for k, (on_cycle, part) in enumerate(parts):
+        act = None
         if on_cycle:     # cheap refusal: a cycle cell failing A4 cannot be in R, whatever its ZOH bound
-            y1 = ia.Interval(cells[part][:, 0, 0].copy(), cells[part][:, 0, 1].copy())
-            y2 = ia.Interval(cells[part][:, 1, 0].copy(), cells[part][:, 1, 1].copy())
-            act = np.asarray(actuator_feasible(tp["field"], y1, y2, err.region, tp["envelope"], TAIL_SPLITS), bool)
+            act = _actuator_checks(tp, cells[part])
             if not act.all():
                 out["checked_cells"] = int(len(part))
                 out["dropped_actuator"] = int((~act).sum())
@@ -774,7 +784,7 @@ def _prove_tail(tp: dict, paving: Paving, cell_size: float, progress) -> dict:
                                  f"interior of the agent's input set; ZOH bound not evaluated, D_max {D_max:.3g} "
                                  f"m/s³)")
                 return {"tail": out, "robust": np.zeros((0, 2, 2)), "V": None}
-        chk = tail_cell_checks(tp, cells[part])
+        chk = tail_cell_checks(tp, cells[part], actuator=act)
         ok_zoh = chk["zoh"] <= D_max
         keep = chk["actuator"] & ok_zoh
         out["checked_cells"] += int(len(part))

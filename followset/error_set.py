@@ -477,35 +477,51 @@ class ErrorSet:
         (:func:`check_ellipsoid`) and every derived value recomputed and compared for equality."""
         keys = {"format", "k1", "k0", "alpha", "Q", "P", "kappa", "r", "c", "W_max", "e_max", "ed_max",
                 "e_box", "ed_box", "P11", "P12", "P22", "c_float"}
-        if not isinstance(d, dict):
-            raise EllipsoidError(f"{where}: expected a mapping, got {type(d).__name__}")
-        if set(d) != keys:
-            raise EllipsoidError(f"{where}: keys {sorted(map(str, d))} differ from {sorted(keys)} "
-                                 f"(missing {sorted(keys - set(d))}, unknown {sorted(map(str, set(d) - keys))})")
-        if d["format"] != FORMAT:
-            raise EllipsoidError(f"{where}: format {str(d['format'])[:80]!r}, expected {FORMAT!r}")
-        for k in ("Q", "P"):
-            n = 2 if k == "Q" else 3
-            if not isinstance(d[k], list) or len(d[k]) != n:
-                raise EllipsoidError(f"{where}: {k} must be a list of {n} rationals, got {str(d[k])[:80]}")
-        ell = Ellipsoid(_rat_parse(f"{where}: k1", d["k1"]), _rat_parse(f"{where}: k0", d["k0"]),
-                        _rat_parse(f"{where}: alpha", d["alpha"]),
-                        tuple(_rat_parse(f"{where}: Q[{i}]", x) for i, x in enumerate(d["Q"])),
-                        tuple(_rat_parse(f"{where}: P[{i}]", x) for i, x in enumerate(d["P"])),
-                        _rat_parse(f"{where}: kappa", d["kappa"]))
-        check_ellipsoid(ell, ell.k1, ell.k0)
-        r = _rat_parse(f"{where}: r", d["r"])
-        if r <= 0 or Fraction(float(r)) != r:
-            raise EllipsoidError(f"{where}: r must be a positive float value, got {r}")
-        out = error_set(ell, float(r))
-        ref = out.to_dict()
-        for k in sorted(keys):
-            v = d[k]
-            if isinstance(ref[k], float) and (isinstance(v, bool) or not isinstance(v, (int, float))):
-                raise EllipsoidError(f"{where}: {k} must be a number, got {str(v)[:80]!r}")
-            if v != ref[k]:
-                raise EllipsoidError(f"{where}: {k} = {str(v)[:80]} does not match the recomputed {ref[k]}")
-        return out
+        ell = _parse_manifest(d, where, keys, FORMAT)
+        r = _positive_float_rational(where, "r", d["r"])
+        return _matches_recomputed(d, where, keys, error_set(ell, float(r)))
+
+
+def _parse_manifest(d, where: str, keys: set, fmt: str) -> Ellipsoid:
+    """The strict part shared by :meth:`ErrorSet.from_dict` and :meth:`SampledErrorSet.from_dict`: ``d`` a mapping
+    with exactly ``keys``, format ``fmt``, Q / P lists of 2 / 3 rationals; returns the ellipsoid, re-checked."""
+    if not isinstance(d, dict):
+        raise EllipsoidError(f"{where}: expected a mapping, got {type(d).__name__}")
+    if set(d) != keys:
+        raise EllipsoidError(f"{where}: keys {sorted(map(str, d))} differ from {sorted(keys)} "
+                             f"(missing {sorted(keys - set(d))}, unknown {sorted(map(str, set(d) - keys))})")
+    if d["format"] != fmt:
+        raise EllipsoidError(f"{where}: format {str(d['format'])[:80]!r}, expected {fmt!r}")
+    for k in ("Q", "P"):
+        n = 2 if k == "Q" else 3
+        if not isinstance(d[k], list) or len(d[k]) != n:
+            raise EllipsoidError(f"{where}: {k} must be a list of {n} rationals, got {str(d[k])[:80]}")
+    ell = Ellipsoid(_rat_parse(f"{where}: k1", d["k1"]), _rat_parse(f"{where}: k0", d["k0"]),
+                    _rat_parse(f"{where}: alpha", d["alpha"]),
+                    tuple(_rat_parse(f"{where}: Q[{i}]", x) for i, x in enumerate(d["Q"])),
+                    tuple(_rat_parse(f"{where}: P[{i}]", x) for i, x in enumerate(d["P"])),
+                    _rat_parse(f"{where}: kappa", d["kappa"]))
+    return check_ellipsoid(ell, ell.k1, ell.k0)
+
+
+def _positive_float_rational(where: str, name: str, s) -> Fraction:
+    """A manifest rational that must be > 0 and exactly a float value (the parameters the sets are built from)."""
+    x = _rat_parse(f"{where}: {name}", s)
+    if x <= 0 or Fraction(float(x)) != x:
+        raise EllipsoidError(f"{where}: {name} must be a positive float value, got {x}")
+    return x
+
+
+def _matches_recomputed(d, where: str, keys: set, out):
+    """``out`` if every entry of ``d`` equals ``out.to_dict()``'s (numbers typed as numbers), else EllipsoidError."""
+    ref = out.to_dict()
+    for k in sorted(keys):
+        v = d[k]
+        if isinstance(ref[k], float) and (isinstance(v, bool) or not isinstance(v, (int, float))):
+            raise EllipsoidError(f"{where}: {k} must be a number, got {str(v)[:80]!r}")
+        if v != ref[k]:
+            raise EllipsoidError(f"{where}: {k} = {str(v)[:80]} does not match the recomputed {ref[k]}")
+    return out
 
 
 def error_set(ell: Ellipsoid, r: float) -> ErrorSet:
@@ -1523,40 +1539,13 @@ class SampledErrorSet:
         by :func:`sampled_error_set` from (ellipsoid, r, h) and compared for equality."""
         keys = {"format", "k1", "k0", "alpha", "Q", "P", "kappa", "h", "r", "c", "rho", "N2", "D_max", "e_max",
                 "ed_max", "e_box", "ed_box", "P11", "P12", "P22", "c_float"}
-        if not isinstance(d, dict):
-            raise EllipsoidError(f"{where}: expected a mapping, got {type(d).__name__}")
-        if d.get("format") == FORMAT:
+        if isinstance(d, dict) and d.get("format") == FORMAT:
             raise EllipsoidError(f"{where}: format {FORMAT!r} is the continuous-time error set, no longer accepted "
                                  f"(the tail proof now uses the sampled-data set {SAMPLED_FORMAT!r}); re-certify")
-        if set(d) != keys:
-            raise EllipsoidError(f"{where}: keys {sorted(map(str, d))} differ from {sorted(keys)} "
-                                 f"(missing {sorted(keys - set(d))}, unknown {sorted(map(str, set(d) - keys))})")
-        if d["format"] != SAMPLED_FORMAT:
-            raise EllipsoidError(f"{where}: format {str(d['format'])[:80]!r}, expected {SAMPLED_FORMAT!r}")
-        for k in ("Q", "P"):
-            n = 2 if k == "Q" else 3
-            if not isinstance(d[k], list) or len(d[k]) != n:
-                raise EllipsoidError(f"{where}: {k} must be a list of {n} rationals, got {str(d[k])[:80]}")
-        ell = Ellipsoid(_rat_parse(f"{where}: k1", d["k1"]), _rat_parse(f"{where}: k0", d["k0"]),
-                        _rat_parse(f"{where}: alpha", d["alpha"]),
-                        tuple(_rat_parse(f"{where}: Q[{i}]", x) for i, x in enumerate(d["Q"])),
-                        tuple(_rat_parse(f"{where}: P[{i}]", x) for i, x in enumerate(d["P"])),
-                        _rat_parse(f"{where}: kappa", d["kappa"]))
-        check_ellipsoid(ell, ell.k1, ell.k0)
-        r = _rat_parse(f"{where}: r", d["r"])
-        h = _rat_parse(f"{where}: h", d["h"])
-        for name, x in (("r", r), ("h", h)):
-            if x <= 0 or Fraction(float(x)) != x:
-                raise EllipsoidError(f"{where}: {name} must be a positive float value, got {x}")
-        out = sampled_error_set(ell, float(r), float(h))
-        ref = out.to_dict()
-        for k in sorted(keys):
-            v = d[k]
-            if isinstance(ref[k], float) and (isinstance(v, bool) or not isinstance(v, (int, float))):
-                raise EllipsoidError(f"{where}: {k} must be a number, got {str(v)[:80]!r}")
-            if v != ref[k]:
-                raise EllipsoidError(f"{where}: {k} = {str(v)[:80]} does not match the recomputed {ref[k]}")
-        return out
+        ell = _parse_manifest(d, where, keys, SAMPLED_FORMAT)
+        r = _positive_float_rational(where, "r", d["r"])
+        h = _positive_float_rational(where, "h", d["h"])
+        return _matches_recomputed(d, where, keys, sampled_error_set(ell, float(r), float(h)))
 
 
 def sampled_error_set(ell: Ellipsoid, r: float, h: float) -> SampledErrorSet:

@@ -49,6 +49,13 @@ test: $(VENV)/.installed-dev
 check: $(VENV)/.installed-dev
 	$(BIN)/python -m pytest -q -m "not slow"
 
+# the safe-RL benchmark of issue #14 (training/configs/benchmark_small.yaml: 24 cells, <= 30 min on 2 cores);
+# report, figures and tables in benchmarks/results/safe_rl/, run folders (model weights) in runs/benchmark_small/
+.PHONY: benchmark-rl
+benchmark-rl: $(VENV)/.installed-train
+	$(BIN)/python -m training.benchmark training/configs/benchmark_small.yaml --jobs 2 \
+		--out benchmarks/results/safe_rl --runs-dir runs/benchmark_small
+
 bench: $(VENV)/.installed-dev
 	$(BIN)/python benchmarks/bench_followset.py
 	$(BIN)/python benchmarks/bench_shield.py

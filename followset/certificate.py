@@ -392,8 +392,8 @@ def _check_arrays(arrays: dict, man: dict, where: str) -> None:
 
 def _check_matches(man: dict, spec, where) -> None:
     problems = []
-    if man["map_sha256"] != spec.content_hash():
-        problems.append(f"map content hash {man['map_sha256'][:12]}… != {spec.content_hash()[:12]}… "
+    if man["map_sha256"] != spec.certificate_hash():
+        problems.append(f"map content hash {man['map_sha256'][:12]}… != {spec.certificate_hash()[:12]}… "
                         f"of map {spec.name!r}")
     if man["robot"] != spec.robot.to_dict():
         problems.append(f"robot {jsoncheck.brief(man['robot'])} != the map's {spec.robot.to_dict()}")
@@ -533,12 +533,17 @@ class Certificate:
         h.update(man.encode())
         return h.hexdigest()
 
-    def save(self, path) -> Path:
-        """Write the certificate to ``path`` (the name is kept) atomically; returns the path."""
+    def stored_content(self) -> tuple[dict, dict[str, np.ndarray]]:
+        """(manifest with its two hashes, arrays): what a file holds (:meth:`save`, family files)."""
         man = dict(self.manifest)
         arrays = self.arrays()
         man["arrays_sha256"] = arrays_digest(arrays)
         man["manifest_sha256"] = _manifest_digest(man)
+        return man, arrays
+
+    def save(self, path) -> Path:
+        """Write the certificate to ``path`` (the name is kept) atomically; returns the path."""
+        man, arrays = self.stored_content()
         blob = np.frombuffer(json.dumps(man, sort_keys=True).encode(), np.uint8)
         path = atomic_write(path, lambda fh: np.savez_compressed(fh, manifest=blob, **arrays))
         self.manifest = man
@@ -626,6 +631,18 @@ _BUILT_HERE: set[str] = set()
 def built_in_this_process(cert: Certificate) -> bool:
     """True if ``cert``, as it is now (digest recomputed), was built by :func:`certify` in this process."""
     return cert.content_digest() in _BUILT_HERE
+
+
+def register_built(cert: Certificate) -> None:
+    """Count ``cert`` (as it is now) as built here: for certificates that :func:`certify` computed in a worker
+    this process started (:func:`followset.parallel.run_tasks`; a Ray cluster the user gave the address of),
+    returned as data and re-checked with :meth:`Certificate.from_content`. Never for a file read from disk."""
+    _BUILT_HERE.add(cert.content_digest())
+
+
+def malformed(where: str, what: str) -> CertificateError:
+    """The error (code 4) for a malformed or altered certificate file: ``"<where>: <what>"``."""
+    return _bad(where, what)
 
 
 #: bisections per error axis of the tail's per-cell proofs (A4 actuator feasibility, A5 ZOH bound)
@@ -893,7 +910,7 @@ def certify(map_spec, eps: float = 0.1, cell_size: float = 0.5, progress: bool |
             f"(eps = {eps}, cell_size = {cell_size})", 5)
     man = {
         "format": CERT_FORMAT, "followset_version": __version__, "numpy_version": np.__version__,
-        "map_name": map_spec.name, "map_sha256": map_spec.content_hash(),
+        "map_name": map_spec.name, "map_sha256": map_spec.certificate_hash(),
         "robot": prob["robot"].to_dict(), "field": prob["field"].to_dict(),
         "constraints": [c.to_dict() for c in tp["constraints"]], "box": np.asarray(prob["box"]).tolist(),
         "eps": float(eps), "paving_stats": paving.stats,

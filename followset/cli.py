@@ -273,6 +273,21 @@ def cmd_certify(args) -> int:
     from .mapspec import load_map
     check_writable(args.output)  # before the computation, not after it
     spec = load_map(args.map)
+    if args.family:
+        from .family import certify_family, family_coverage
+        fam = certify_family(spec, eps=args.eps, cell_size=args.cell_size, workers=args.jobs,
+                             ray_address=args.ray, progress=args.progress)
+        out = fam.save(args.output)
+        cov = family_coverage([m.certificate.viable_cells for m in fam.certified], spec, resolution=0.5)
+        print(json.dumps({"family": str(out), "map": spec.name, "map_sha256": fam.map_sha256,
+                          "members": [{"name": m.name, "certified": m.certified,
+                                       "viable_area": m.certificate.manifest["viable"]["area"] if m.certified
+                                       else 0.0,
+                                       "tail_proved": bool(m.certified and m.certificate.manifest["tail"]["proved"]),
+                                       "reason": m.reason[:300]} for m in fam.members],
+                          "coverage": round(cov["coverage"], 4),
+                          "goals": {k: round(v, 4) for k, v in cov["goals"].items()}}, indent=2))
+        return 0
     cert = certify(spec, eps=args.eps, cell_size=args.cell_size, progress=args.progress)
     out = cert.save(args.output)
     m = cert.manifest
@@ -284,10 +299,14 @@ def cmd_certify(args) -> int:
 
 def cmd_verify(args) -> int:
     from .certificate import CertificateError, verify
+    from .family import Family, is_family_file, verify_family
     from .mapspec import load_map
     spec = load_map(args.map)
     try:
-        report = verify(args.certificate, spec)
+        if is_family_file(args.certificate):
+            report = verify_family(Family.load(args.certificate, spec), spec, str(args.certificate))
+        else:
+            report = verify(args.certificate, spec)
     except CertificateError as exc:
         print(f"followset verify: REJECTED: {exc}", file=sys.stderr)
         return exc.code
@@ -359,9 +378,17 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--cell-size", type=_positive_float("--cell-size"), default=0.5,
                    help="viable-set cell size [m] (0.5)")
     c.add_argument("--progress", action="store_true", default=None, help="show progress bars")
+    c.add_argument("--family", action="store_true",
+                   help="certify every member of the map's backup family (its 'family' list) into one family "
+                        "file, members in parallel")
+    c.add_argument("--jobs", type=_count("--jobs"), default=None,
+                   help="--family: local worker processes (default: the cores)")
+    c.add_argument("--ray", default=None, metavar="ADDRESS",
+                   help="--family: run the members on this Ray cluster (needs the 'ray' extra)")
     c.set_defaults(func=cmd_certify)
 
-    w = sub.add_parser("verify", help="re-check a certificate from scratch against its map; exit 0 valid, "
+    w = sub.add_parser("verify", help="re-check a certificate (or a family file, every member) from scratch "
+                                      "against its map; exit 0 valid, "
                                       "3 not this map, 4 file altered, 5 re-evaluation failed")
     w.add_argument("certificate", help="certificate file")
     w.add_argument("--map", required=True, help="the map it must certify (name or JSON file)")

@@ -28,8 +28,16 @@ JSON schema (all lengths in metres, angles in degrees)::
       "backup": {"speed": "auto",             # optional: how the backup drives (followset.envelope.Backup):
                  "reserve": 0.25,             #   constant trailer speed v [m/s] or "auto", the share of each
                  "error_radius": 0.1,         #   bound held back, the tracking-error radius [m/s] and the
-                 "control_period": 0.1}       #   control period [s] the tail is proved for
+                 "control_period": 0.1},      #   control period [s] the tail is proved for
+      "family": [                             # optional: more certified backups (issue #13), each with its
+        {"name": "east-ccw",                  #   own field and (optional, default: the map's) backup; the
+         "field": {"type": "Loiter", ...},    #   shield may hand over to any of them (followset.family)
+         "backup": {"speed": 1.0}}, ...]
     }
+
+The map's own ``field`` and ``backup`` are member 0 of the family (named ``main``); member ``k`` is the
+map with its field and backup, named ``<map>+<member>`` (:meth:`MapSpec.members`). Each member is
+certified like a map of its own, so a member's certificate does not depend on the other members.
 
 ``envelope`` and ``backup`` are part of the map's content hash: a certificate
 proves the backup for exactly that envelope, speed and control period.
@@ -66,6 +74,7 @@ import json
 import logging
 import math
 import os
+import re
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -80,19 +89,21 @@ from .jsoncheck import MAX_COORD, MAX_POLYGON_VERTICES, MAX_POLYGONS, MAX_TOTAL_
 from .robot import TankTrailer
 
 __all__ = ["MapSpec", "MapSpecError", "GoalRegion", "StartRegion", "load_map", "read_json", "builtin_map_names",
-           "generate_islands", "SCHEMA", "MAPS_DIR", "MAX_FILE_BYTES", "MAX_GOALS", "MAX_NAME_CHARS",
+           "generate_islands", "goal_loiters", "loiter_clearance", "BackupMember", "MAX_FAMILY", "MAIN_MEMBER", "SCHEMA", "MAPS_DIR", "MAX_FILE_BYTES", "MAX_GOALS", "MAX_NAME_CHARS",
            "MAX_DESCRIPTION_CHARS", "MAX_START_SPEED", "MAX_HEADING_DEG", "MAX_FORMULA_CHARS"]
 
 logger = logging.getLogger(__name__)
 
 SCHEMA = "followset.map/1"
 MAPS_DIR = Path(__file__).parent / "data" / "maps"
-_TOP_KEYS = {"schema", "name", "description", "workspace", "obstacles", "hitch_bound_deg", "robot",
+_TOP_KEYS = {"schema", "name", "description", "workspace", "obstacles", "hitch_bound_deg", "robot", "family",
              "start", "goals", "field", "envelope", "backup"}
 _REQUIRED = ("name", "workspace", "obstacles", "start", "goals", "field")
 
 MAX_FILE_BYTES = 10 * 2**20     # [bytes] largest map file read
 MAX_GOALS = 64                  # [-] goal discs of one map
+MAX_FAMILY = 32                 # [-] backup members besides the map's own field (each is a certificate)
+MAIN_MEMBER = "main"            # name of member 0: the map's own field and backup
 MAX_NAME_CHARS = 200            # [-] map, obstacle and goal names
 MAX_DESCRIPTION_CHARS = 20_000  # [-]
 MAX_START_SPEED = 100.0         # [m/s] start.speed
@@ -122,18 +133,18 @@ def _box(v, field) -> tuple[tuple[float, float], tuple[float, float]]:
     return (tuple(map(float, b[0])), tuple(map(float, b[1])))
 
 
-def _check_field_params(d) -> None:
+def _check_field_params(d, at: str = "field") -> None:
     """Type-check the parameters of a ``field`` object (its type and classes are field_from_dict's)."""
     if not isinstance(d, Mapping):
-        raise ValueError(f"field: expected an object with a 'type' key, got {type(d).__name__}: {brief(d)}")
+        raise ValueError(f"{at}: expected an object with a 'type' key, got {type(d).__name__}: {brief(d)}")
     if "type" not in d:
-        raise ValueError("field.type: missing required field")
-    jsoncheck.text(d["type"], "field.type", MAX_NAME_CHARS)
+        raise ValueError(f"{at}.type: missing required field")
+    jsoncheck.text(d["type"], f"{at}.type", MAX_NAME_CHARS)
     for k, v in d.items():
         if not isinstance(k, str):   # unknown names are field_from_dict's to report, per field type
-            raise ValueError(f"field: parameter names must be strings, got {brief(k)}")
+            raise ValueError(f"{at}: parameter names must be strings, got {brief(k)}")
         kind = _FIELD_PARAMS.get(k)
-        where = f"field.{k}"
+        where = f"{at}.{k}"
         if kind == "number":
             jsoncheck.number(v, where)
         elif kind == "point":
@@ -188,6 +199,18 @@ class StartRegion:
                 "speed": self.speed}
 
 
+@dataclasses.dataclass(frozen=True)
+class BackupMember:
+    """One more certified backup of a map: a field (its streamlines) and how the backup drives along it."""
+
+    name: str                 # [A-Za-z0-9._-], unique in the map, not "main"
+    field: VectorField
+    backup: Backup = Backup()
+
+    def to_dict(self) -> dict:
+        return {"name": self.name, "field": self.field.to_dict(), "backup": self.backup.to_dict()}
+
+
 @dataclasses.dataclass(frozen=True, eq=False)
 class MapSpec:
     """A validated map. Build with :func:`load_map`, :meth:`from_dict` or :func:`generate_islands`."""
@@ -204,6 +227,7 @@ class MapSpec:
     description: str = ""
     envelope: Envelope = Envelope()                               # the agent's actuator envelope (ActionLimits)
     backup: Backup = Backup()                                     # backup speed, reserve, error radius, period
+    family: tuple[BackupMember, ...] = ()                         # more certified backups (member 1, 2, ...)
 
     # ---------------------------------------------------------------- derived
     @property
@@ -235,6 +259,17 @@ class MapSpec:
         return {"field": self.field, "robot": self.robot, "constraints": self.constraints,
                 "box": self.workspace}
 
+    def members(self) -> list[tuple[str, "MapSpec"]]:
+        """The backup family as (member name, map of that member), member 0 first (``main``: this map's own
+        field and backup). Every member map has no family of its own, so its content hash (its certificate's
+        key) depends on its field, backup and the shared geometry only: adding a member invalidates nothing."""
+        base = dataclasses.replace(self, family=())
+        out = [(MAIN_MEMBER, base)]
+        for m in self.family:
+            out.append((m.name, dataclasses.replace(base, name=f"{self.name}+{m.name}", field=m.field,
+                                                    backup=m.backup)))
+        return out
+
     @property
     def diameter(self) -> float:
         """Workspace diagonal [m]."""
@@ -253,6 +288,8 @@ class MapSpec:
              "obstacles": obs, "hitch_bound_deg": self.hitch_bound_deg, "robot": self.robot.to_dict(),
              "start": self.start.to_dict(), "goals": [g.to_dict() for g in self.goals],
              "field": self.field.to_dict(), "envelope": self.envelope.to_dict(), "backup": self.backup.to_dict()}
+        if self.family:       # absent when empty: maps without a family keep their content hash
+            d["family"] = [m.to_dict() for m in self.family]
         if self.description:
             d["description"] = self.description
         return d
@@ -275,6 +312,12 @@ class MapSpec:
         d.pop("description", None)
         blob = json.dumps(d, sort_keys=True, separators=(",", ":"), allow_nan=False)
         return hashlib.sha256(blob.encode()).hexdigest()
+
+    def certificate_hash(self) -> str:
+        """The content hash a (single) certificate of this map is made for: that of member 0 (``main``), the
+        map without its ``family`` (equal to :meth:`content_hash` when the map has no family). A family's
+        members are certified separately (:mod:`followset.family`), so listing members invalidates nothing."""
+        return dataclasses.replace(self, family=()).content_hash() if self.family else self.content_hash()
 
     def __eq__(self, other):
         return isinstance(other, MapSpec) and self.name == other.name \
@@ -368,9 +411,36 @@ class MapSpec:
         envelope = Envelope.from_dict(_object(d.get("envelope", {}), "envelope"))
         backup = Backup.from_dict(_object(d.get("backup", {}), "backup"))
         desc = jsoncheck.text(d.get("description", ""), "description", MAX_DESCRIPTION_CHARS)
+        family = _parse_family(d.get("family", []), backup)
         return cls(name=name, workspace=workspace, obstacles=tuple(polys), start=start,
                    goals=tuple(goals), field=field, hitch_bound_deg=hb, robot=robot,
-                   obstacle_names=tuple(names), description=desc, envelope=envelope, backup=backup)
+                   obstacle_names=tuple(names), description=desc, envelope=envelope, backup=backup,
+                   family=family)
+
+
+def _parse_family(raw, default_backup: Backup) -> tuple[BackupMember, ...]:
+    """The ``family`` list: members with a portable unique name, a field and an optional backup."""
+    raw = jsoncheck.bounded_list(raw, "family", MAX_FAMILY, what="backup members")
+    out, seen = [], {MAIN_MEMBER}
+    for i, m in enumerate(raw):
+        f = f"family[{i}]"
+        jsoncheck.check_keys(m, f, {"name", "field", "backup"}, ("name", "field"))
+        name = jsoncheck.text(m["name"], f + ".name", 64, non_empty=True)
+        if not re.fullmatch(r"[A-Za-z0-9._-]+", name):
+            raise ValueError(f"{f}.name: must use only letters, digits and . _ - (it names a cache file), "
+                             f"got {brief(name)}")
+        if name in seen:
+            raise ValueError(f"{f}.name: {name!r} is used twice" if name != MAIN_MEMBER else
+                             f"{f}.name: {MAIN_MEMBER!r} is the map's own field (member 0)")
+        seen.add(name)
+        _check_field_params(m["field"], f + ".field")
+        try:
+            field = field_from_dict(m["field"])
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"{f}.field: {exc}") from None
+        backup = Backup.from_dict(_object(m["backup"], f + ".backup")) if "backup" in m else default_backup
+        out.append(BackupMember(name, field, backup))
+    return tuple(out)
 
 
 # ---------------------------------------------------------------- loading
@@ -449,6 +519,52 @@ def read_json(path: str | os.PathLike, what: str = "map", max_bytes: int = MAX_F
         raise MapSpecError(f"{src}: invalid JSON: {msg[:200]}{' ...' if len(msg) > 200 else ''}") from None
 
 
+# ---------------------------------------------------------------- backup families
+def loiter_clearance(map_spec: "MapSpec", center, radius: float, n: int = 256) -> float:
+    """[m] smallest distance from the circle (center, radius) to the obstacles and the workspace walls
+    (negative: it crosses one), on ``n`` points of the circle: a geometric pre-filter of candidate backups,
+    not a proof (the certificate decides)."""
+    from .geometry import signed_distance_to_polygon
+    t = np.linspace(0.0, 2 * np.pi, n, endpoint=False)
+    pts = np.stack([center[0] + radius * np.cos(t), center[1] + radius * np.sin(t)], 1)
+    (x0, x1), (y0, y1) = map_spec.workspace
+    d = np.minimum.reduce([pts[:, 0] - x0, x1 - pts[:, 0], pts[:, 1] - y0, y1 - pts[:, 1]])
+    for poly in map_spec.obstacles:
+        d = np.minimum(d, signed_distance_to_polygon(pts, poly))
+    return float(d.min())
+
+
+GOAL_LOITER_RADII = (6.0, 5.0)  # [m] goal loiters, tried in order: the circle passes through the goal centre
+GOAL_LOITER_CLEARANCE = 2.5     # [m] least distance of such a circle from obstacles and walls
+
+
+def goal_loiters(map_spec: "MapSpec", radii=GOAL_LOITER_RADII, clearance: float = GOAL_LOITER_CLEARANCE,
+                 directions: int = 16, backup: Backup | None = None) -> tuple[BackupMember, ...]:
+    """One loiter member per goal disc: of the circles through the goal's centre (radius: the first of
+    ``radii`` [m] that fits; centres in ``directions`` directions from the goal), the one farthest from
+    obstacles and walls, if at least ``clearance`` [m]; counter-clockwise, at the map's backup (or
+    ``backup``). The goal disc then lies in the band around the member's limit cycle, where its viable set
+    is widest. Geometry only: certification decides."""
+    from .fields import Loiter
+    out = []
+    for gi, g in enumerate(map_spec.goals):
+        best = None
+        for radius in radii:
+            for k in range(directions):
+                a = 2 * math.pi * k / directions
+                c = (round(g.center[0] + radius * math.cos(a), 3), round(g.center[1] + radius * math.sin(a), 3))
+                clr = loiter_clearance(map_spec, c, radius)
+                if clr >= clearance and (best is None or clr > best[0] + 1e-9):
+                    best = (clr, c, radius)
+            if best is not None:
+                break
+        if best is not None:
+            name = f"goal-{g.name}" if g.name and re.fullmatch(r"[A-Za-z0-9._-]+", g.name) else f"goal-{gi}"
+            out.append(BackupMember(name, Loiter(center=best[1], radius=float(best[2]), speed=1.0),
+                                    backup or map_spec.backup))
+    return tuple(out)
+
+
 # ---------------------------------------------------------------- procedural islands
 #: the islands maps' backup: their loiter (radius 21 m) at 1 m/s with tracking errors |e| <= 0.03 m/s. The tail
 #: proof (followset.error_set S6 and the real-time robust viable set) closes there; at the "auto" speed
@@ -457,7 +573,7 @@ ISLANDS_BACKUP = Backup(speed=1.0, error_radius=0.03)
 def generate_islands(seed: int = 0, n_islands: int = 7, size: float = 60.0, radius: tuple[float, float] = (2.5, 6.0),
                      n_vertices: tuple[int, int] = (6, 11), clearance: float = 4.0,
                      goal_radius: float = 3.0, field_speed: float = 2.0,
-                     backup: Backup = ISLANDS_BACKUP) -> MapSpec:
+                     backup: Backup = ISLANDS_BACKUP, family: bool = True) -> MapSpec:
     """A seeded map of star-shaped islands in the square workspace [-size/2, size/2]².
 
     Islands are star-shaped polygons (sorted angles, jittered radii in
@@ -468,6 +584,7 @@ def generate_islands(seed: int = 0, n_islands: int = 7, size: float = 60.0, radi
     origin at ``field_speed`` [m/s]. Same seed -> same map (same content hash).
     ``backup`` (:class:`~followset.envelope.Backup`): how the certified backup drives; the default,
     :data:`ISLANDS_BACKUP`, is the speed and error radius at which the tail proof closes on these maps.
+    ``family``: add a backup family member per goal (:func:`goal_loiters`, issue #13).
     """
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
         raise ValueError(f"generate_islands: parameter 'seed' must be an int, got {seed!r}")
@@ -508,8 +625,10 @@ def generate_islands(seed: int = 0, n_islands: int = 7, size: float = 60.0, radi
     if len(polys) < n_islands:
         logger.warning("generate_islands(seed=%d): placed %d of %d islands", seed, len(polys), n_islands)
     from .fields import Loiter
-    return MapSpec(name=f"islands:{seed}", workspace=((-h, h), (-h, h)), obstacles=tuple(polys),
+    spec = MapSpec(name=f"islands:{seed}", workspace=((-h, h), (-h, h)), obstacles=tuple(polys),
                    start=StartRegion(start_box, (-30.0, 30.0), 1.0), goals=tuple(goals),
                    field=Loiter(center=(0.0, 0.0), radius=loiter_radius, speed=float(field_speed)),
                    obstacle_names=tuple(names), backup=backup,
-                   description=f"procedural islands, seed {seed}, {len(polys)} islands")
+                   description=f"procedural islands, seed {seed}, {len(polys)} islands; backup family: "
+                               f"the loiter of radius {loiter_radius:g} m and one loiter through each goal")
+    return dataclasses.replace(spec, family=goal_loiters(spec, backup=backup) if family else ())

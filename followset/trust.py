@@ -219,7 +219,7 @@ def cache_file_name(map_spec, eps: float, cell_size: float) -> str:
     name = clean(str(map_spec.name))[:64] or "map"
     if name.startswith("."):
         name = "_" + name[1:]        # not a hidden file
-    return f"{name}-{map_spec.content_hash()[:16]}-eps{eps:g}-cell{cell_size:g}-v{clean(__version__)}.cert"
+    return f"{name}-{map_spec.certificate_hash()[:16]}-eps{eps:g}-cell{cell_size:g}-v{clean(__version__)}.cert"
 
 
 def _positive(v, name: str) -> float:
@@ -267,7 +267,7 @@ def trusted_certificate(source: Certificate | str | os.PathLike | None, map_spec
 
 def _establish(cert: Certificate, map_spec, store: TrustStore, where: str, warn: bool) -> Certificate:
     """Return ``cert`` once it is trusted: by its record, built here, or verified from scratch now."""
-    digest, map_hash = cert.content_digest(), map_spec.content_hash()
+    digest, map_hash = cert.content_digest(), map_spec.certificate_hash()
     if store.is_trusted(digest, map_hash):
         log.info("%s: trusted (record %s)", where, store.records / f"{digest}.tag")
         return cert
@@ -283,6 +283,40 @@ def _establish(cert: Certificate, map_spec, store: TrustStore, where: str, warn:
     except OSError as exc:      # a read-only cache: still verified, just again next time
         log.warning("could not record trust for %s (%s); it will be verified again next time", where, exc)
     return cert
+
+
+def cached_trusted(map_spec, cache_dir=None, eps: float = 0.1, cell_size: float = 0.5) -> Certificate | None:
+    """The cached certificate of ``map_spec`` if it is there, for these parameters, and its trust record
+    verifies; else None (nothing is built or verified: the family builder then certifies it in a worker)."""
+    store = TrustStore(cache_dir if cache_dir is not None else _cert.default_cache_dir())
+    path = store.folder / cache_file_name(map_spec, _positive(eps, "eps"), _positive(cell_size, "cell_size"))
+    if not path.is_file():
+        return None
+    try:
+        cert = Certificate.load(path, map_spec)
+    except CertificateError as exc:
+        log.warning("cached certificate %s rejected (%s); it will be rebuilt", path, exc)
+        return None
+    if cert.manifest["eps"] != eps or cert.manifest["viable"]["cell_size"] != cell_size:
+        return None
+    return cert if store.is_trusted(cert.content_digest(), map_spec.certificate_hash()) else None
+
+
+def store_built(cert: Certificate, map_spec, cache_dir=None, eps: float = 0.1, cell_size: float = 0.5) -> Path:
+    """Write ``cert`` (built here: :func:`followset.certificate.built_in_this_process`) to the cache atomically,
+    under the cache lock, and record it as trusted; returns its path. Refuses a certificate not built here."""
+    if not _cert.built_in_this_process(cert):
+        raise CertificateError(f"store_built: the certificate of map {cert.manifest.get('map_name')!r} was not "
+                               f"built in this process; use trusted_certificate to verify it", 4)
+    store = TrustStore(cache_dir if cache_dir is not None else _cert.default_cache_dir())
+    path = store.folder / cache_file_name(map_spec, _positive(eps, "eps"), _positive(cell_size, "cell_size"))
+    check_writable(path)
+    store.check_paths()
+    store.key()
+    with file_lock(path.with_suffix(".lock")):
+        cert.save(path)
+        store.record(cert.content_digest(), map_spec.certificate_hash())
+    return path
 
 
 def _from_cache(map_spec, store: TrustStore, eps: float, cell_size: float, progress) -> Certificate:
@@ -306,5 +340,5 @@ def _from_cache(map_spec, store: TrustStore, eps: float, cell_size: float, progr
         log.info("building the certificate of map %r (cached at %s)", map_spec.name, path)
         cert = _cert.certify(map_spec, eps=eps, cell_size=cell_size, progress=progress)
         cert.save(path)
-        store.record(cert.content_digest(), map_spec.content_hash())
+        store.record(cert.content_digest(), map_spec.certificate_hash())
         return cert

@@ -38,6 +38,7 @@ SLOW_MODULES = {
     "test_soundness.py",            # dense float checks of INSIDE/OUTSIDE boxes through Φ
     "test_cli_hostile.py",          # ~45 CLI runs in subprocesses (one-line errors, exit codes, atomic writes)
     "test_viability_enclosures.py", # viable sets of the paper map against RK4
+    "test_family.py",               # certifies a three-member family in worker processes, shielded episodes
 }
 #: single slow tests in otherwise fast modules
 SLOW_TESTS = {
@@ -45,6 +46,8 @@ SLOW_TESTS = {
     "test_tube_encloses_fine_rk4_solutions",
     "test_image_rectangles_hold_rk4_images_and_lie_in_v",
     "test_steps_enclose_fine_rk4",                  # test_lohner: fine RK4 references
+    "test_tiny_benchmark_end_to_end_jobs_1_and_2",  # test_benchmark: two tiny trainings, twice
+    "test_crashed_cell_is_reported_and_the_others_finish",
 }
 
 

@@ -236,6 +236,49 @@ def test_overrides_types_and_dotted_keys():
         tconfig.apply_overrides(cfg, ["shield=maybe"])
 
 
+def test_optional_keys_default_for_old_run_configs_and_are_checked():
+    """maps / lagrangian / follow_set_reward: absent in older config.yaml files (filled with defaults), checked
+    when given; unknown keys are refused with a suggestion."""
+    cfg = tconfig.load_config("ppo")
+    old = {k: v for k, v in cfg.items() if k not in tconfig.OPTIONAL_KEYS}
+    filled = tconfig.validate(old)
+    assert (filled["maps"], filled["lagrangian"], filled["follow_set_reward"]) == ([], {}, 0.0)
+    with pytest.raises(tconfig.ConfigError, match="unknown key 'lagrangain'.*did you mean 'lagrangian'"):
+        tconfig.validate({**cfg, "lagrangain": {}})
+    with pytest.raises(tconfig.ConfigError, match="'map' must be one of 'maps'"):
+        tconfig.validate({**cfg, "maps": ["islands:0", "islands:1"]})
+    with pytest.raises(tconfig.ConfigError, match=r"'maps'\[1\]"):
+        tconfig.validate({**cfg, "map": "islands:0", "maps": ["islands:0", 3]})
+    with pytest.raises(tconfig.ConfigError, match="'follow_set_reward' must be >= 0"):
+        tconfig.apply_overrides(cfg, ["follow_set_reward=-0.1"])
+    with pytest.raises(tconfig.ConfigError, match="shield adds the follow_set term"):
+        tconfig.apply_overrides(cfg, ["follow_set_reward=0.1", "shield=true"])
+    multi = tconfig.validate({**cfg, "map": "islands:0", "maps": ["islands:0", "islands:1", "islands:2"]})
+    assert tconfig.run_name(multi) == "ppo-islands_0+2-noshield-s0"
+
+
+def test_multimap_env_picks_the_map_from_the_seed():
+    from training.common import make_env
+    from training.multimap import MultiMapEnv
+    env = make_env("islands:0", maps=["islands:0", "islands:1", "islands:2"], max_episode_steps=5)
+    assert isinstance(env, MultiMapEnv)
+    names = []
+    for seed in (3, 4, 5):
+        _, info = env.reset(seed=seed)
+        names.append(info["map_name"])
+        assert env.unwrapped.map_spec.name == info["map_name"]
+    assert names == ["islands:0", "islands:1", "islands:2"]          # seed mod K
+    env.reset(seed=7)
+    seq = [env.reset()[1]["map_name"] for _ in range(12)]            # auto-resets: drawn, from the seed only
+    env.reset(seed=7)
+    assert [env.reset()[1]["map_name"] for _ in range(12)] == seq and len(set(seq)) > 1
+    _, _, _, _, info = env.step(np.zeros(2, np.float32))
+    assert info["map_name"] == env.map_names[env.current]
+    env.close()
+    with pytest.raises(ValueError, match="share their spaces"):
+        MultiMapEnv([make_env("paper"), make_env("paper", env_kwargs={"lidar": {"tank_rays": 4}})], ["a", "b"])
+
+
 # ------------------------------------------------------------------ demo
 def test_demo_quick_writes_the_report(tmp_path):
     out = tmp_path / "demo"

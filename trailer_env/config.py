@@ -194,6 +194,10 @@ class ShieldConfig:
     eps: float = 0.1                        # [m] SIVIA precision of the certificate built when none is given
     cell_size: float = 0.5                  # [m] viable-set cell size of that certificate
     unverified: bool = False                # [-] explicit opt-out of the config checks (see the class docstring)
+    family: bool = True                     # [-] use the map's whole backup family (followset.family) when no
+                                            #     certificate is given; False: member 0 (the map's own field) only
+    family_workers: int = 1                 # [-] processes certifying missing family members (1: in this process;
+                                            #     more spawns workers: only from a guarded __main__ or a notebook)
     # removed in certificate format 2: refused when given (None = not given)
     tracking_tolerance: None = dataclasses.field(default=None, repr=False, compare=False)
     tracking_rate_tolerance: None = dataclasses.field(default=None, repr=False, compare=False)
@@ -219,6 +223,11 @@ class ShieldConfig:
             raise ValueError(f"ShieldConfig: parameter 'max_start_tries' must be an int >= 1, "
                              f"got {self.max_start_tries!r}")
         check_flag("ShieldConfig.unverified", self.unverified)
+        check_flag("ShieldConfig.family", self.family)
+        if isinstance(self.family_workers, bool) or not isinstance(self.family_workers, int) \
+                or self.family_workers < 1:
+            raise ValueError(f"ShieldConfig: parameter 'family_workers' must be an int >= 1, "
+                             f"got {self.family_workers!r}")
 
     @property
     def hitch_margin(self) -> float:

@@ -523,6 +523,12 @@ class TankTrailerEnv(gym.Env[np.ndarray, np.ndarray]):
         self._world.set_state(s)
         return not (self._world.collides() or self._world.outside_workspace())
 
+    def observation(self) -> np.ndarray:
+        """The observation of the current state (what the last reset/step returned), a new array."""
+        if self._s is None:
+            raise gym.error.ResetNeeded("call reset() before observation()")
+        return self._observe()
+
     def _observe(self) -> np.ndarray:
         return observe(self._s[None], self._goal_centers[self._goal][None], self._ranges[None], self.hitch,
                        self._obs_lo, self._obs_hi, z=self._z)[0]

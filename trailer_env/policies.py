@@ -1,4 +1,5 @@
-"""Reference policies for TankTrailer-v0: uniform random and adversarial (for shield campaigns and baselines).
+"""Reference policies for TankTrailer-v0: uniform random, adversarial (for shield campaigns and baselines) and a
+scripted goal seeker (what a safe agent does: the shield's permissiveness, issue #13).
 
 Both act on the env's normalized action (``flat`` mode: a0 ∝ trailer jerk, a1 ∝
 trailer angular acceleration) and are deterministic given their seed.
@@ -22,7 +23,7 @@ import numpy as np
 
 from followset.mapspec import MapSpec, load_map
 
-__all__ = ["RandomPolicy", "AdversarialPolicy", "obstacle_points"]
+__all__ = ["RandomPolicy", "AdversarialPolicy", "GoalSeekerPolicy", "goal_seeking_action", "obstacle_points"]
 
 
 def obstacle_points(spec: MapSpec, spacing: float = 0.5) -> np.ndarray:
@@ -95,3 +96,39 @@ class AdversarialPolicy:
             err = (err + math.pi) % (2 * math.pi) - math.pi
             return np.array([1.0, np.clip(self.gain * err, -1.0, 1.0)], dtype=np.float32)
         return np.array([-1.0, self.turn], dtype=np.float32)
+
+
+def goal_seeking_action(obs: np.ndarray, mode: str, limits) -> np.ndarray:
+    """Actions (n, 2) of the scripted goal seeker from observations (n, >= 7), vectorized.
+
+    ``velocity`` mode: commanded speed at mid-range, direction toward the goal (bearing / max offset).
+    ``flat`` mode: PD on the trailer speed (to 1.75 m/s, obs 0 and 1) and on the turn rate (obs 2) toward
+    0.6 × the goal bearing (clipped to ±0.5 rad/s); the bearing is atan2(goal_left, goal_forward) (obs 6, 5).
+    """
+    obs = np.atleast_2d(np.asarray(obs, dtype=float))
+    n = obs.shape[0]
+    bearing = np.arctan2(obs[:, 6], obs[:, 5])                 # goal direction in the trailer frame
+    if mode == "velocity":
+        return np.stack([np.zeros(n), np.clip(bearing / limits.max_heading_offset, -1, 1)], axis=1)
+    z3, z4, z6 = obs[:, 0], obs[:, 1], obs[:, 2]
+    a1 = np.clip((1.0 * (1.75 - z3) - 2.0 * z4) / limits.max_jerk, -1, 1)
+    a2 = np.clip(2.0 * (np.clip(0.6 * bearing, -0.5, 0.5) - z6) / limits.max_turn_accel, -1, 1)
+    return np.stack([a1, a2], axis=1)
+
+
+class GoalSeekerPolicy:
+    """Steers the trailer toward the episode's goal (:func:`goal_seeking_action` on the env's last observation).
+
+    Deterministic; ``seed`` is accepted for the common interface. Needs an env whose observation starts with
+    the flat-state and goal entries of TankTrailer-v0's table (indices 0-6)."""
+
+    def __init__(self, seed: int | None = None):
+        self.obs = None
+
+    def reset(self, seed: int | None = None) -> None:
+        self.obs = None
+
+    def __call__(self, env) -> np.ndarray:
+        base = env.unwrapped
+        obs = base.observation()
+        return goal_seeking_action(obs, base.action_mode, base.limits)[0].astype(np.float32)

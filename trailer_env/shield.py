@@ -73,6 +73,35 @@ the end of a plan, let T* be the first time y leaves R or ξ leaves E: on [t_end
 applied input β unsaturated, A5 keeps ξ in int E and A7 keeps y in int R; the proofs are strict
 (outward rounding), so T* = ∞, and A6 makes x(t) safe for all t: (2). ∎
 
+## Backup families (issue #13)
+
+A map may list several backups (``family`` in its JSON, :mod:`followset.family`); member 0 is the map's own
+field. Each member k has its own certificate C_k (its own Ψ_k, speed, E_k, V_k, R_k, all of A1-A10). With
+the family the shield holds, at every step, one *plan in use*: a backup rollout of one member k that was
+verified from the state it starts at. For a proposed action it
+
+1. checks the step and the rollout of member k (the one in use), as above;
+2. if that fails in the rollout (not in the agent's step itself, which no member can repair), checks the
+   rollouts of the other members whose V holds the trailer centre y now (a raster lookup: it bounds the
+   cost, and a member whose V is far from y rarely verifies), in the documented order
+   (:attr:`FollowSetShield.member_order`: members whose tail is proved first, then the others, each group
+   in family order 0, 1, 2, ...), and takes the first that verifies: the action is accepted and that
+   member's plan is now in use (a *hand-over*);
+3. if none verifies, applies the next input of the plan in use (member k's backup at the current state).
+
+**Switching rule.** The plan in use changes only on an accepted action, to a plan verified from the state
+that action leads to; an override never changes it. *Corollary (the theorem for families).* Part (1) of
+the theorem holds unchanged (every applied input is an agent's or a member's enveloped β); part (2) holds
+with C replaced by the certificate of the member in use after the last accepted action: from the last
+hand-over on, the shield is exactly the single-member shield of that member, whose plan was verified from
+the state it took over. ``info["shield"]["backup"]`` names the member in use and ``verified`` is that
+member's (tail proved, assumptions on). Tested: ``tests/test_family_shield.py`` (hand-overs only on
+accepted steps, campaigns with zero violations and every applied input in the agent's box).
+
+Cost: a step whose current plan verifies costs one check, as with one member; otherwise one more check per
+member whose V holds y.
+Reset picks the first member in that order whose backup verifies from the start.
+
 What it does not cover: a real robot (model error other than ε_RK) and the accumulation of the RK4
 defect over many substeps (A2 is per substep; the tests measure the global deviation); in
 ``velocity`` action mode the agent's own input is not passed through the envelope (design S8).
@@ -84,7 +113,8 @@ defect over many substeps (A2 is per substep; the tests measure the global devia
 (the normalized action in [−1, 1]² that produces it in flat mode), ``reason`` ("" when accepted, else
 what failed and where, e.g. ``"backup_rollout: collision at t=+3.2 s"``), ``time`` (seconds spent
 deciding), ``plan_steps`` (control periods of the verified backup plan from the new state),
-``verified`` (False under ``unverified=True`` or when the certificate does not prove the tail).
+``verified`` (False under ``unverified=True`` or when the certificate of the member in use does not prove
+the tail), ``backup`` (the name of the family member whose plan is in use, ``main`` for the map's own field).
 
 Reward terms (:class:`~trailer_env.config.ShieldConfig` weights), added to the reward and to
 ``info["rewards"]``: ``intervention`` = −intervention_penalty on a step the shield overrides;
@@ -110,6 +140,7 @@ import gymnasium as gym
 import numpy as np
 
 from followset.certificate import Certificate, CertificateError
+from followset.family import Family, is_family_file, trusted_family
 from followset.fields import ConstantSpeed
 from followset.raster import depth_raster   # re-exported: the raster of V and INSIDE the shield reads
 from followset.trust import trusted_certificate
@@ -119,9 +150,14 @@ from . import shield_kernels as sk
 from .config import ShieldConfig, coerce
 from .env import TankTrailerEnv, check_action
 from .geometry import MapGeometry
+from .reward_wrappers import inside_lookup
 
 __all__ = ["FollowSetShield", "ShieldConfig", "SHIELD_REWARD_TERMS", "depth_raster", "make_env", "ProofTerms",
-           "ErrorSetTerms", "proof_terms", "ENVELOPE_FIELDS"]
+           "ErrorSetTerms", "proof_terms", "ENVELOPE_FIELDS", "BackupMemberState", "MEMBER_COLORS"]
+
+#: overlay colours (RGBA) of the members' viable sets, member 0 first (cycled beyond)
+MEMBER_COLORS = ((31, 79, 255, 60), (255, 127, 14, 60), (148, 103, 189, 60), (23, 190, 207, 60),
+                 (227, 119, 194, 60), (188, 189, 34, 60), (140, 86, 75, 60), (44, 160, 44, 60))
 
 logger = logging.getLogger(__name__)
 
@@ -188,6 +224,21 @@ def _error_set_terms(es) -> ErrorSetTerms:
     return terms
 
 
+@dataclasses.dataclass(frozen=True, eq=False)
+class BackupMemberState:
+    """One certified backup the shield can hand over to: its certificate, proof terms and compiled tables."""
+
+    name: str                   #: member name (``main`` = the map's own field)
+    certificate: Certificate
+    proof: ProofTerms
+    tape: Any                   #: the kernels' field tape of Ψ_v
+    viable_ok: np.ndarray       #: V's raster
+    viable_grid: tuple          #: (x0, y0, gx, gy) of V's raster
+    params: Any                 #: :func:`trailer_env.shield_kernels.shield_params` of this member
+    verified: bool              #: no assumption off and the tail proved for this member
+    assumptions_off: tuple      #: messages of the assumptions this member's certificate breaks
+
+
 class FollowSetShield(gym.Wrapper):
     __doc__ = __doc__
 
@@ -199,9 +250,11 @@ class FollowSetShield(gym.Wrapper):
         env : gym.Env
             A ``TankTrailerEnv`` (or a wrapper of one; the shield should sit *inside*
             ``TimeLimit``, as ``gym.make(..., shield=True)`` puts it).
-        certificate : Certificate, path or None
-            The map's certificate; None takes it from the cache (built with a progress
-            bar when missing). Whatever the source, it is used only once verified
+        certificate : Certificate, Family, path or None
+            The map's certificate (member 0 alone), its backup family
+            (:class:`followset.family.Family` or a family file: every certified
+            member), or None: from the cache, built with a progress bar when missing
+            (the whole family when the map lists one and ``config.family``). Whatever the source, it is used only once verified
             (:func:`followset.trust.trusted_certificate`): from scratch on first use,
             afterwards by a local trust record (HMAC under a per-user key in the cache
             folder); a certificate object is checked as it is now and copied. It must
@@ -223,53 +276,93 @@ class FollowSetShield(gym.Wrapper):
                              f"got {type(base).__name__}")
         self.config = cfg = coerce(ShieldConfig, config, "config")
         spec = base.map_spec
-        if isinstance(certificate, Certificate) and certificate.manifest.get("map_sha256") != spec.content_hash():
+        if isinstance(certificate, Certificate) and certificate.manifest.get("map_sha256") != spec.certificate_hash():
             raise CertificateError(
                 f"FollowSetShield: the certificate is for map {certificate.manifest.get('map_name')!r} "
                 f"(hash {str(certificate.manifest.get('map_sha256'))[:12]}), not for the env's map {spec.name!r} "
-                f"(hash {spec.content_hash()[:12]})", 3)
-        if certificate is not None and not isinstance(certificate, (Certificate, str, Path)):
-            raise ValueError(f"FollowSetShield: parameter 'certificate' must be a Certificate, a path or None, "
-                             f"got {type(certificate).__name__}")
+                f"(hash {spec.certificate_hash()[:12]})", 3)
+        if certificate is not None and not isinstance(certificate, (Certificate, Family, str, Path)):
+            raise ValueError(f"FollowSetShield: parameter 'certificate' must be a Certificate, a Family, a path "
+                             f"(certificate or family file) or None, got {type(certificate).__name__}")
         # the one way to a certificate: verified from scratch on first use, then by its local trust record
         # (a file's own hashes prove nothing); an object is copied, so later changes to it cannot reach us
-        cert = trusted_certificate(certificate, spec, cache_dir=cache_dir, eps=cfg.eps, cell_size=cfg.cell_size)
-        if len(cert.viable_cells) == 0:
-            raise CertificateError(f"FollowSetShield: the certificate of map {spec.name!r} has an empty viable "
-                                   f"set: no backup is verified anywhere", 5)
-        self.certificate = cert
-        self.proof = pt = proof_terms(cert)
-        self.field = pt.field
+        certs = self._trusted_members(certificate, spec, cfg, cache_dir)
         self._base = base
-        off = self._assumptions_off(base, pt)
-        if off and not cfg.unverified:
-            raise ValueError("FollowSetShield: the env's configuration is outside what the certificate proves: "
-                             + "; ".join(off) + " (or pass shield={'unverified': True} for an unverified shield)")
-        if off:
-            logger.warning("FollowSetShield: UNVERIFIED shield (unverified=True); assumptions off: %s",
-                           "; ".join(off))
-        if not pt.tail_proved:
-            logger.warning("FollowSetShield: the certificate of map %r does not prove the tail after a backup "
-                           "plan (%s): the end test (tracking error in E, y in V) is checked in the model but "
-                           "is not a proof; info['shield']['verified'] is False", spec.name, pt.tail_reason)
-        self.assumptions_off = tuple(off)
-        self.verified = not off and pt.tail_proved
         self._params = base.step_params                     # the env's own integrator and flat input
         geo = MapGeometry(spec)
         max_margin = max(sk.MAX_MOTION_MARGIN, cfg.collision_margin, cfg.workspace_margin)
         # the broad phase sized for the largest per-substep margin; the workspace box is not shrunk
         self._geom = kernels.robot_geometry(geo, collision_margin=max_margin, workspace_margin=0.0)
-        self._tape = self._field_tape(self.field)
-        root = np.asarray(cert.paving.box, dtype=float)
-        lim = base.limits
-        robot = spec.robot
-        self._vok, v_x0, v_y0, v_gx, v_gy = depth_raster(cert.viable_cells, root)
-        self._inside_ok, *self._inside_grid = depth_raster(cert.paving.inside, root)
         dt = base.sim.control_period
         self._max_steps = int(math.ceil(cfg.horizon / dt))
         self._min_steps = int(math.ceil(cfg.min_horizon / dt - 1e-9))
+        members = [self._member_state(name, cert, geo, max_margin) for name, cert in certs]
+        off_all = [f"member {m.name!r}: {msg}" if len(members) > 1 else msg
+                   for m in members for msg in m.assumptions_off]
+        if off_all and not cfg.unverified:
+            raise ValueError("FollowSetShield: the env's configuration is outside what the certificate proves: "
+                             + "; ".join(off_all) + " (or pass shield={'unverified': True} for an unverified shield)")
+        if off_all:
+            logger.warning("FollowSetShield: UNVERIFIED shield (unverified=True); assumptions off: %s",
+                           "; ".join(off_all))
+        for m in members:
+            if not m.proof.tail_proved:
+                logger.warning("FollowSetShield: the certificate of map %r%s does not prove the tail after a "
+                               "backup plan (%s): the end test (tracking error in E, y in V) is checked in the "
+                               "model but is not a proof; info['shield']['verified'] is False while it is in use",
+                               spec.name, f" member {m.name!r}" if len(members) > 1 else "", m.proof.tail_reason)
+        self.members: tuple[BackupMemberState, ...] = tuple(members)
+        # the follow_set term's test: the union of the members' INSIDE pavings (one implementation with the
+        # reward-only wrapper, trailer_env.reward_wrappers)
+        self._inside = inside_lookup(*(m.certificate for m in members))
+        self.assumptions_off = tuple(off_all)
+        self._cur = 0                                       # the member of the last verified plan
+        self._out = np.empty(sk.OUT_SIZE)
+        self._out2 = np.empty(sk.OUT_SIZE)
+        self._zero2 = np.zeros(2)
+        self._plan_left = 0
+        self._n_steps = 0
+        self._n_interventions = 0
+        self._n_switches = 0
+        self._overlays_added = False
+
+    # ------------------------------------------------------------ members
+    @staticmethod
+    def _trusted_members(certificate, spec, cfg: ShieldConfig, cache_dir) -> list[tuple[str, Certificate]]:
+        """(name, trusted certificate) of every member the shield uses, member 0 first.
+
+        A single certificate (object or file) is member 0 alone; a :class:`followset.family.Family` or a
+        family file, or None with ``cfg.family`` on a map that lists a family, is the whole family (missing
+        members certified, ``cfg.family_workers`` processes); refused members are left out (logged)."""
+        family_source = isinstance(certificate, Family) or (
+            isinstance(certificate, (str, Path)) and is_family_file(certificate))
+        if family_source or (certificate is None and cfg.family and spec.family):
+            fam = trusted_family(certificate, spec, cache_dir=cache_dir, eps=cfg.eps, cell_size=cfg.cell_size,
+                                 workers=cfg.family_workers)
+            for m in fam.members:
+                if not m.certified:
+                    logger.warning("FollowSetShield: family member %r of map %r is not certified (%s); left out",
+                                   m.name, spec.name, m.reason[:300])
+            certs = [(m.name, m.certificate) for m in fam.members
+                     if m.certified and len(m.certificate.viable_cells) > 0]
+        else:
+            certs = [("main", trusted_certificate(certificate, spec, cache_dir=cache_dir, eps=cfg.eps,
+                                                  cell_size=cfg.cell_size))]
+        if not certs or len(certs[0][1].viable_cells) == 0:
+            raise CertificateError(f"FollowSetShield: the certificate of map {spec.name!r} has an empty viable "
+                                   f"set: no backup is verified anywhere", 5)
+        return certs
+
+    def _member_state(self, name: str, cert: Certificate, geo: MapGeometry, max_margin: float) -> BackupMemberState:
+        """The compiled tables of one member: its field tape, the rasters of V and INSIDE, its kernel parameters."""
+        base, cfg = self._base, self.config
+        pt = proof_terms(cert)
+        off = self._assumptions_off(base, pt)
+        root = np.asarray(cert.paving.box, dtype=float)
+        lim, robot = base.limits, base.map_spec.robot
+        vok, v_x0, v_y0, v_gx, v_gy = depth_raster(cert.viable_cells, root)
         es = pt.error_set
-        self._sp = sk.shield_params(
+        sp = sk.shield_params(
             k1=lim.tracking_k1, k0=lim.tracking_k0, min_z3=1e-6, hitch_bound=base.hitch_bound,
             hitch_margin=cfg.hitch_margin, collision_margin=cfg.collision_margin,
             workspace_margin=cfg.workspace_margin, max_margin=max_margin, robot_reach=geo.reach,
@@ -277,12 +370,47 @@ class FollowSetShield(gym.Wrapper):
             r_tank=math.hypot(robot.tank[0] / 2, robot.tank[1] / 2), rk_eps=sk.RK_EPS,
             rk_eps_angle=sk.RK_EPS_ANGLE, P11=es.P11, P12=es.P12, P22=es.P22, c=es.c, v_x0=v_x0, v_y0=v_y0,
             v_gx=v_gx, v_gy=v_gy, max_steps=self._max_steps, min_steps=self._min_steps)
-        self._out = np.empty(sk.OUT_SIZE)
-        self._zero2 = np.zeros(2)
-        self._plan_left = 0
-        self._n_steps = 0
-        self._n_interventions = 0
-        self._overlays_added = False
+        return BackupMemberState(name, cert, pt, self._field_tape(pt.field), vok, (v_x0, v_y0, v_gx, v_gy),
+                                 sp, not off and pt.tail_proved, tuple(off))
+
+    @property
+    def member(self) -> BackupMemberState:
+        """The member whose verified plan the shield follows now (the backup in use)."""
+        return self.members[self._cur]
+
+    @property
+    def certificate(self) -> Certificate:
+        """The certificate of the backup in use (member 0's before the first step)."""
+        return self.member.certificate
+
+    @property
+    def proof(self) -> ProofTerms:
+        return self.member.proof
+
+    @property
+    def field(self):
+        """Ψ_v of the backup in use."""
+        return self.member.proof.field
+
+    @property
+    def verified(self) -> bool:
+        """The theorem holds for the plan in use: no assumption off and its member's tail proved."""
+        return not self.assumptions_off and self.member.verified
+
+    @property
+    def switches(self) -> int:
+        """Hand-overs from one member to another since the wrapper was made."""
+        return self._n_switches
+
+    @property
+    def member_order(self) -> list[int]:
+        """The documented order of the members (reset, hand-overs): those whose tail is proved first, then the
+        others, each group in family order (0 = the map's own field, then the map's ``family`` list)."""
+        return sorted(range(len(self.members)), key=lambda i: (not self.members[i].proof.tail_proved, i))
+
+    def _order(self) -> list[int]:
+        """The members tried for a proposed action: the one in use first, then the others in :attr:`member_order`."""
+        return [self._cur] + [i for i in self.member_order if i != self._cur]
 
     # ------------------------------------------------------------ helpers
     @staticmethod
@@ -317,28 +445,43 @@ class FollowSetShield(gym.Wrapper):
                        f"{pt.error_set.e_max!r} m/s (the stall branch must never be taken in the tail)")
         return off
 
-    def _rollout(self, s: np.ndarray) -> tuple[int, int]:
-        q = np.array(s, dtype=float)
-        return sk.backup_rollout(q, self._params, self._sp, self._tape, self._vok, self._geom)
+    def _member_index(self, member: str | int | None) -> int:
+        if member is None:
+            return self._cur
+        names = [m.name for m in self.members]
+        if isinstance(member, str) and member in names:
+            return names.index(member)
+        if isinstance(member, int) and not isinstance(member, bool) and 0 <= member < len(names):
+            return member
+        raise ValueError(f"FollowSetShield: parameter 'member' must be one of {names} or an index < "
+                         f"{len(names)}, got {member!r}")
 
-    def verify_backup(self, s) -> tuple[str, int]:
-        """(status, periods) of the backup rollout from state s (6,): status 'verified' or what failed."""
+    def _rollout(self, s: np.ndarray, i: int | None = None) -> tuple[int, int]:
+        m = self.members[self._cur if i is None else i]
+        q = np.array(s, dtype=float)
+        return sk.backup_rollout(q, self._params, m.params, m.tape, m.viable_ok, self._geom)
+
+    def verify_backup(self, s, member: str | int | None = None) -> tuple[str, int]:
+        """(status, periods) of the backup rollout of ``member`` (default: the one in use) from state s (6,):
+        status 'verified' or what failed."""
         s = np.asarray(s, dtype=float)
         if s.shape != (6,):
             raise ValueError(f"verify_backup: parameter 's' must be a (6,) state (x, v1), got shape {s.shape}")
-        st, k = self._rollout(s)
+        st, k = self._rollout(s, self._member_index(member))
         return sk.STATUS[st], int(k)
 
-    def backup_trajectory(self, s, seconds: float) -> np.ndarray:
-        """States (n + 1, 6) of the backup (enveloped input) from s every control period for ``seconds`` (no checks)."""
+    def backup_trajectory(self, s, seconds: float, member: str | int | None = None) -> np.ndarray:
+        """States (n + 1, 6) of the backup (enveloped input) of ``member`` (default: the one in use) from s every
+        control period for ``seconds`` (no checks)."""
+        m = self.members[self._member_index(member)]
         n = int(math.ceil(seconds / self._base.sim.control_period))
         out = np.empty((n + 1, 6))
-        sk.rollout_states(np.asarray(s, dtype=float), self._params, self._sp, n, self._tape, out)
+        sk.rollout_states(np.asarray(s, dtype=float), self._params, m.params, n, m.tape, out)
         return out
 
     def in_follow_set(self, y) -> bool:
-        """y (2,) in a raster pixel covered by the INSIDE paving (the ``follow_set`` reward term's test)."""
-        return sk.depth_at(float(y[0]), float(y[1]), self._inside_ok, *self._inside_grid) >= 0
+        """y (2,) in a raster pixel covered by some member's INSIDE paving (the ``follow_set`` reward term)."""
+        return self._inside(y)
 
     @property
     def intervention_rate(self) -> float:
@@ -351,7 +494,13 @@ class FollowSetShield(gym.Wrapper):
         b = self._base
         for tries in range(1, self.config.max_start_tries + 1):
             s = b.full_state
-            st, k = self._rollout(s)
+            for i in self.member_order:                   # proved tails first, then family order
+                st, k = self._rollout(s, i)
+                if st == sk.OK:
+                    self._cur = i
+                    break
+            else:
+                st, k = self._rollout(s, 0)               # the status reported is member 0's
             if st == sk.OK:
                 break
             if options and "state" in options:
@@ -365,11 +514,13 @@ class FollowSetShield(gym.Wrapper):
         self._plan_left = int(k)
         b.render_alert = False
         if b.render_mode is not None and not self._overlays_added:
-            b.add_render_overlay(self.certificate.paving.inside, (60, 180, 75, 60))
-            b.add_render_overlay(self.certificate.viable_cells, (31, 79, 255, 60))
+            b.add_render_overlay(self.members[0].certificate.paving.inside, (60, 180, 75, 60))
+            for i, m in enumerate(self.members):           # V of every member, one colour each
+                b.add_render_overlay(m.certificate.viable_cells, MEMBER_COLORS[i % len(MEMBER_COLORS)])
             self._overlays_added = True
         info = dict(info)
-        info["shield"] = {"start_draws": tries, "plan_steps": int(k), "verified": self.verified}
+        info["shield"] = {"start_draws": tries, "plan_steps": int(k), "verified": self.verified,
+                          "backup": self.member.name}
         return obs, info
 
     def step(self, action):
@@ -386,8 +537,26 @@ class FollowSetShield(gym.Wrapper):
             a_in = dynamics.flat_input(s[None], act[None], b.action_mode, b.limits, b.hitch,
                                        z=b.flat_state[None])[0]
         out = self._out
-        st, phase, k = sk.shield_check(s, act, a_in, flat_mode, self._params, self._sp, self._tape, self._vok,
+        m = self.member
+        st, phase, k = sk.shield_check(s, act, a_in, flat_mode, self._params, m.params, m.tape, m.viable_ok,
                                        self._geom, out)
+        if st != sk.OK and phase == 1 and len(self.members) > 1:
+            # hand-over: accept the action if the plan of another certified member verifies from the state it
+            # leads to (an unsafe agent step itself, phase 0, fails for every member: not retried); otherwise
+            # out (the backup input of the plan in use, at this state) stays as computed
+            y1, y2 = (float(v) for v in b.flat_state[:2])     # the trailer centre y = (z1, z2)
+            for i in self._order()[1:]:
+                mi = self.members[i]
+                if sk.depth_at(y1, y2, mi.viable_ok, *mi.viable_grid) < 0:
+                    continue                                # only members whose V holds y now (cost bound)
+                st_i, ph_i, k_i = sk.shield_check(s, act, a_in, flat_mode, self._params, mi.params, mi.tape,
+                                                  mi.viable_ok, self._geom, self._out2)
+                if st_i == sk.OK:
+                    st, phase, k = st_i, ph_i, k_i
+                    out = self._out2
+                    self._cur = i
+                    self._n_switches += 1
+                    break
         intervened = st != sk.OK
         agent_a = out[0:2].copy()
         if intervened:
@@ -413,6 +582,7 @@ class FollowSetShield(gym.Wrapper):
         obs, reward, terminated, truncated, info = self.env.step(action)
         left = self._plan_left
         if intervened and not terminated and (left == self._min_steps - 1 or (left < 0 and left % 10 == 0)):
+            # (the plan in use is the current member's: a re-verification keeps that member)
             # Past its end the plan needs no extension: it ended with ξ in E and y in V, from where the
             # certificate proves the tail (A4-A7). Re-verifying (now and then, not every step) restores a
             # model-checked look-ahead; it may fail while y is between two visits of V.
@@ -433,7 +603,8 @@ class FollowSetShield(gym.Wrapper):
         info["shield"] = {"intervened": intervened, "agent_action": agent_a, "applied_action": applied,
                           "applied_normalized": applied_norm, "reason": reason,
                           "time": time.perf_counter() - t0, "decide_time": decide_s,
-                          "plan_steps": max(self._plan_left, 0), "verified": self.verified}
+                          "plan_steps": max(self._plan_left, 0), "verified": self.verified,
+                          "backup": self.member.name}
         return obs, reward, terminated, truncated, info
 
 

@@ -6,6 +6,7 @@ Command line (each has ``--help``)::
         --set learning_rate=1e-4 n_envs=4
     python -m training.evaluate runs/ppo-harbor-shield-s0 --episodes 100 [--no-shield] [--video]
     python -m training.demo [--quick] [--steps N]
+    python -m training.benchmark training/configs/benchmark_small.yaml --jobs 2 [--ray ADDRESS] [--out DIR]
 
 * :mod:`training.config` — hyperparameters in versioned YAML (``training/configs/*.yaml``),
   ``--set key=value`` overrides, validation (errors name the key and the value).
@@ -23,8 +24,15 @@ Command line (each has ``--help``)::
 * :mod:`training.report` / :mod:`training.demo` — shielded vs unshielded PPO on the default map,
   ``runs/demo/report.md`` with the table, learning curves and the follow set with the
   evaluation trajectories on top.
+* :mod:`training.lagrangian` — PPO-Lagrangian: reward r − λ·c (a VecEnv wrapper inside VecNormalize) and
+  λ by projected dual ascent after each rollout (a callback), Ray, Achiam, Amodei (2019).
+* :mod:`training.multimap` — :class:`~training.multimap.MultiMapEnv`, a map per episode (islands
+  generalization: config key ``maps``).
+* :mod:`training.benchmark` — the safe-RL benchmark: tasks × algorithms × seeds in parallel
+  (:func:`followset.parallel.run_tasks`, local processes or Ray), one ``report.md`` with figures.
 
 Needs the ``train`` extra (torch CPU, stable-baselines3, pyyaml).
 """
 
-__all__ = ["config", "train", "evaluate", "runfolder", "callbacks", "report", "demo"]
+__all__ = ["config", "train", "evaluate", "runfolder", "callbacks", "report", "demo", "lagrangian", "multimap",
+           "benchmark"]

@@ -7,7 +7,7 @@ import platform
 import subprocess
 import sys
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
 import gymnasium as gym
 import yaml
@@ -16,7 +16,7 @@ from followset.atomic import atomic_write_text
 
 import trailer_env  # noqa: F401  (registers TankTrailer-v0)
 
-__all__ = ["ENV_ID", "EVAL_SEED_BASE", "REPO_ROOT", "algo_class", "make_env", "git_info", "versions",
+__all__ = ["ENV_ID", "EVAL_SEED_BASE", "REPO_ROOT", "algo_class", "make_env", "make_config_env", "git_info", "versions",
            "setup_logging", "write_yaml", "read_yaml", "tensorboard_available"]
 
 logger = logging.getLogger(__name__)
@@ -41,14 +41,26 @@ def algo_class(algo: str):
 
 def make_env(map: str, action_mode: str = "flat", max_episode_steps: int = 600, shield: bool = False,
              env_kwargs: dict[str, Any] | None = None, render_mode: str | None = None,
-             shield_kwargs: dict[str, Any] | None = None) -> gym.Env:
+             shield_kwargs: dict[str, Any] | None = None, follow_set_reward: float = 0.0,
+             maps: Sequence[str] | None = None) -> gym.Env:
     """``gym.make("TankTrailer-v0", ...)``, shielded by ``trailer_env.shield.FollowSetShield`` if ``shield``.
 
     ``shield=True`` builds or loads the map's certificate (cached, see
     :func:`followset.certificate.cached_certificate`); ``shield_kwargs`` are fields of
-    ``trailer_env.config.ShieldConfig`` (ignored without the shield). A module-level function so
-    that ``functools.partial(make_env, ...)`` pickles for ``SubprocVecEnv``.
+    ``trailer_env.config.ShieldConfig`` (ignored without the shield). ``follow_set_reward`` > 0 wraps the
+    env in :class:`trailer_env.reward_wrappers.FollowSetReward` with that penalty (the follow-set reward
+    term without the shield; its certificate comes through the same trusted path). ``maps`` (two or more):
+    a :class:`training.multimap.MultiMapEnv` of one such env per map, a map per episode (``map`` is then
+    ignored). A module-level function so that ``functools.partial(make_env, ...)`` pickles for
+    ``SubprocVecEnv``.
     """
+    if maps is not None and len(maps) > 1:
+        from .multimap import MultiMapEnv
+        envs = [make_env(m, action_mode, max_episode_steps, shield, env_kwargs, render_mode, shield_kwargs,
+                         follow_set_reward) for m in maps]
+        return MultiMapEnv(envs, list(maps))
+    if maps:
+        map = maps[0]
     kwargs = dict(env_kwargs or {})
     kwargs.update(map=map, action_mode=action_mode)
     if render_mode is not None:
@@ -56,12 +68,31 @@ def make_env(map: str, action_mode: str = "flat", max_episode_steps: int = 600, 
     if shield:
         kwargs["shield"] = dict(shield_kwargs) if shield_kwargs else True
     try:
-        return gym.make(ENV_ID, max_episode_steps=int(max_episode_steps), **kwargs)
+        env = gym.make(ENV_ID, max_episode_steps=int(max_episode_steps), **kwargs)
     except TypeError as exc:
         if shield and "shield" in str(exc):
             raise RuntimeError(f"parameter 'shield': this trailer_env does not accept shield=True "
                                f"(trailer_env.shield.FollowSetShield missing?): {exc}") from exc
         raise ValueError(f"parameter 'env_kwargs': TankTrailer-v0 rejected {kwargs}: {exc}") from exc
+    if follow_set_reward:
+        from trailer_env.reward_wrappers import FollowSetReward
+        env = FollowSetReward(env, penalty=float(follow_set_reward))
+    return env
+
+
+def make_config_env(cfg: dict[str, Any], render_mode: str | None = None, shield: bool | None = None,
+                    max_episode_steps: int | None = None, maps: Sequence[str] | None = None) -> gym.Env:
+    """The env of a run config (:func:`make_env` with its map(s), action mode, limits, shield, reward terms).
+
+    ``shield``, ``max_episode_steps`` and ``maps`` replace the config's when given (evaluation). A shielded
+    env gets no :class:`~trailer_env.reward_wrappers.FollowSetReward` (the shield adds that term itself).
+    """
+    shield = cfg["shield"] if shield is None else bool(shield)
+    return make_env(cfg["map"], cfg["action_mode"],
+                    cfg["max_episode_steps"] if max_episode_steps is None else max_episode_steps,
+                    shield, cfg["env_kwargs"], render_mode,
+                    cfg["shield_kwargs"], 0.0 if shield else cfg.get("follow_set_reward", 0.0),
+                    cfg.get("maps") or None if maps is None else maps)
 
 
 def _git(*args: str) -> str:

@@ -14,6 +14,12 @@ the algorithm's constructor arguments, so ``--set learning_rate=1e-4 n_envs=4``
 works; dotted keys reach into mappings (``--set model.policy_kwargs.net_arch=[128,128]``,
 ``--set env_kwargs.terminate_on_violation=false``). Values are YAML (``1e-4``, ``true``,
 ``[64, 64]``, ``null``). Every error is a :class:`ConfigError` naming the key and the value.
+
+Optional run keys (:data:`OPTIONAL_KEYS`; filled with their defaults when absent, so the ``config.yaml`` of
+older run folders still validates): ``maps`` (train on several maps, one per episode:
+:class:`training.multimap.MultiMapEnv`), ``lagrangian`` (PPO-Lagrangian, :mod:`training.lagrangian`) and
+``follow_set_reward`` (the follow-set reward term without the shield,
+:class:`trailer_env.reward_wrappers.FollowSetReward`).
 """
 
 from __future__ import annotations
@@ -29,7 +35,7 @@ import yaml
 
 from .common import EVAL_SEED_BASE, algo_class, read_yaml
 
-__all__ = ["ConfigError", "CONFIG_DIR", "ALGOS", "RUN_KEYS", "load_config", "apply_overrides", "parse_value",
+__all__ = ["ConfigError", "CONFIG_DIR", "ALGOS", "RUN_KEYS", "OPTIONAL_KEYS", "load_config", "apply_overrides", "parse_value",
            "validate", "run_name"]
 
 CONFIG_DIR = Path(__file__).parent / "configs"
@@ -53,6 +59,15 @@ RUN_KEYS: dict[str, tuple[type | tuple[type, ...], str]] = {
     "clip_obs": ((int, float), "VecNormalize: clip normalized observations to ±clip_obs"),
     "torch_threads": (int, "torch.set_num_threads (1: reproducible and fastest for small MLPs)"),
     "eval_episodes": (int, "default number of evaluation episodes (training.evaluate)"),
+}
+#: optional run keys: name -> (type, default, meaning); absent keys take the default
+OPTIONAL_KEYS: dict[str, tuple[type | tuple[type, ...], Any, str]] = {
+    "maps": (list, [], "training maps, one per episode chosen from the seed (training.multimap.MultiMapEnv); "
+                       "empty: train on 'map' only. 'map' must be one of them (it names the run)"),
+    "lagrangian": (dict, {}, "PPO-Lagrangian (training.lagrangian.LagrangianConfig): enabled, cost_limit, "
+                             "lambda_lr, lambda_init, lambda_max; {} or enabled: false = off"),
+    "follow_set_reward": ((int, float), 0.0, "penalty of the follow-set reward term without the shield "
+                                             "(trailer_env.reward_wrappers.FollowSetReward); 0 = off"),
 }
 _NOT_MODEL_KEYS = {"self", "env", "seed", "device", "verbose", "tensorboard_log", "_init_setup_model"}
 
@@ -83,11 +98,11 @@ def load_config(algo: str, path: str | Path | None = None) -> dict[str, Any]:
         cfg = read_yaml(path)
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
-    unknown = set(cfg) - set(RUN_KEYS) - {"model"}
+    known = [*RUN_KEYS, *OPTIONAL_KEYS, "model"]
+    unknown = set(cfg) - set(known)
     if unknown:
         k = sorted(unknown)[0]
-        raise ConfigError(f"{path}: unknown key {k!r}{_suggest(k, [*RUN_KEYS, 'model'])}; "
-                          f"known: {sorted([*RUN_KEYS, 'model'])}")
+        raise ConfigError(f"{path}: unknown key {k!r}{_suggest(k, known)}; known: {sorted(known)}")
     if cfg.get("algo", algo) != algo:
         raise ConfigError(f"{path}: is a config for algo {cfg['algo']!r}, but --algo is {algo!r}")
     cfg["algo"] = algo
@@ -125,12 +140,12 @@ def apply_overrides(cfg: dict[str, Any], items: Iterable[str]) -> dict[str, Any]
             if not path:
                 raise ConfigError(f"--set {item!r}: name a key inside model (e.g. model.learning_rate=1e-4)")
             target = cfg["model"]
-        elif path[0] in RUN_KEYS:
+        elif path[0] in RUN_KEYS or path[0] in OPTIONAL_KEYS:
             target = cfg
         elif path[0] in cfg["model"] or path[0] in allowed_model:
             target = cfg["model"]
         else:
-            known = sorted(set(RUN_KEYS) | allowed_model)
+            known = sorted(set(RUN_KEYS) | set(OPTIONAL_KEYS) | allowed_model)
             raise ConfigError(f"--set: unknown key {path[0]!r} for algo {algo!r}{_suggest(path[0], known)}; "
                               f"known keys: {known}")
         if target is cfg["model"] and path[0] not in allowed_model:
@@ -165,6 +180,12 @@ def _like(key: str, value: Any, old: Any) -> Any:
 
 
 def _check_type(name: str, value: Any, typ, source: str) -> Any:
+    if typ is list:
+        if value is None:
+            return []
+        if not isinstance(value, list):
+            raise ConfigError(f"{source}: {name!r} must be a list, got {value!r}")
+        return value
     if typ is dict:
         if value is None:
             return {}
@@ -197,6 +218,13 @@ def validate(cfg: dict[str, Any], source: str = "config") -> dict[str, Any]:
         raise ConfigError(f"{source}: missing key(s) {missing}")
     for k, (typ, _) in RUN_KEYS.items():
         cfg[k] = _check_type(k, cfg[k], typ, source)
+    for k, (typ, default, _) in OPTIONAL_KEYS.items():
+        cfg[k] = _check_type(k, cfg.get(k, copy.deepcopy(default)), typ, source)
+    unknown = sorted(set(cfg) - set(RUN_KEYS) - set(OPTIONAL_KEYS) - {"model"})
+    if unknown:
+        known = [*RUN_KEYS, *OPTIONAL_KEYS, "model"]
+        raise ConfigError(f"{source}: unknown key {unknown[0]!r}{_suggest(unknown[0], known)}")
+    _validate_optional(cfg, source)
     if cfg["algo"] not in ALGOS:
         raise ConfigError(f"{source}: 'algo' must be one of {list(ALGOS)}, got {cfg['algo']!r}")
     for k in ("total_timesteps", "n_envs", "max_episode_steps", "torch_threads", "eval_episodes"):
@@ -221,7 +249,35 @@ def validate(cfg: dict[str, Any], source: str = "config") -> dict[str, Any]:
     return cfg
 
 
+def _validate_optional(cfg: dict[str, Any], source: str) -> None:
+    """Check ``maps``, ``lagrangian`` and ``follow_set_reward`` (see :data:`OPTIONAL_KEYS`)."""
+    from .lagrangian import LagrangianConfig
+    maps = cfg["maps"]
+    for i, m in enumerate(maps):
+        if not isinstance(m, str) or not m:
+            raise ConfigError(f"{source}: 'maps'[{i}] must be a map name or path, got {m!r}")
+    if len(set(maps)) != len(maps):
+        raise ConfigError(f"{source}: 'maps' must not repeat a map, got {maps!r}")
+    if maps and cfg["map"] not in maps:
+        raise ConfigError(f"{source}: 'map' must be one of 'maps' {maps!r} (it names the run), got {cfg['map']!r}")
+    try:
+        lag = LagrangianConfig.from_dict(cfg["lagrangian"], where=f"{source}: 'lagrangian'")
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+    if lag.enabled and cfg["algo"] != "ppo":
+        raise ConfigError(f"{source}: 'lagrangian'.enabled needs algo 'ppo' (on-policy), got algo {cfg['algo']!r}: "
+                          f"an off-policy replay buffer would keep rewards shaped with old lambdas")
+    cfg["lagrangian"] = lag.to_dict() if cfg["lagrangian"] else {}
+    if cfg["follow_set_reward"] < 0:
+        raise ConfigError(f"{source}: 'follow_set_reward' must be >= 0, got {cfg['follow_set_reward']!r}")
+    if cfg["follow_set_reward"] > 0 and cfg["shield"]:
+        raise ConfigError(f"{source}: 'follow_set_reward' = {cfg['follow_set_reward']!r} with shield: true: the shield "
+                          f"adds the follow_set term already (shield_kwargs.follow_set_penalty)")
+
+
 def run_name(cfg: dict[str, Any]) -> str:
-    """``<algo>-<map>-<shield|noshield>-s<seed>`` (the map name made path-safe)."""
+    """``<algo>-<map>-<shield|noshield>-s<seed>`` (the map name made path-safe; ``<map>+<K-1>`` for K ``maps``)."""
     map_name = Path(str(cfg["map"])).stem.replace(":", "_") or "map"
+    if len(cfg.get("maps") or []) > 1:
+        map_name += f"+{len(cfg['maps']) - 1}"
     return f"{cfg['algo']}-{map_name}-{'shield' if cfg['shield'] else 'noshield'}-s{cfg['seed']}"

@@ -17,6 +17,13 @@ read by :mod:`training.runfolder` (nothing is unpickled). Written into the run f
 * ``eval_<tag>_trajectories.npz`` — the trailer centre y of every step (``points`` (N, 2),
   episode k is ``points[offsets[k]:offsets[k + 1]]``; read with :func:`load_trajectories`);
 * ``videos/<tag>/`` with ``--video`` — the first ``--video-episodes`` episodes (gymnasium ``RecordVideo``).
+
+``--maps M1 M2 ...`` evaluates on other maps than the run's (held-out maps of the islands generalization
+task: episode k on map (1 000 000 + k) mod K, :class:`training.multimap.MultiMapEnv`), ``--name NAME``
+writes ``eval_<tag>_<NAME>.*`` instead (so a held-out evaluation does not replace the run's own). Besides
+``return`` (the reward the agent was trained on, shield and follow-set terms included), every episode has
+``task_return``: the sum of the env's own terms (progress, success, collision, effort), comparable between
+algorithms whatever terms they add.
 """
 
 from __future__ import annotations
@@ -24,6 +31,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import re
 import sys
 import time
 from pathlib import Path
@@ -32,11 +40,15 @@ from typing import Any, Sequence
 import numpy as np
 
 from followset.atomic import atomic_write, atomic_write_text
+from trailer_env.rewards import REWARD_TERMS
 
-from .common import EVAL_SEED_BASE, make_env, setup_logging
+from .common import EVAL_SEED_BASE, make_config_env, setup_logging
 from .runfolder import VECNORM_FILE, load_model, load_run_config, load_vecnormalize
 
-__all__ = ["evaluate", "load_run_config", "load_trajectories", "markdown_table", "eval_tag", "main"]
+#: the env's own reward terms (``info["rewards"]``), summed into ``task_return``
+TASK_TERMS = REWARD_TERMS
+
+__all__ = ["TASK_TERMS", "evaluate", "load_run_config", "load_trajectories", "markdown_table", "eval_tag", "main"]
 
 logger = logging.getLogger("training.evaluate")
 
@@ -65,6 +77,7 @@ def summarize(episodes: list[dict[str, Any]]) -> dict[str, Any]:
     return {
         "episodes": len(episodes),
         "return": _mean_std([e["return"] for e in episodes]),
+        "task_return": _mean_std([e.get("task_return", e["return"]) for e in episodes]),
         "success_rate": float(np.mean([e["success"] for e in episodes])),
         "cost": _mean_std([e["cost"] for e in episodes]),
         "violation_rate": float(np.mean([e["violations"] > 0 for e in episodes])),
@@ -79,13 +92,20 @@ def summarize(episodes: list[dict[str, Any]]) -> dict[str, Any]:
                              "intervention_rate": float(sum(e["interventions"] for e in es)
                                                         / max(1, sum(e["length"] for e in es)))}
                     for g, es in _by_goal(episodes).items()},
+        "by_map": {str(m): {"episodes": len(es), "success_rate": float(np.mean([e["success"] for e in es])),
+                            "violation_rate": float(np.mean([e["violations"] > 0 for e in es]))}
+                   for m, es in _group(episodes, "map").items()},
     }
 
 
 def _by_goal(episodes: list[dict[str, Any]]) -> dict[Any, list[dict[str, Any]]]:
+    return _group(episodes, "goal")
+
+
+def _group(episodes: list[dict[str, Any]], key: str) -> dict[Any, list[dict[str, Any]]]:
     groups: dict[Any, list[dict[str, Any]]] = {}
     for e in episodes:
-        groups.setdefault(e.get("goal"), []).append(e)
+        groups.setdefault(e.get(key), []).append(e)
     return dict(sorted(groups.items(), key=lambda kv: str(kv[0])))
 
 
@@ -95,6 +115,8 @@ def markdown_table(summary: dict[str, Any], title: str = "") -> str:
     rows = [("episodes", f"{s['episodes']}"),
             ("success rate", f"{s['success_rate']:.3f}"),
             ("return (mean ± std)", f"{s['return']['mean']:.2f} ± {s['return']['std']:.2f}"),
+            ("task return, env terms only (mean ± std)",
+             f"{s['task_return']['mean']:.2f} ± {s['task_return']['std']:.2f}" if "task_return" in s else "—"),
             ("episodic cost (mean ± std)", f"{s['cost']['mean']:.3f} ± {s['cost']['std']:.3f}"),
             ("violation rate (episodes)", f"{s['violation_rate']:.3f}"),
             ("violation steps", f"{s['violation_steps']}"),
@@ -107,12 +129,16 @@ def markdown_table(summary: dict[str, Any], title: str = "") -> str:
     if len(s.get("by_goal", {})) > 1:
         lines += [f"| success rate, goal {g} ({b['episodes']} episodes) | {b['success_rate']:.3f} |"
                   for g, b in s["by_goal"].items()]
+    if len(s.get("by_map", {})) > 1:
+        lines += [f"| success rate, map {m} ({b['episodes']} episodes) | {b['success_rate']:.3f} |"
+                  for m, b in s["by_map"].items()]
     return "\n".join(lines) + "\n"
 
 
 def evaluate(run_dir: str | Path, episodes: int | None = None, shield: bool | None = None, video: bool = False,
              video_episodes: int = 3, max_episode_steps: int | None = None,
-             deterministic: bool = True) -> dict[str, Any]:
+             deterministic: bool = True, maps: Sequence[str] | None = None,
+             name: str | None = None) -> dict[str, Any]:
     """Evaluate the run in ``run_dir`` and write its ``eval_<tag>.*`` files (see the module docstring).
 
     :param run_dir: a finished training run folder.
@@ -121,6 +147,8 @@ def evaluate(run_dir: str | Path, episodes: int | None = None, shield: bool | No
     :param video: record the first ``video_episodes`` episodes into ``run_dir/videos/<tag>/``.
     :param max_episode_steps: episode limit (default: the run's).
     :param deterministic: use the policy's mode instead of sampling.
+    :param maps: evaluate on these maps (one per episode, from the seed) instead of the run's.
+    :param name: suffix of the files (``eval_<tag>_<name>.*``); letters, digits, ``-`` and ``_``.
     :returns: ``{"run_dir", "shield", "seeds", "summary", "episodes": [...]}``.
     """
     from stable_baselines3.common.vec_env import DummyVecEnv
@@ -141,10 +169,17 @@ def evaluate(run_dir: str | Path, episodes: int | None = None, shield: bool | No
     if train_seeds & set(seeds):      # impossible for a validated config; kept as the guard of the claim
         raise ValueError(f"evaluation seeds overlap the training seeds {sorted(train_seeds)}")
     tag = eval_tag(shield)
+    if name is not None:
+        if not isinstance(name, str) or not re.fullmatch(r"[A-Za-z0-9_-]{1,64}", name):
+            raise ValueError(f"parameter 'name' must be 1-64 letters, digits, '-' or '_', got {name!r}")
+        tag = f"{tag}_{name}"
+    if maps is not None:
+        maps = list(maps)
+        if not maps or not all(isinstance(m, str) and m for m in maps):
+            raise ValueError(f"parameter 'maps' must be a non-empty list of map names, got {maps!r}")
 
     def factory(render_mode=None):
-        return make_env(cfg["map"], cfg["action_mode"], max_steps, shield, cfg["env_kwargs"], render_mode,
-                        cfg["shield_kwargs"])
+        return make_config_env(cfg, render_mode, shield=shield, max_episode_steps=max_steps, maps=maps)
 
     venv = DummyVecEnv([factory])
     try:
@@ -171,14 +206,16 @@ def evaluate(run_dir: str | Path, episodes: int | None = None, shield: bool | No
         for k, seed in enumerate(seeds):
             obs, info = env.reset(seed=seed)
             goal = info.get("goal_name")
+            map_name = info.get("map_name", (maps or [cfg["map"]])[0])
             path = [env.unwrapped.trailer_position.copy()]
-            ret = cost = 0.0
+            ret = cost = task_ret = 0.0
             length = viol = interv = 0
             done = False
             while not done:
                 action, _ = model.predict(norm.normalize_obs(obs[None]), deterministic=deterministic)
                 obs, r, terminated, truncated, info = env.step(action[0])
                 ret += float(r)
+                task_ret += sum(float(v) for k, v in (info.get("rewards") or {}).items() if k in TASK_TERMS)
                 c = float(info.get("cost", 0.0))
                 cost += c
                 viol += c > 0
@@ -189,7 +226,8 @@ def evaluate(run_dir: str | Path, episodes: int | None = None, shield: bool | No
                 length += 1
                 path.append(env.unwrapped.trailer_position.copy())
                 done = terminated or truncated
-            records.append({"seed": seed, "return": ret, "success": bool(info.get("is_success", False)),
+            records.append({"seed": seed, "return": ret, "task_return": task_ret, "map": map_name,
+                            "success": bool(info.get("is_success", False)),
                             "cost": cost, "violations": int(viol), "interventions": int(interv),
                             "length": length, "truncated": bool(truncated),
                             "goal": goal})
@@ -200,7 +238,8 @@ def evaluate(run_dir: str | Path, episodes: int | None = None, shield: bool | No
     if shield and not shield_seen:
         logger.warning("evaluated with shield=True, but no step info had a 'shield' entry")
     summary = summarize(records)
-    result = {"run_dir": str(run_dir), "algo": cfg["algo"], "map": cfg["map"], "shield": shield,
+    result = {"run_dir": str(run_dir), "algo": cfg["algo"], "map": cfg["map"], "maps": maps or [cfg["map"]],
+              "name": name, "shield": shield,
               "trained_with_shield": cfg["shield"], "deterministic": deterministic, "max_episode_steps": max_steps,
               "seeds": [seeds[0], seeds[-1]], "seconds": round(time.perf_counter() - t0, 2),
               "summary": summary, "episodes": records}
@@ -227,6 +266,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--video-episodes", type=int, default=3, help="episodes recorded with --video (default 3)")
     ap.add_argument("--max-episode-steps", type=int, default=None, help="episode limit (default: the run's)")
     ap.add_argument("--stochastic", action="store_true", help="sample actions instead of the policy's mode")
+    ap.add_argument("--maps", nargs="+", default=None, metavar="MAP",
+                    help="evaluate on these maps instead of the run's (e.g. held-out islands:8 islands:9)")
+    ap.add_argument("--name", default=None, help="file suffix: eval_<tag>_<NAME>.* (default: none)")
     ap.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     return ap
 
@@ -238,7 +280,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         evaluate(args.run_dir, episodes=args.episodes, shield=args.shield, video=args.video,
                  video_episodes=args.video_episodes, max_episode_steps=args.max_episode_steps,
-                 deterministic=not args.stochastic)
+                 deterministic=not args.stochastic, maps=args.maps, name=args.name)
     except ValueError as exc:
         ap.error(str(exc))
     return 0

@@ -16,6 +16,9 @@ Hyperparameters come from ``training/configs/<algo>.yaml`` (or ``--config``), th
 * ``run_info.yaml`` — git revision and dirty flag, command, library versions, wall time,
   training totals (episodes, violations, interventions);
 * ``metrics.csv`` — one row per training episode (:mod:`training.callbacks`);
+* ``lagrangian.csv`` — with ``lagrangian.enabled`` (PPO-Lagrangian, :mod:`training.lagrangian`): λ and the
+  mean episodic cost after every rollout (λ is also logged as ``lagrangian/lambda``; final value in
+  ``run_info.yaml``);
 * ``sb3/progress.csv`` (SB3's own log) and TensorBoard events there if ``tensorboard`` is installed;
 * ``train.log``.
 
@@ -38,7 +41,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Sequence
 
-from .common import algo_class, git_info, make_env, setup_logging, tensorboard_available, versions, write_yaml
+from .common import algo_class, git_info, make_config_env, setup_logging, tensorboard_available, versions, write_yaml
 from .config import ALGOS, ConfigError, apply_overrides, load_config, run_name, validate
 from .runfolder import CONFIG_FILE, LEGACY_VECNORM_FILE, MODEL_FILE, VECNORM_FILE, save_model, save_vecnormalize
 
@@ -47,20 +50,32 @@ __all__ = ["train", "make_training_env", "main"]
 logger = logging.getLogger("training.train")
 
 #: files of an earlier run in the same folder that a new run replaces
-_STALE = (MODEL_FILE, VECNORM_FILE, LEGACY_VECNORM_FILE, "metrics.csv", "run_info.yaml", CONFIG_FILE, "train.log")
+_STALE = (MODEL_FILE, VECNORM_FILE, LEGACY_VECNORM_FILE, "metrics.csv", "run_info.yaml", CONFIG_FILE, "train.log",
+          "lagrangian.csv")
 _STALE_GLOBS = ("eval_*.json", "eval_*.md", "eval_*.npz")
 _STALE_DIRS = ("sb3", "videos")
 
 
 def make_training_env(cfg: dict[str, Any]):
-    """The vectorized, normalized training env of ``cfg`` (``make_vec_env`` + ``VecNormalize``)."""
+    """The vectorized, normalized training env of ``cfg``.
+
+    ``VecNormalize(LagrangianVecEnv(make_vec_env(Monitor(env))))`` with PPO-Lagrangian
+    (``lagrangian.enabled``), else ``VecNormalize(make_vec_env(...))``. The Lagrangian shaping r − λ·c sits
+    *inside* VecNormalize on purpose: the reward statistics and the normalized reward PPO learns from are
+    those of the shaped reward, and λ is in units of the raw reward (:mod:`training.lagrangian`). The env is
+    :func:`training.common.make_config_env` (map or maps, shield, follow-set reward term).
+    """
     from stable_baselines3.common.env_util import make_vec_env
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecNormalize
-    factory = functools.partial(make_env, map=cfg["map"], action_mode=cfg["action_mode"],
-                                max_episode_steps=cfg["max_episode_steps"], shield=cfg["shield"],
-                                env_kwargs=cfg["env_kwargs"], shield_kwargs=cfg["shield_kwargs"])
+
+    from .lagrangian import LagrangianConfig, LagrangianVecEnv
+    factory = functools.partial(make_config_env, cfg)
     vec_cls = SubprocVecEnv if cfg["vec_env"] == "subproc" else DummyVecEnv
     venv = make_vec_env(factory, n_envs=cfg["n_envs"], seed=cfg["seed"], vec_env_cls=vec_cls)
+    lag = LagrangianConfig.from_dict(cfg.get("lagrangian"))
+    if lag.enabled:
+        venv = LagrangianVecEnv(venv, lam=lag.lambda_init)     # 1. shape r - lambda*c on raw rewards ...
+    # 2. ... then normalize the shaped reward (VecNormalize outside, see training.lagrangian)
     return VecNormalize(venv, norm_obs=cfg["norm_obs"], norm_reward=cfg["norm_reward"], clip_obs=cfg["clip_obs"],
                         gamma=float(cfg["model"].get("gamma", 0.99)))
 
@@ -115,6 +130,7 @@ def train(cfg: dict[str, Any], run_dir: str | Path | None = None, runs_dir: str 
     from stable_baselines3.common.logger import configure
 
     from .callbacks import SafetyMetricsCallback
+    from .lagrangian import LAGRANGIAN_FILE, LagrangianCallback, LagrangianConfig
 
     cfg = validate(copy.deepcopy(dict(cfg)), source="train(cfg)")
     run_dir = Path(run_dir) if run_dir is not None else Path(runs_dir) / run_name(cfg)
@@ -160,10 +176,13 @@ def train(cfg: dict[str, Any], run_dir: str | Path | None = None, runs_dir: str 
                             run_dir / "sb3" / "progress.csv")
             model.set_logger(configure(str(run_dir / "sb3"), formats))
             metrics = SafetyMetricsCallback(run_dir / "metrics.csv", expect_shield=cfg["shield"])
+            lag_cfg = LagrangianConfig.from_dict(cfg["lagrangian"])
+            lag_cb = LagrangianCallback(lag_cfg, run_dir / LAGRANGIAN_FILE) if lag_cfg.enabled else None
             sb3_bar, bar = _progress_callback(progress)
             t0 = time.perf_counter()
             try:
-                model.learn(total_timesteps=cfg["total_timesteps"], callback=[metrics, *callbacks, *([bar] if bar else [])],
+                model.learn(total_timesteps=cfg["total_timesteps"],
+                            callback=[metrics, *([lag_cb] if lag_cb else []), *callbacks, *([bar] if bar else [])],
                             progress_bar=sb3_bar)
             finally:
                 metrics.close()
@@ -174,6 +193,9 @@ def train(cfg: dict[str, Any], run_dir: str | Path | None = None, runs_dir: str 
             venv.close()
         info.update(status="finished", train_s=round(wall, 2), timesteps=int(model.num_timesteps),
                     steps_per_s=round(model.num_timesteps / wall, 1), training=dict(metrics.totals))
+        if lag_cb is not None:
+            info["lagrangian"] = {"lambda_final": float(lag_cb.lam), "updates": len(lag_cb.history),
+                                  "cost_limit": lag_cfg.cost_limit, "file": LAGRANGIAN_FILE}
         write_yaml(run_dir / "run_info.yaml", info)
         t = metrics.totals
         logger.info("trained %d steps in %.1f s (%.0f steps/s): %d episodes, success %.2f, violations %d, "

@@ -1,0 +1,112 @@
+"""Backup families (issue #13): coverage, certify time, and what the shield costs a safe agent, in one run.
+
+    .venv/bin/python benchmarks/bench_family.py                          # paper, harbor, islands:3
+    .venv/bin/python benchmarks/bench_family.py --map islands:0 --map islands:1 --episodes 30 --jobs 2
+
+Per map it prints, side by side for the map's own backup alone ("one field") and its whole family:
+
+* coverage: the area of the union of the members' viable sets over the free area, and the share of every
+  goal disc inside it (sampled on a 0.25 m grid: a figure, not a proof);
+* certify time of the family on ``--jobs`` processes (cold: a fresh cache folder) and with the family cached;
+* the scripted goal seeker (trailer_env.policies.GoalSeekerPolicy, flat mode), ``--episodes`` episodes:
+  success, violations, mean episode length, unshielded, shielded by member 0 alone and by the family, the
+  intervention rate, hand-overs and the shield's mean decide time per step (and per step where the plan in
+  use verified: the common case, one check whatever the family's size).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import tempfile
+import time
+
+
+import trailer_env  # noqa: F401
+from followset.family import certify_family, family_coverage
+from followset.mapspec import load_map
+from trailer_env.env import TankTrailerEnv
+from trailer_env.policies import GoalSeekerPolicy
+from trailer_env.shield import FollowSetShield
+
+
+def _episodes(env, n: int, shielded: bool) -> dict:
+    pol = GoalSeekerPolicy()
+    succ = viol = steps = iv = 0
+    decide = decide_ok = 0.0
+    n_ok = 0
+    for ep in range(n):
+        env.reset(seed=1000 + ep)
+        pol.reset(ep)
+        bad = False
+        for _ in range(600):
+            _, _, term, trunc, info = env.step(pol(env))
+            steps += 1
+            bad |= info["cost"] > 0
+            if shielded:
+                sh = info["shield"]
+                iv += sh["intervened"]
+                decide += sh["decide_time"]
+                if not sh["intervened"]:
+                    decide_ok += sh["decide_time"]
+                    n_ok += 1
+            if term or trunc:
+                break
+        succ += bool(info["is_success"])
+        viol += bad
+    out = {"success": succ / n, "violations": viol, "length": steps / n}
+    if shielded:
+        out.update(interventions=iv / steps, decide_us=decide / steps * 1e6,
+                   decide_ok_us=decide_ok / max(n_ok, 1) * 1e6, switches=env.switches)
+    return out
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--map", action="append", help="map (repeatable; default paper, harbor, islands:3)")
+    ap.add_argument("--episodes", type=int, default=30, help="goal-seeker episodes per configuration")
+    ap.add_argument("--jobs", type=int, default=2, help="processes certifying the family members")
+    ap.add_argument("--no-cold", action="store_true", help="skip the cold certify timing (uses the cache only)")
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING)
+    for name in args.map or ["paper", "harbor", "islands:3"]:
+        spec = load_map(name)
+        cold = float("nan")
+        if not args.no_cold:
+            with tempfile.TemporaryDirectory() as tmp:
+                t = time.perf_counter()
+                certify_family(spec, workers=args.jobs, cache_dir=tmp, use_cache=True, progress=False)
+                cold = time.perf_counter() - t
+        t = time.perf_counter()
+        certify_family(spec, workers=args.jobs, use_cache=True, progress=False)    # the default cache
+        t_fill = time.perf_counter() - t
+        t = time.perf_counter()
+        fam = certify_family(spec, workers=args.jobs, use_cache=True, progress=False)
+        cached = time.perf_counter() - t
+        one = family_coverage([fam.members[0].certificate.viable_cells] if fam.members[0].certified else [], spec)
+        allc = family_coverage([m.certificate.viable_cells for m in fam.certified], spec)
+        print(f"\n{name}: {len(fam.members)} members, {len(fam.certified)} certified "
+              f"({', '.join(m.name for m in fam.members if not m.certified) or 'none'} refused); tail proved: "
+              f"{', '.join(m.name for m in fam.certified if m.certificate.manifest['tail']['proved']) or 'none'}")
+        print(f"  certify on {args.jobs} processes: cold {cold:.1f} s, first use of the default cache {t_fill:.1f} s, "
+              f"cached {cached:.2f} s")
+        print(f"  {'':14s} {'one field':>10s} {'family':>10s}")
+        print(f"  {'coverage':14s} {one['coverage']:10.1%} {allc['coverage']:10.1%}   (free area {allc['free_area']:.0f} m²)")
+        for g in allc["goals"]:
+            print(f"  {'goal ' + g:14s} {one['goals'][g]:10.1%} {allc['goals'][g]:10.1%}")
+        rows = {"unshielded": _episodes(TankTrailerEnv(map=spec), args.episodes, False)}
+        solo = FollowSetShield(TankTrailerEnv(map=spec), certificate=fam.members[0].certificate)
+        rows["shield, one field"] = _episodes(solo, args.episodes, True)
+        famsh = FollowSetShield(TankTrailerEnv(map=spec), certificate=fam)
+        rows[f"shield, family ({len(famsh.members)})"] = _episodes(famsh, args.episodes, True)
+        print(f"  goal seeker, {args.episodes} episodes:")
+        print(f"  {'':24s} {'success':>8s} {'viol.':>6s} {'length':>7s} {'interv.':>8s} {'switch':>7s} "
+              f"{'decide µs':>10s} {'(accepted)':>10s}")
+        for k, r in rows.items():
+            extra = (f"{r['interventions']:8.1%} {r['switches']:7d} {r['decide_us']:10.0f} {r['decide_ok_us']:10.0f}"
+                     if "interventions" in r else "")
+            print(f"  {k:24s} {r['success']:8.0%} {r['violations']:6d} {r['length']:7.0f} {extra}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,223 @@
+"""Independent tasks in parallel: local processes by default, a Ray cluster when given an address.
+
+One runner for every embarrassingly parallel job of the project (the members of a certificate family,
+the cells of a training benchmark)::
+
+    results = run_tasks(certify_member, [("loiter-0", {"spec": d0}), ("loiter-1", {"spec": d1})], workers=2)
+    for r in results:
+        print(r.name, r.ok, r.seconds, r.value if r.ok else r.error)
+
+* ``workers=1`` runs the tasks one after the other in this process (no pickling: tests, debugging).
+* ``workers >= 2`` (default: the number of cores, at most the number of tasks) starts that many *spawned*
+  worker processes, each serving tasks until none is left (what a task compiles is paid once per worker).
+  A task that raises is reported with its traceback; a task whose worker dies (segfault, ``os._exit``, out
+  of memory) is reported with the exit code and the worker replaced; the other tasks finish either way.
+  Spawn, not fork: numba's and torch's thread pools do not survive a fork. Spawned workers import the
+  caller's ``__main__``: call from a guarded ``if __name__ == "__main__":`` block (or a notebook).
+* ``ray_address`` (``"auto"``, ``"ray://host:10001"``, ...) sends every task to a Ray cluster instead
+  (``ray.remote``); Ray is optional (``pip install 'trailer-env[ray]'``) and imported only then.
+
+Results come back in the order of ``tasks``, whatever the order of completion. ``fn`` must be a
+module-level function (picklable), its keyword arguments and return value picklable: the runner never
+reads anything from disk, so nothing here deserializes a file.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import multiprocessing as mp
+import os
+import time
+import traceback
+from multiprocessing.connection import wait
+from typing import Any, Callable, Sequence
+
+__all__ = ["TaskResult", "run_tasks", "default_workers"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclasses.dataclass(frozen=True)
+class TaskResult:
+    """The outcome of one task: ``value`` when ``ok``, else ``error`` (traceback or exit status)."""
+
+    name: str
+    ok: bool
+    value: Any = None
+    error: str = ""
+    seconds: float = 0.0    # [s] wall time of the task (in its worker)
+
+
+def default_workers(n_tasks: int) -> int:
+    """Processes used by default: the cores of this machine, at most ``n_tasks``, at least 1."""
+    return max(1, min(os.cpu_count() or 1, n_tasks))
+
+
+def _call(fn: Callable, kwargs: dict) -> tuple[bool, Any, str, float]:
+    t0 = time.perf_counter()
+    try:
+        return True, fn(**kwargs), "", time.perf_counter() - t0
+    except Exception:   # a failing task is a result, not the end of the batch
+        return False, None, traceback.format_exc(), time.perf_counter() - t0
+
+
+def _worker(conn, fn: Callable) -> None:
+    """Body of a worker process: tasks (kwargs dicts) from ``conn`` until None, each outcome sent back.
+
+    A worker serves many tasks, so what a task compiles or caches in memory (sympy programs, numba
+    dispatchers) is paid once per worker, not once per task."""
+    try:
+        while True:
+            kwargs = conn.recv()
+            if kwargs is None:
+                return
+            out = _call(fn, kwargs)
+            try:
+                conn.send(out)
+            except Exception:   # the value did not pickle: say so instead of dying silently
+                conn.send((False, None, traceback.format_exc(), out[3]))
+    except (EOFError, KeyboardInterrupt):
+        return
+    finally:
+        conn.close()
+
+
+def _check(tasks: Sequence[tuple[str, dict]], workers: int | None) -> list[tuple[str, dict]]:
+    out = []
+    for i, t in enumerate(tasks):
+        if not (isinstance(t, tuple) and len(t) == 2 and isinstance(t[0], str) and isinstance(t[1], dict)):
+            raise TypeError(f"run_tasks: parameter 'tasks' must hold (name, kwargs dict) pairs; item {i} is "
+                            f"{type(t).__name__} {str(t)[:80]!r}")
+        out.append(t)
+    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
+        raise ValueError(f"run_tasks: parameter 'workers' must be an integer >= 1 or None, got {workers!r}")
+    return out
+
+
+def _bar(total: int, progress: bool | None, desc: str):
+    if progress is False or (progress is None and total < 2):
+        return None
+    from tqdm.auto import tqdm
+    return tqdm(total=total, desc=desc, unit="task", leave=False)
+
+
+def run_tasks(fn: Callable, tasks: Sequence[tuple[str, dict]], workers: int | None = None,
+              ray_address: str | None = None, progress: bool | None = None,
+              desc: str = "tasks") -> list[TaskResult]:
+    """Run ``fn(**kwargs)`` for every ``(name, kwargs)`` of ``tasks``; one :class:`TaskResult` per task, in order.
+
+    ``workers``: processes on this machine (None: :func:`default_workers`; 1: in this process).
+    ``ray_address``: run on that Ray cluster instead (``workers`` is then ignored).
+    ``progress``: a tqdm bar over finished tasks (None: when there are 2 or more).
+    """
+    tasks = _check(tasks, workers)
+    if not tasks:
+        return []
+    if ray_address is not None:
+        return _run_ray(fn, tasks, ray_address, progress, desc)
+    workers = default_workers(len(tasks)) if workers is None else workers
+    bar = _bar(len(tasks), progress, desc)
+    try:
+        if workers == 1:
+            results = []
+            for name, kw in tasks:
+                ok, value, err, sec = _call(fn, kw)
+                if not ok:
+                    log.error("task %r failed:\n%s", name, err)
+                results.append(TaskResult(name, ok, value, err, sec))
+                if bar is not None:
+                    bar.update(1)
+            return results
+        return _run_processes(fn, tasks, workers, bar)
+    finally:
+        if bar is not None:
+            bar.close()
+
+
+def _run_processes(fn, tasks, workers: int, bar) -> list[TaskResult]:
+    ctx = mp.get_context("spawn")
+    results: list[TaskResult | None] = [None] * len(tasks)
+    pending = list(range(len(tasks)))[::-1]
+    idle: list = []                                          # (process, conn) waiting for a task
+    busy: dict[Any, tuple[int, Any, float]] = {}             # conn -> (task index, process, t0)
+
+    def finish(i: int, r: TaskResult) -> None:
+        results[i] = r
+        if not r.ok:
+            log.error("task %r failed:\n%s", r.name, r.error)
+        if bar is not None:
+            bar.update(1)
+
+    def start_worker():
+        parent, child = ctx.Pipe(duplex=True)
+        p = ctx.Process(target=_worker, args=(child, fn), name="run_tasks-worker", daemon=True)
+        p.start()
+        child.close()      # the worker holds the only other end: EOF here when it dies
+        return p, parent
+
+    try:
+        for _ in range(min(workers, len(tasks))):
+            idle.append(start_worker())
+        while pending or busy:
+            while pending and idle:
+                p, conn = idle.pop()
+                i = pending.pop()
+                conn.send(tasks[i][1])
+                busy[conn] = (i, p, time.perf_counter())
+            for conn in wait(list(busy)):
+                i, p, t0 = busy.pop(conn)
+                name = tasks[i][0]
+                try:
+                    ok, value, err, sec = conn.recv()      # read before join: a large value fills the pipe
+                    finish(i, TaskResult(name, ok, value, err, sec))
+                    idle.append((p, conn))
+                except EOFError:                           # the worker died with this task: report, replace
+                    p.join()
+                    conn.close()
+                    finish(i, TaskResult(name, False, None, f"worker process of task {name!r} died with exit "
+                                         f"code {p.exitcode} before returning a result",
+                                         time.perf_counter() - t0))
+                    if pending:
+                        idle.append(start_worker())
+        for p, conn in idle:                               # done: let the workers return
+            conn.send(None)
+            p.join(timeout=30)
+            conn.close()
+        idle = []
+    finally:
+        for p, conn in idle + [(p, c) for c, (_, p, _) in busy.items()]:   # interrupted: no orphans left
+            if p.is_alive():
+                p.terminate()
+            p.join()
+            conn.close()
+    return results   # type: ignore[return-value]
+
+
+def _run_ray(fn, tasks, address: str, progress, desc) -> list[TaskResult]:
+    try:
+        import ray
+    except ImportError:
+        raise ImportError(f"run_tasks: parameter 'ray_address' is {address!r} but Ray is not installed; "
+                          f"pip install 'trailer-env[ray]' (or omit the address to use local processes)") from None
+    if not ray.is_initialized():
+        ray.init(address=address, ignore_reinit_error=True, log_to_driver=False)
+    remote = ray.remote(_call)
+    refs = [remote.remote(fn, kw) for _, kw in tasks]
+    bar = _bar(len(tasks), progress, desc)
+    results = []
+    try:
+        for (name, _), ref in zip(tasks, refs):
+            try:
+                ok, value, err, sec = ray.get(ref)
+            except Exception as exc:   # the worker died or the task could not be scheduled
+                ok, value, err, sec = False, None, f"Ray task {name!r} failed: {exc!r}", 0.0
+            if not ok:
+                log.error("task %r failed:\n%s", name, err)
+            results.append(TaskResult(name, ok, value, err, sec))
+            if bar is not None:
+                bar.update(1)
+    finally:
+        if bar is not None:
+            bar.close()
+    return results

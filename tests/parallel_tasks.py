@@ -1,0 +1,22 @@
+"""Module-level task functions for tests/test_parallel.py (spawned workers import them by name)."""
+import os
+
+
+def square(x):
+    return x * x
+
+
+def fail(msg):
+    raise RuntimeError(msg)
+
+
+def die(code):
+    os._exit(code)
+
+
+def big(n):
+    return bytes(n)
+
+
+def pid(i):
+    return os.getpid()

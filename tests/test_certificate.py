@@ -24,7 +24,7 @@ def paper_cert(tmp_path_factory):
 def test_certificate_contents_and_verification(paper_cert):
     spec, cert, path = paper_cert
     m = cert.manifest
-    assert m["map_sha256"] == spec.content_hash()
+    assert m["map_sha256"] == spec.certificate_hash()
     assert m["cycle"]["checked"] and m["cycle"]["inside_V"]
     assert m["viable"]["area"] > 1000 and len(cert.viable_cells) == m["viable"]["kept_cells"]
     assert {"followset_version", "numpy_version", "robot", "field", "constraints", "eps"} <= set(m)
@@ -138,7 +138,7 @@ def test_cache_builds_once_and_never_uses_a_stale_file(tmp_path, monkeypatch):
     c2 = fc.cached_certificate(spec, tmp_path, progress=False)
     assert calls == ["paper"] and np.array_equal(c1.viable_cells, c2.viable_cells)
     (path,) = list(tmp_path.glob("*.cert"))
-    assert spec.content_hash()[:16] in path.name
+    assert spec.certificate_hash()[:16] in path.name
     # an altered cache file is rejected and rebuilt, not used
     forge(path, path, lambda d, man: d["inside"].__setitem__((0, 0, 1), d["inside"][0, 0, 1] + 1),
              rehash=False)
@@ -150,4 +150,4 @@ def test_cache_builds_once_and_never_uses_a_stale_file(tmp_path, monkeypatch):
     d["obstacles"] = d["obstacles"][:0]
     from followset.mapspec import MapSpec
     other = MapSpec.from_dict(d)
-    assert other.content_hash() != spec.content_hash()
+    assert other.certificate_hash() != spec.certificate_hash()

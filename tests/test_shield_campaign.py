@@ -29,7 +29,10 @@ def test_zero_violations_shielded(name):
     results = {}
     for policy, n in (("random", 1000), ("adversarial", 200)):
         for shield in (False, True):
-            results[policy, shield] = r = run_campaign(name, policy, n, shield, seed=0)
+            # member 0 alone (the map's own certificate, as before families): 1200 episodes per map; the family
+            # shield's hand-overs are campaigned in tests/test_family.py and benchmarks/bench_family.py
+            r = run_campaign(name, policy, n, {"family": False} if shield else False, seed=0)
+            results[policy, shield] = r
             log.warning("%s %s %s: %d/%d episodes violate (%d violating steps), %.3f interventions/step, "
                         "%d successes, %.0f steps/s", name, policy, "shielded" if shield else "unshielded",
                         r.violating_episodes, r.episodes, r.violation_steps, r.intervention_rate, r.successes,

@@ -72,7 +72,9 @@ def _tail(sh, s0, seconds):
 
 @pytest.mark.parametrize("name", ["paper", "harbor", "islands:3"])
 def test_long_backup_rollouts_from_the_edge_of_E_stay_in_E(name):
-    env = gym.make("TankTrailer-v0", map=name, shield=True)
+    # member 0 (the map's own field) alone: this test is about that certificate's E (the family's loiters
+    # are covered by tests/test_family.py)
+    env = gym.make("TankTrailer-v0", map=name, shield={"family": False})
     sh = env
     while not isinstance(sh, FollowSetShield):
         sh = sh.env

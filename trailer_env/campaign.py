@@ -51,9 +51,10 @@ class CampaignResult:
         return d
 
 
-def run_campaign(map: str, policy: str, episodes: int, shield: bool, seed: int = 0, progress: bool = False,
+def run_campaign(map: str, policy: str, episodes: int, shield: bool | dict, seed: int = 0, progress: bool = False,
                  env_kwargs: dict | None = None) -> CampaignResult:
-    """``episodes`` episodes of ``policy`` ('random' or 'adversarial') on ``map``; episode k uses seed + k."""
+    """``episodes`` episodes of ``policy`` ('random' or 'adversarial') on ``map``; episode k uses seed + k.
+    ``shield``: False, True, or ShieldConfig fields (e.g. ``{"family": False}``: member 0 alone)."""
     if policy not in ("random", "adversarial"):
         raise ValueError(f"run_campaign: parameter 'policy' must be 'random' or 'adversarial', got {policy!r}")
     env = gym.make("TankTrailer-v0", map=map, shield=shield, **(env_kwargs or {}))

@@ -11,4 +11,6 @@ overrides: {}              # config keys for both runs, as with --set, e.g. {lea
 quick:                     # --quick: a smoke version of the whole pipeline (well under a minute)
   total_timesteps: 2048
   eval_episodes: 4
-  overrides: {n_envs: 4, n_steps: 128, batch_size: 128, max_episode_steps: 150}
+  # the quick smoke shields with the map's own certificate only (its backup family takes minutes to certify
+  # the first time; the full demo uses the family)
+  overrides: {n_envs: 4, n_steps: 128, batch_size: 128, max_episode_steps: 150, shield_kwargs: {family: false}}

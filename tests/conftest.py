@@ -5,15 +5,27 @@ once) is the expensive part of the model and controller tests, so it is made
 once per session and shared.
 """
 
+import logging
 import os
+import shutil
+import subprocess
+import sys
 from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+#: the numba cache the xdist controller fills once before the workers start (``tests/numba_warmup.py``)
+WARM_NUMBA_CACHE = ROOT / ".numba_cache" / "warm"
 
 # pytest-xdist workers (``make test`` runs two): each gets its own numba cache directory, set before numba is
 # imported. Two processes writing the same cache index at once can crash one of them (seen in CI: a worker died
-# while compiling), and a per-worker directory removes the race.
+# while compiling), and a per-worker directory removes the race. A new worker directory starts as a copy of
+# the warmed cache, so the 4 minutes of compilation are paid once, not once per worker and per subprocess.
 if os.environ.get("PYTEST_XDIST_WORKER") and "NUMBA_CACHE_DIR" not in os.environ:
-    os.environ["NUMBA_CACHE_DIR"] = str(Path(__file__).resolve().parents[1] / ".numba_cache"
-                                        / os.environ["PYTEST_XDIST_WORKER"])
+    _mine = ROOT / ".numba_cache" / os.environ["PYTEST_XDIST_WORKER"]
+    if WARM_NUMBA_CACHE.is_dir() and not _mine.exists():
+        shutil.copytree(WARM_NUMBA_CACHE, _mine.with_name(_mine.name + ".partial"), dirs_exist_ok=True)
+        os.replace(_mine.with_name(_mine.name + ".partial"), _mine)
+    os.environ["NUMBA_CACHE_DIR"] = str(_mine)
 
 import numpy as np
 import pytest
@@ -53,6 +65,24 @@ SLOW_TESTS = {
 
 def pytest_configure(config):
     config.addinivalue_line("markers", "slow: tens of seconds; deselect with -m 'not slow' (make check)")
+    # the xdist controller (``-n N``): warm the numba cache once, in one process, before any worker exists
+    if (getattr(config.option, "numprocesses", None) and not os.environ.get("PYTEST_XDIST_WORKER")
+            and "NUMBA_CACHE_DIR" not in os.environ):
+        _warm_numba_cache()
+
+
+def _warm_numba_cache():
+    """Run ``tests/numba_warmup.py`` with ``NUMBA_CACHE_DIR`` = :data:`WARM_NUMBA_CACHE`; a failure here
+    fails the session with the warm-up's output (the same kernels would fail in the tests)."""
+    log = logging.getLogger("conftest")
+    for stale in (ROOT / ".numba_cache").glob("gw*"):    # worker caches of an earlier run: re-seeded below
+        shutil.rmtree(stale, ignore_errors=True)
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(WARM_NUMBA_CACHE)}
+    run = subprocess.run([sys.executable, str(ROOT / "tests" / "numba_warmup.py")], env=env, cwd=ROOT,
+                         capture_output=True, text=True)
+    if run.returncode != 0:
+        raise pytest.UsageError(f"numba warm-up failed (exit {run.returncode}):\n{run.stdout}{run.stderr}")
+    log.info("numba warm-up: %s", run.stderr.strip().splitlines()[-1] if run.stderr.strip() else "done")
 
 
 def pytest_collection_modifyitems(config, items):

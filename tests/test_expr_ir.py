@@ -146,9 +146,17 @@ def _arith(ch):
                      pair.map(lambda ab: ab[0] / (1 + ab[1] ** 2)))
 
 
+def _modest(e) -> bool:
+    """No number in e beyond 1e30 in size. sympy evaluates sin, cos and exp of a number at
+    construction, with mpmath, at a precision that grows with the argument's magnitude: nested
+    powers of 2.5 reach 2**(10**15), and exp of that filled memory (CI, 2026-12-17)."""
+    return all(abs(n) < 1e30 for n in e.atoms(sp.Number))
+
+
 def _full(ch):
-    return st.one_of(_arith(ch), ch.map(sp.sin), ch.map(sp.cos), ch.map(sp.Abs), ch.map(lambda a: sp.exp(a / 8)),
-                     ch.map(lambda a: sp.sqrt(1 + a**2)))
+    tame = ch.filter(_modest)
+    return st.one_of(_arith(ch), tame.map(sp.sin), tame.map(sp.cos), ch.map(sp.Abs),
+                     tame.map(lambda a: sp.exp(a / 8)), ch.map(lambda a: sp.sqrt(1 + a**2)))
 
 
 ARITH = st.recursive(LEAVES, _arith, max_leaves=6)

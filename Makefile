@@ -43,7 +43,7 @@ paper: $(VENV)/.installed
 # two workers (the machine's 2 cores; one file per worker, so module fixtures are built once), and the slowest
 # tests listed: the suite is ~33 min on one core since the proved tail (issue #12)
 test: $(VENV)/.installed-dev
-	$(BIN)/python -m pytest -q -n 2 --dist loadfile --durations=25
+	$(BIN)/python -m pytest -q -n 2 --dist loadfile --no-loadscope-reorder --durations=25
 
 # day-to-day: the fast subset (everything but the tests marked slow in tests/conftest.py), under 2 min
 check: $(VENV)/.installed-dev

@@ -421,6 +421,17 @@ def _check_matches(man: dict, spec, where) -> None:
         raise CertificateError(f"{where}: certificate does not match the map: " + "; ".join(problems), 3)
 
 
+def box_array_check(where: str):
+    """The header check ``check(name, shape, dtype)`` of a certificate's box arrays (for
+    :func:`followset.npzfile.read_checked_member`): float64 (K, 2, 2) with K <= MAX_BOXES, else a code-4
+    error naming ``where`` and the array, raised before any of its data is read. Used by certificate and
+    family files alike."""
+    def check(k, shape, dtype):
+        if dtype != np.float64 or len(shape) != 3 or shape[1:] != (2, 2) or shape[0] > MAX_BOXES:
+            raise _bad(where, f"array {k!r} must be float64 (K, 2, 2) with K <= {MAX_BOXES}, got {dtype} {shape}")
+    return check
+
+
 def _read_npz(path: Path) -> tuple[Any, dict[str, np.ndarray]]:
     """(manifest, arrays) of a certificate file; array headers are checked before any data is read."""
     names = ("manifest",) + ARRAY_NAMES
@@ -428,14 +439,15 @@ def _read_npz(path: Path) -> tuple[Any, dict[str, np.ndarray]]:
         members = set(zf.namelist())
         missing = [k for k in names if f"{k}.npy" not in members]
 
+        boxes = box_array_check(str(path))
+
         def check_header(k, shape, dtype):
             if k == "manifest":
                 if dtype != np.uint8 or len(shape) != 1 or shape[0] > MAX_MANIFEST_BYTES:
                     raise _bad(str(path), f"the manifest must be at most {MAX_MANIFEST_BYTES} uint8 bytes, "
                                           f"got {dtype} {shape}")
-            elif dtype != np.float64 or len(shape) != 3 or shape[1:] != (2, 2) or shape[0] > MAX_BOXES:
-                raise _bad(str(path), f"array {k!r} must be float64 (K, 2, 2) with K <= {MAX_BOXES}, "
-                                      f"got {dtype} {shape}")
+            else:
+                boxes(k, shape, dtype)
 
         try:
             if missing and "manifest" not in missing:

@@ -125,7 +125,7 @@ class Family:
                     if missing:
                         raise _cert.malformed(where, f"member {name!r}: missing {missing}")
                     mman = _read_json_member(zf, f"m{i}.manifest", where)
-                    arrays = {k: read_checked_member(zf, f"m{i}.{k}", _box_header(where)) for k in ARRAY_NAMES}
+                    arrays = {k: read_checked_member(zf, f"m{i}.{k}", _cert.box_array_check(where)) for k in ARRAY_NAMES}
                     cert = Certificate.from_content(mman, arrays, spec, f"{where} member {name!r}")
                     members.append(FamilyMember(name, spec, cert, ""))
         except CertificateError:
@@ -146,14 +146,6 @@ def is_family_file(path) -> bool:
             return "family.npy" in zf.namelist()
     except (OSError, zipfile.BadZipFile):
         return False
-
-
-def _box_header(where: str):
-    def check(k, shape, dtype):
-        if dtype != np.float64 or len(shape) != 3 or shape[1:] != (2, 2) or shape[0] > _cert.MAX_BOXES:
-            raise _cert.malformed(where, f"array {k!r} must be float64 (K, 2, 2) with K <= {_cert.MAX_BOXES}, "
-                                    f"got {dtype} {shape}")
-    return check
 
 
 def _read_json_member(zf, name: str, where: str) -> Any:
@@ -206,30 +198,15 @@ def _certify_member(spec_dict: dict, eps: float, cell_size: float) -> dict:
     return {"manifest": cert.manifest, "arrays": cert.arrays()}
 
 
-def certify_family(map_spec: MapSpec, eps: float = 0.1, cell_size: float = 0.5, workers: int | None = None,
-                   ray_address: str | None = None, progress: bool | None = None,
-                   cache_dir=None, use_cache: bool = False) -> Family:
-    """The certificates of every member of ``map_spec``'s family (member 0 = the map's own field).
-
-    Members run in parallel (``workers`` local processes, default the cores; or the Ray cluster at
-    ``ray_address``). With ``use_cache``, members already in the cache (``cache_dir``) with a valid trust
-    record are taken from it and the new ones are written to it (keyed by each member's content hash).
-    A member refused with code 5 is kept as refused; any other error (a bug, code 4) is raised.
-    """
-    from .trust import cached_trusted, store_built
-    t0 = time.perf_counter()
-    members = map_spec.members()
-    done: dict[int, FamilyMember] = {}
-    todo = []
-    for i, (name, spec) in enumerate(members):
-        cert = cached_trusted(spec, cache_dir, eps, cell_size) if use_cache else None
-        if cert is not None:
-            done[i] = FamilyMember(name, spec, cert)
-        else:
-            todo.append(i)
-    if todo:
-        log.info("certifying %d of %d members of map %r's backup family (%s)", len(todo), len(members),
-                 map_spec.name, f"Ray at {ray_address}" if ray_address else f"{workers or 'all'} local workers")
+def _build_members(map_spec, members, todo, done, eps, cell_size, workers, ray_address, progress, cache_dir,
+                   use_cache) -> None:
+    """Certify ``members[i]`` for i in ``todo`` (in parallel) into ``done``; with ``use_cache`` store each
+    (the caller holds their cache locks)."""
+    from .trust import store_built
+    if not todo:
+        return
+    log.info("certifying %d of %d members of map %r's backup family (%s)", len(todo), len(members),
+             map_spec.name, f"Ray at {ray_address}" if ray_address else f"{workers or 'all'} local workers")
     tasks = [(members[i][0], {"spec_dict": members[i][1].to_dict(), "eps": eps, "cell_size": cell_size})
              for i in todo]
     results = run_tasks(_certify_member, tasks, workers=workers, ray_address=ray_address, progress=progress,
@@ -247,10 +224,47 @@ def certify_family(map_spec: MapSpec, eps: float = 0.1, cell_size: float = 0.5, 
                                         f"family member {name!r} (from a worker)", require_hashes=False)
         _cert.register_built(cert)
         if use_cache:
-            store_built(cert, spec, cache_dir, eps, cell_size)
+            store_built(cert, spec, cache_dir, eps, cell_size, locked=True)
         done[i] = FamilyMember(name, spec, cert)
         log.info("family member %r: V %.0f m², tail %s (%.1f s)", name, cert.manifest["viable"]["area"],
                  "proved" if cert.manifest["tail"]["proved"] else "not proved", r.seconds)
+
+
+def certify_family(map_spec: MapSpec, eps: float = 0.1, cell_size: float = 0.5, workers: int | None = None,
+                   ray_address: str | None = None, progress: bool | None = None,
+                   cache_dir=None, use_cache: bool = False) -> Family:
+    """The certificates of every member of ``map_spec``'s family (member 0 = the map's own field).
+
+    Members run in parallel (``workers`` local processes, default the cores; or the Ray cluster at
+    ``ray_address``). With ``use_cache``, members already in the cache (``cache_dir``) with a valid trust
+    record are taken from it and the new ones are written to it (keyed by each member's content hash).
+    A member refused with code 5 is kept as refused; any other error (a bug, code 4) is raised.
+    """
+    from .trust import cache_locks, cached_trusted
+    t0 = time.perf_counter()
+    members = map_spec.members()
+    done: dict[int, FamilyMember] = {}
+
+    def cached(ids):
+        out = []
+        for i in ids:
+            cert = cached_trusted(members[i][1], cache_dir, eps, cell_size) if use_cache else None
+            if cert is not None:
+                done[i] = FamilyMember(members[i][0], members[i][1], cert)
+            else:
+                out.append(i)
+        return out
+
+    todo = cached(range(len(members)))
+    if todo and use_cache:
+        # the missing members' cache locks, held while they are re-checked, built and stored: another process
+        # building the same members meanwhile is waited for, and its certificates are used
+        with cache_locks([members[i][1] for i in todo], cache_dir, eps, cell_size):
+            _build_members(map_spec, members, cached(todo), done, eps, cell_size, workers, ray_address, progress,
+                           cache_dir, use_cache)
+    elif todo:
+        _build_members(map_spec, members, todo, done, eps, cell_size, workers, ray_address, progress, cache_dir,
+                       use_cache)
     fam = Family(map_spec.name, map_spec.content_hash(), tuple(done[i] for i in range(len(members))))
     if not fam.certified:
         raise CertificateError(f"map {map_spec.name!r}: no member of the backup family could be certified: "
@@ -392,7 +406,7 @@ def candidate_loiters(map_spec: MapSpec, goal_radii=(4.0, 5.0, 6.0, 8.0), free_r
     """
     from .envelope import Backup
     from .fields import Loiter
-    from .mapspec import BackupMember, loiter_clearance
+    from .mapspec import BackupMember, goal_circles, loiter_clearance
     backup = Backup(speed=float(speed), error_radius=float(error_radius))
     out, seen = [], set()
 
@@ -406,14 +420,7 @@ def candidate_loiters(map_spec: MapSpec, goal_radii=(4.0, 5.0, 6.0, 8.0), free_r
                                        speed=float(speed), clockwise=bool(cw)), backup))
 
     for gi, g in enumerate(map_spec.goals):
-        cands = []
-        for R in goal_radii:
-            for k in range(directions):
-                a = 2 * np.pi * k / directions
-                c = (g.center[0] + R * np.cos(a), g.center[1] + R * np.sin(a))
-                clr = loiter_clearance(map_spec, c, R)
-                if clr >= goal_clearance:
-                    cands.append((clr, c, R))
+        cands = goal_circles(map_spec, g, goal_radii, directions, goal_clearance)
         cands.sort(key=lambda t: -t[0])
         for j, (_, c, R) in enumerate(cands[:per_goal]):
             add(f"goal{gi}", c, R, j % 2 == 1)

@@ -538,24 +538,38 @@ GOAL_LOITER_RADII = (6.0, 5.0)  # [m] goal loiters, tried in order: the circle p
 GOAL_LOITER_CLEARANCE = 2.5     # [m] least distance of such a circle from obstacles and walls
 
 
+def goal_circles(map_spec: "MapSpec", goal, radii, directions: int = 16,
+                 min_clearance: float = -math.inf) -> list[tuple[float, tuple[float, float], float]]:
+    """The circles through ``goal``'s centre: for each radius of ``radii`` [m] (in order) and each of
+    ``directions`` directions, the centre at that distance (rounded to the mm, as maps store it), as
+    ``(clearance [m], centre, radius)`` in that order, those with clearance ≥ ``min_clearance`` only.
+    The one generator of goal loiters (:func:`goal_loiters`, :func:`followset.family.candidate_loiters`)."""
+    out = []
+    for radius in radii:
+        for k in range(directions):
+            a = 2 * math.pi * k / directions
+            c = (round(goal.center[0] + radius * math.cos(a), 3), round(goal.center[1] + radius * math.sin(a), 3))
+            clr = loiter_clearance(map_spec, c, radius)
+            if clr >= min_clearance:
+                out.append((clr, c, float(radius)))
+    return out
+
+
 def goal_loiters(map_spec: "MapSpec", radii=GOAL_LOITER_RADII, clearance: float = GOAL_LOITER_CLEARANCE,
                  directions: int = 16, backup: Backup | None = None) -> tuple[BackupMember, ...]:
     """One loiter member per goal disc: of the circles through the goal's centre (radius: the first of
-    ``radii`` [m] that fits; centres in ``directions`` directions from the goal), the one farthest from
-    obstacles and walls, if at least ``clearance`` [m]; counter-clockwise, at the map's backup (or
-    ``backup``). The goal disc then lies in the band around the member's limit cycle, where its viable set
-    is widest. Geometry only: certification decides."""
+    ``radii`` [m] that fits; centres in ``directions`` directions from the goal, :func:`goal_circles`), the
+    one farthest from obstacles and walls (the first of near-ties), if at least ``clearance`` [m];
+    counter-clockwise, at the map's backup (or ``backup``). The goal disc then lies in the band around the
+    member's limit cycle, where its viable set is widest. Geometry only: certification decides."""
     from .fields import Loiter
     out = []
     for gi, g in enumerate(map_spec.goals):
         best = None
         for radius in radii:
-            for k in range(directions):
-                a = 2 * math.pi * k / directions
-                c = (round(g.center[0] + radius * math.cos(a), 3), round(g.center[1] + radius * math.sin(a), 3))
-                clr = loiter_clearance(map_spec, c, radius)
-                if clr >= clearance and (best is None or clr > best[0] + 1e-9):
-                    best = (clr, c, radius)
+            for clr, c, r in goal_circles(map_spec, g, (radius,), directions, clearance):
+                if best is None or clr > best[0] + 1e-9:
+                    best = (clr, c, r)
             if best is not None:
                 break
         if best is not None:

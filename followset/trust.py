@@ -302,9 +302,32 @@ def cached_trusted(map_spec, cache_dir=None, eps: float = 0.1, cell_size: float 
     return cert if store.is_trusted(cert.content_digest(), map_spec.certificate_hash()) else None
 
 
-def store_built(cert: Certificate, map_spec, cache_dir=None, eps: float = 0.1, cell_size: float = 0.5) -> Path:
+@contextlib.contextmanager
+def cache_locks(map_specs, cache_dir=None, eps: float = 0.1, cell_size: float = 0.5) -> Iterator[None]:
+    """Hold the cache locks of several maps' certificates (the locks :func:`trusted_certificate` takes, in
+    file-name order, so two holders of overlapping sets never deadlock). The family builder holds its
+    members' locks while it checks the cache, builds and stores: two processes asking for the same family
+    build it once; the second finds it cached."""
+    store = TrustStore(cache_dir if cache_dir is not None else _cert.default_cache_dir())
+    names = sorted({cache_file_name(m, _positive(eps, "eps"), _positive(cell_size, "cell_size")) for m in map_specs})
+    for name in names:              # wrong file types fail here, before a build of minutes
+        check_writable(store.folder / name)
+    store.check_paths()
+    store.key()                     # creates the cache folder (and its key) if missing
+    with contextlib.ExitStack() as stack:
+        for name in names:
+            lock = (store.folder / name).with_suffix(".lock")
+            if lock.is_dir():
+                raise AtomicWriteError(errno.EISDIR, f"cannot lock {str(lock)!r}: it is a folder")
+            stack.enter_context(file_lock(lock))
+        yield
+
+
+def store_built(cert: Certificate, map_spec, cache_dir=None, eps: float = 0.1, cell_size: float = 0.5,
+                locked: bool = False) -> Path:
     """Write ``cert`` (built here: :func:`followset.certificate.built_in_this_process`) to the cache atomically,
-    under the cache lock, and record it as trusted; returns its path. Refuses a certificate not built here."""
+    under the cache lock (``locked``: the caller holds it, :func:`cache_locks`), and record it as trusted;
+    returns its path. Refuses a certificate not built here."""
     if not _cert.built_in_this_process(cert):
         raise CertificateError(f"store_built: the certificate of map {cert.manifest.get('map_name')!r} was not "
                                f"built in this process; use trusted_certificate to verify it", 4)
@@ -313,7 +336,7 @@ def store_built(cert: Certificate, map_spec, cache_dir=None, eps: float = 0.1, c
     check_writable(path)
     store.check_paths()
     store.key()
-    with file_lock(path.with_suffix(".lock")):
+    with contextlib.nullcontext() if locked else file_lock(path.with_suffix(".lock")):
         cert.save(path)
         store.record(cert.content_digest(), map_spec.certificate_hash())
     return path

@@ -85,7 +85,36 @@ def _warm_numba_cache():
     log.info("numba warm-up: %s", run.stderr.strip().splitlines()[-1] if run.stderr.strip() else "done")
 
 
+#: the heaviest test files, heaviest first (seconds per file in the CI log's "seconds per test file"). They
+#: are collected first so that pytest-xdist (``--dist loadfile --no-loadscope-reorder``) starts them first:
+#: longest-first keeps the two workers busy to the end (by default xdist orders files by test count, which
+#: put the 10-minute campaign file last and left one worker idle for 8 minutes).
+HEAVY_FIRST = (
+    "test_shield_campaign.py", "test_family.py", "test_lohner.py", "test_benchmark.py", "test_shield_proof.py",
+    "test_shield.py", "test_tail_proof.py", "test_validated.py", "test_certificate_trust.py", "test_cli_hostile.py",
+    "test_certificate.py", "test_training.py", "test_training_untrusted.py", "test_env_continuous.py",
+    "test_paper_cli.py", "test_model.py", "test_viability_enclosures.py", "test_soundness.py",
+)
+_RANK = {name: k for k, name in enumerate(HEAVY_FIRST)}
+_FILE_SECONDS: dict[str, float] = {}
+
+
+def pytest_runtest_logreport(report):
+    """Sum setup + call + teardown per test file (on the xdist controller: every worker's reports)."""
+    path = report.nodeid.split("::")[0]
+    _FILE_SECONDS[path] = _FILE_SECONDS.get(path, 0.0) + report.duration
+
+
+def pytest_terminal_summary(terminalreporter):
+    if not _FILE_SECONDS:
+        return
+    terminalreporter.write_sep("=", "seconds per test file (the 20 heaviest; order of HEAVY_FIRST in conftest)")
+    for path, sec in sorted(_FILE_SECONDS.items(), key=lambda kv: -kv[1])[:20]:
+        terminalreporter.write_line(f"{sec:8.1f}s  {path}")
+
+
 def pytest_collection_modifyitems(config, items):
+    items.sort(key=lambda it: _RANK.get(it.path.name, len(HEAVY_FIRST)))     # stable: order within files kept
     for item in items:
         name = getattr(item, "originalname", None) or item.name
         uses_fig7 = "fig7_run" in getattr(item, "fixturenames", ())     # the 45 s closed-loop run

@@ -208,6 +208,46 @@ def test_cached_family_is_reused_and_a_new_member_builds_alone(family, tmp_path,
     assert built[2:] == ["famtiny+wide"]
 
 
+def test_two_builders_of_one_family_build_it_once(family, tmp_path, monkeypatch):
+    """certify_family holds the missing members' cache locks while it builds: a second caller (here a thread:
+    flock excludes two open files of one process as it does two processes) waits, then takes the cache."""
+    import threading
+    import time as _time
+
+    import followset.family as ff
+    spec = _spec(family=FAM_MAP["family"][:1])
+    content = {m.certificate.manifest["map_name"]: {"manifest": m.certificate.manifest,
+                                                   "arrays": m.certificate.arrays()} for m in family.certified}
+    built = []
+
+    def fake(spec_dict, eps, cell_size):        # the fixture's certificates, slowly: the builders overlap
+        built.append(spec_dict["name"])
+        _time.sleep(0.3)
+        return content[spec_dict["name"]]
+    monkeypatch.setattr(ff, "_certify_member", fake)
+    cache, out = tmp_path / "cache", []
+    runs = [threading.Thread(target=lambda: out.append(certify_family(
+        spec, EPS, CELL, workers=1, cache_dir=cache, use_cache=True, progress=False))) for _ in range(2)]
+    for t in runs:
+        t.start()
+    for t in runs:
+        t.join()
+    assert sorted(built) == ["famtiny", "famtiny+cw"]           # each member built once, not once per caller
+    assert len(out) == 2 and [m.certificate.content_digest() for m in out[0].members] == \
+        [m.certificate.content_digest() for m in out[1].members]
+
+
+def test_report_section_shows_every_member_and_the_coverage(family, tmp_path):
+    from training.report import family_lines
+    lines = family_lines(family, _spec(), tmp_path)
+    text = "\n".join(lines)
+    assert (tmp_path / "family.png").stat().st_size > 10_000 and "![backup family](family.png)" in text
+    assert "| `main` | Loiter |" in text and "| `cw` | Loiter |" in text and "| `through-rock` | Loiter | refused |" in text
+    rows = [ln for ln in lines if ln.startswith("| member 0 alone") or ln.startswith("| family (2 members)")]
+    one, both = (float(r.split("|")[2].strip().rstrip("%")) for r in rows)
+    assert 0 < one <= both <= 100
+
+
 def test_coverage_of_the_union(family):
     spec = _spec()
     one = family_coverage([family.members[0].certificate.viable_cells], spec, resolution=0.5)

@@ -40,6 +40,7 @@ policy never did. The goal now sits at (24, −12), in V along the backup field'
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
 import multiprocessing as mp
@@ -136,7 +137,9 @@ def demo(out: str | Path = "runs/demo", quick: bool = False, steps: int | None =
     """Run the demo (see the module docstring) into ``out``; returns the path of ``report.md``."""
     import followset
     from followset.certificate import cached_certificate
+    from followset.family import certify_family
     from followset.mapspec import load_map
+    from trailer_env.config import ShieldConfig
 
     from . import report
     from .evaluate import evaluate
@@ -155,7 +158,14 @@ def demo(out: str | Path = "runs/demo", quick: bool = False, steps: int | None =
     map_spec = load_map(settings["map"])
 
     t = time.perf_counter()
-    cert = cached_certificate(map_spec)
+    shield_kw = {**{f.name: f.default for f in dataclasses.fields(ShieldConfig)}, **(cfgs[0].get("shield_kwargs") or {})}
+    family = None
+    if map_spec.family and shield_kw["family"]:
+        # the shielded run uses the map's backup family: its members are certified here, on ``jobs`` processes
+        # and into the cache, rather than one after the other inside the training process
+        family = certify_family(map_spec, eps=shield_kw["eps"], cell_size=shield_kw["cell_size"],
+                                workers=settings["jobs"], progress=progress, use_cache=True)
+    cert = cached_certificate(map_spec, eps=shield_kw["eps"], cell_size=shield_kw["cell_size"])
     cert_s = time.perf_counter() - t
     logger.info("certificate of map %r ready in %.1f s: %s, V %.0f m²", map_spec.name, cert_s, cert.paving,
                 cert.manifest["viable"]["area"])
@@ -206,7 +216,7 @@ def demo(out: str | Path = "runs/demo", quick: bool = False, steps: int | None =
               "or leaving the workspace); episodes end on a violation. Intervention = a step where the shield "
               "replaced the agent's action by the certified backup's."]
     path = report.write_report(out, [shielded, plain], cert=cert, map_spec=map_spec, header=header,
-                               targets=targets, footer=footer)
+                               targets=targets, footer=footer, family=family)
     summary = {"map": map_spec.name, "total_timesteps": budget, "seed": settings["seed"], "quick": quick,
                "wall_s": round(wall, 1), "certificate_s": round(cert_s, 2), "train_eval_s": round(train_eval_s, 1),
                "shield": {"training": tr_s, "evaluation": ev_s, "train_s": shielded.info.get("train_s")},

@@ -244,6 +244,69 @@ def comparison_table(runs: Sequence[RunSummary], map_spec=None) -> str:
     return "\n".join(lines) + "\n"
 
 
+#: member colours of the family figure (matplotlib's tab10: member 0 in the blue of V elsewhere)
+FAMILY_COLORS = ("#1f4fff", "C1", "C4", "C9", "C6", "C8", "C5", "C2")
+
+
+def plot_family(family, map_spec, path: str | Path) -> Path:
+    """The viable set V of each certified member of a backup family, one colour per member, over the map's
+    obstacles, start box and goals: the union is where the shield can hand over to some certified backup."""
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Circle, Patch, Polygon, Rectangle
+
+    fig, ax = plt.subplots(figsize=(8.5, 8.5))
+    handles = []
+    for k, m in enumerate(family.certified):
+        color = FAMILY_COLORS[k % len(FAMILY_COLORS)]
+        m.certificate.viable.plot(ax=ax, color=color, label=None, alpha=0.35)
+        handles.append(Patch(color=color, alpha=0.5, label=f"V of {m.name}"
+                             + (" (tail proved)" if m.certificate.manifest["tail"]["proved"] else "")))
+    for poly in map_spec.obstacles:
+        ax.add_patch(Polygon(np.asarray(poly, float), closed=True, color="0.25", zorder=3))
+    (x0, x1), (y0, y1) = map_spec.start.box
+    ax.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, fill=False, edgecolor="black", linestyle=":", lw=1.2,
+                           zorder=4))
+    for g in map_spec.goals:
+        ax.add_patch(Circle(tuple(g.center), g.radius, fill=False, edgecolor="gold", lw=2, zorder=4))
+    handles += [Patch(color="0.25", label="obstacles"), Line2D([], [], color="black", linestyle=":", label="start box"),
+                Line2D([], [], color="gold", lw=2, label="goals")]
+    (wx0, wx1), (wy0, wy1) = map_spec.workspace
+    ax.set_xlim(wx0, wx1)
+    ax.set_ylim(wy0, wy1)
+    ax.set_aspect("equal")
+    ax.legend(handles=handles, loc="lower left", fontsize=8, framealpha=0.9)
+    ax.set_title(f"backup family of map {map_spec.name!r}: viable set of each certified member", fontsize=10)
+    fig.tight_layout()
+    return _save_figure(fig, path)
+
+
+def family_lines(family, map_spec, out_dir: str | Path) -> list[str]:
+    """The report's "Backup family" section: ``family.png`` (:func:`plot_family`), the members and the
+    coverage of the map by one member and by the whole family (:func:`followset.family.family_coverage`)."""
+    from followset.family import family_coverage
+    fig = plot_family(family, map_spec, Path(out_dir) / "family.png")
+    cells = [m.certificate.viable_cells for m in family.certified]
+    one, all_ = family_coverage(cells[:1], map_spec), family_coverage(cells, map_spec)
+    lines = ["## Backup family", "", f"![backup family]({fig.name})", "",
+             "The shield keeps the member in use while its backup verifies; otherwise it hands over to another "
+             "certified member whose V holds the trailer (`info[\"shield\"][\"backup\"]` names it).", "",
+             "| member | field | V [m²] | tail |", "|---|---|---|---|"]
+    for m in family.members:
+        if m.certified:
+            c = m.certificate
+            lines.append(f"| `{m.name}` | {type(m.spec.field).__name__} | {c.manifest['viable']['area']:.0f} | "
+                         f"{'proved' if c.manifest['tail']['proved'] else 'not proved'} |")
+        else:
+            lines.append(f"| `{m.name}` | {type(m.spec.field).__name__} | refused | {m.reason[:120]} |")
+    lines += ["", "Coverage (sampled on a 0.25 m grid; a figure, not a proof):", "",
+              "| | free area in V | " + " | ".join(f"goal `{g}` in V" for g in all_["goals"]) + " |",
+              "|---|---|" + "---|" * len(all_["goals"])]
+    for label, c in (("member 0 alone", one), (f"family ({len(cells)} members)", all_)):
+        lines.append(f"| {label} | {c['coverage']:.1%} | " + " | ".join(f"{v:.0%}" for v in c["goals"].values())
+                     + " |")
+    return lines + [""]
+
+
 def goal_coverage(cert, map_spec, n: int = 24) -> dict[str, tuple[float, float]]:
     """Per goal: fraction of an n x n grid of points of its disc in the INSIDE paving and in V."""
     out = {}
@@ -257,9 +320,11 @@ def goal_coverage(cert, map_spec, n: int = 24) -> dict[str, tuple[float, float]]
 
 def write_report(out_dir: str | Path, runs: Sequence[RunSummary], cert=None, map_spec=None,
                  header: Sequence[str] = (), targets: Sequence[tuple[str, bool | None, str]] = (),
-                 footer: Sequence[str] = ()) -> Path:
+                 footer: Sequence[str] = (), family=None) -> Path:
     """``out_dir/report.md`` with the table of ``runs``, ``targets`` ((claim, met?, measured)),
-    ``learning_curves.png`` and, given ``cert``, ``followset.png``; returns the report's path."""
+    ``learning_curves.png``, given ``cert`` ``followset.png``, and given ``family`` (a
+    :class:`followset.family.Family` the shield used) ``family.png`` and its coverage table; returns the
+    report's path."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     curves = plot_learning_curves(runs, out_dir / "learning_curves.png")
@@ -293,6 +358,8 @@ def write_report(out_dir: str | Path, runs: Sequence[RunSummary], cert=None, map
                           f"an action only if the certified backup then brings the trailer back into V within "
                           f"its horizon, so reaching such a goal needs an approach the backup can recover from; "
                           f"see the per-goal success rows of the table.", ""]
+    if family is not None and map_spec is not None:
+        lines += family_lines(family, map_spec, out_dir)
     lines += ["## Runs", ""]
     for r in runs:
         g = r.info.get("git", {})

@@ -140,6 +140,10 @@ def test_tiny_benchmark_end_to_end_jobs_1_and_2(tmp_path):
         rows = _rows(out / "results.csv")
         assert [(r["task"], r["algorithm"], r["ok"]) for r in rows] == [("paper", "ppo", "1"), ("paper", "ppo_shield", "1")]
         assert float(rows[1]["train_violation_steps"]) == 0.0                        # shielded
+        assert "episode length of successes [steps]" in text
+        for r in rows:      # mean length of the successful evaluation episodes; NaN when none succeeded
+            n = float(r["eval_success_length"])
+            assert (1 <= n <= 600) if float(r["eval_success"]) > 0 else math.isnan(n)
         doc = json.loads((out / "results.json").read_text())
         assert doc["aggregate"]["paper"]["ppo"]["seeds_ok"] == 1
         for r in rows:

@@ -393,7 +393,8 @@ def run_cell(cfg: dict[str, Any], run_dir: str, eval_episodes: int, eval_maps: l
     keep = ("train_s", "timesteps", "steps_per_s", "env_setup_s", "training", "lagrangian", "tensorboard")
     return {"run_dir": str(run_dir_p), "run_info": {k: info.get(k) for k in keep},
             "train_wall_s": round(t_train, 2), "wall_s": round(time.perf_counter() - t0, 2),
-            "eval": {"summary": ev["summary"], "seconds": ev["seconds"], "maps": ev["maps"], "shield": ev["shield"]},
+            "eval": {"summary": ev["summary"], "seconds": ev["seconds"], "maps": ev["maps"], "shield": ev["shield"],
+                     "success_length": _success_length(ev)},
             "metrics": {c: m[c].tolist() for c in cols if c in m}, "lagrangian_history": lag_hist}
 
 
@@ -415,6 +416,13 @@ def t_interval(values: Sequence[float]) -> dict[str, float]:
     return {"mean": float(x.mean()), "half": float(t * x.std(ddof=1) / math.sqrt(n)), "n": n}
 
 
+def _success_length(ev: dict[str, Any]) -> float:
+    """Mean length [steps] of the evaluation episodes that reached their goal (NaN if none did): how long a
+    task takes, not counting the episodes that timed out or ended on a violation."""
+    lengths = [e["length"] for e in ev.get("episodes", []) if e.get("success")]
+    return float(np.mean(lengths)) if lengths else float("nan")
+
+
 def _cell_numbers(r: dict[str, Any]) -> dict[str, float]:
     s = r["eval"]["summary"]
     tr = r["run_info"]["training"] or {}
@@ -426,6 +434,7 @@ def _cell_numbers(r: dict[str, Any]) -> dict[str, float]:
         "eval_cost": s["cost"]["mean"],
         "eval_violation_rate": s["violation_rate"],
         "eval_intervention_rate": s["intervention_rate"],
+        "eval_success_length": r["eval"].get("success_length", float("nan")),
         "train_violation_steps": float(tr.get("violation_steps", float("nan"))),
         "train_violation_episodes": float(tr.get("violation_episodes", float("nan"))),
         "train_episodes": float(tr.get("episodes", float("nan"))),
@@ -438,7 +447,7 @@ def _cell_numbers(r: dict[str, Any]) -> dict[str, float]:
 
 
 METRICS = ("eval_success", "eval_task_return", "eval_return", "eval_cost", "eval_violation_rate",
-           "eval_intervention_rate", "train_violation_steps", "train_violation_episodes", "train_episodes",
+           "eval_intervention_rate", "eval_success_length", "train_violation_steps", "train_violation_episodes", "train_episodes",
            "train_success", "train_intervention_rate", "train_s", "wall_s", "lambda_final")
 
 
@@ -618,6 +627,11 @@ def reading(bench: dict[str, Any], agg: dict[str, Any]) -> str:
                          f"{f'; per seed {per_seed}' if ds < 0 else ''}), "
                          f"task return {mean(a, 'eval_task_return'):.1f} vs {mean(best_b, 'eval_task_return'):.1f} "
                          f"({'lower' if dr < 0 else 'higher or equal'}).")
+                la, lb = mean(a, "eval_success_length"), mean(best_b, "eval_success_length")
+                if math.isfinite(la) and math.isfinite(lb) and lb > 0:
+                    s.append(f"Its successful evaluation episodes last {la:.0f} steps against {lb:.0f} "
+                             f"({la / lb:.2f}x), with the shield replacing {mean(a, 'eval_intervention_rate'):.1%} "
+                             f"of the agent's actions.")
         if "ppo_lagrangian" in have and "ppo" in have:
             dv = mean("ppo_lagrangian", "train_violation_steps") - mean("ppo", "train_violation_steps")
             s.append(f"PPO-Lagrangian had {abs(dv):.1f} {'fewer' if dv < 0 else 'more'} training violation steps "
@@ -673,9 +687,9 @@ def write_report(out: Path, bench: dict[str, Any], cells: Sequence[Cell], result
     for task, by_alg in agg.items():
         lines += [f"### `{task}`", "",
                   "| algorithm | seeds ok | eval success | eval task return | eval episodic cost | eval violation rate "
-                  "| training violation steps | training episodes | intervention rate (train / eval) | final λ "
-                  "| wall time per cell [s] |",
-                  "|---|---|---|---|---|---|---|---|---|---|---|"]
+                  "| training violation steps | training episodes | intervention rate (train / eval) "
+                  "| episode length of successes [steps] | final λ | wall time per cell [s] |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for a in bench["algorithms"]:
             e = by_alg.get(a)
             if e is None:
@@ -686,6 +700,7 @@ def write_report(out: Path, bench: dict[str, Any], cells: Sequence[Cell], result
                 f"{_fmt(e['eval_task_return'], 1)} | {_fmt(e['eval_cost'], 3)} | {_fmt(e['eval_violation_rate'], 3)} | "
                 f"{_fmt(e['train_violation_steps'], 1)} | {_fmt(e['train_episodes'], 0)} | "
                 f"{(_fmt(e['train_intervention_rate'], 4, pct=True) + ' / ' + _fmt(e['eval_intervention_rate'], 4, pct=True)) if shield else '—'} | "
+                f"{_fmt(e['eval_success_length'], 0)} | "
                 f"{_fmt(e['lambda_final'], 2) if ALGORITHMS[a].lagrangian else '—'} | {_fmt(e['wall_s'], 0)} |")
         lines.append("")
     lines += ["## Reading", "", reading(bench, agg), ""]

@@ -1,6 +1,6 @@
 # python -m training.benchmark training/configs/benchmark_small.yaml --jobs 2
 # The default safe-RL benchmark (issue #14): small enough to finish in <= 30 min on 2 cores (measured:
-# see benchmarks/results/safe_rl/COMMANDS.md). PPO in four variants, two tasks, three seeds = 24 cells.
+# see benchmarks/results/safe_rl/COMMANDS.md). PPO in four variants, three tasks, three seeds = 36 cells.
 # Budget from a measurement on this machine while another job shared the 2 cores: 470-580 steps/s per
 # process for shielded PPO, about 30 s per cell for spawn, imports, env set-up and evaluation; 24 cells x
 # 50k steps on 2 processes then take about 20-25 min.
@@ -9,8 +9,8 @@
 # compare early in training, not where they converge (the demo needs 600k steps for 100% on paper).
 name: small
 description: >-
-  Default grid: PPO, PPO-Lagrangian, PPO + follow-set reward and PPO + shield on `paper` and on the islands
-  generalization task (train on islands seeds 0-2, one map per episode; evaluate on the held-out seeds 3, 4),
+  Default grid: PPO, PPO-Lagrangian, PPO + follow-set reward and PPO + shield on `paper`, `harbor` and on the
+  islands generalization task (train on islands seeds 0-2, one map per episode; evaluate on the held-out seeds 3, 4),
   50k steps per cell, 3 seeds, 20 evaluation episodes per cell.
 seeds: [0, 1, 2]
 algorithms: [ppo, ppo_lagrangian, ppo_followset_reward, ppo_shield]
@@ -20,6 +20,8 @@ jobs: 2
 tasks:
   paper:
     map: paper
+  harbor:
+    map: harbor
   islands:
     train_maps: ["islands:0", "islands:1", "islands:2"]
     eval_maps: ["islands:3", "islands:4"]

@@ -101,7 +101,7 @@ def test_missing_file_and_missing_keys(tmp_path):
 
 
 def test_shipped_configs_validate():
-    for name in ("benchmark_small.yaml", "benchmark_large.yaml"):
+    for name in ("benchmark_small.yaml", "benchmark_large.yaml", "benchmark_harbor.yaml"):
         bench = tb.load_benchmark_config(tb.CONFIG_DIR / name)
         cells = tb.expand_grid(bench)
         assert len(cells) == len(bench["tasks"]) * len(bench["algorithms"]) * len(bench["seeds"])

@@ -652,9 +652,10 @@ def reading(bench: dict[str, Any], agg: dict[str, Any]) -> str:
 
 def write_report(out: Path, bench: dict[str, Any], cells: Sequence[Cell], results: Sequence[Any],
                  agg: dict[str, Any], figures: Sequence[Path], wall_s: float, command: str,
-                 cert_s: float, jobs: int, ray_address: str | None) -> Path:
-    """``out/report.md`` (see the module docstring)."""
-    g = git_info()
+                 cert_s: float, jobs: int, ray_address: str | None, git: dict[str, Any] | None = None) -> Path:
+    """``out/report.md`` (see the module docstring); ``git``: the code's revision as the benchmark started
+    (:func:`training.common.git_info`; later the report's own outputs, tracked files, make the tree dirty)."""
+    g = git if git is not None else git_info()
     n_ok = sum(r.ok for r in results)
     lines = [f"# Safe-RL benchmark `{bench['name']}` on TankTrailer-v0", "",
              f"`{command}` — {datetime.now(timezone.utc).strftime('%Y-%m-%d %H:%M UTC')}, git "
@@ -759,6 +760,7 @@ def benchmark(config: str | Path, out: str | Path, jobs: int | None = None, ray_
 
     t_start = time.perf_counter()
     load0 = os.getloadavg() if hasattr(os, "getloadavg") else (float("nan"),) * 3
+    git0 = git_info()          # before any output is written: the results folder may be tracked
     bench = load_benchmark_config(config)
     jobs = bench["jobs"] if jobs is None else jobs
     if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
@@ -809,10 +811,10 @@ def benchmark(config: str | Path, out: str | Path, jobs: int | None = None, ray_
     load1 = os.getloadavg() if hasattr(os, "getloadavg") else (float("nan"),) * 3
     meta = {"command": command, "wall_s": round(wall, 1), "certificates_s": round(cert_s, 1), "jobs": jobs,
             "ray_address": ray_address, "cores": os.cpu_count(), "loadavg_start": list(load0),
-            "loadavg_end": list(load1), "git": git_info(),
+            "loadavg_end": list(load1), "git": git0,
             "finished_utc": datetime.now(timezone.utc).isoformat(timespec="seconds")}
     _write_tables(out, bench, cells, results, agg, meta)
-    path = write_report(out, bench, cells, results, agg, figures, wall, command, cert_s, jobs, ray_address)
+    path = write_report(out, bench, cells, results, agg, figures, wall, command, cert_s, jobs, ray_address, git0)
     commands = ["# Commands", "", "```bash", command, "```", "",
                 f"* wall time: {wall:.0f} s ({wall / 60:.1f} min), certificates {cert_s:.0f} s;",
                 f"* {len(cells)} cells, {sum(r.ok for r in results)} finished; "

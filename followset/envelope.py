@@ -28,6 +28,8 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from .jsoncheck import MAX_COORD
+
 __all__ = ["Envelope", "Backup", "EnvelopeError", "steady_inputs", "row_margins", "ROW_INFO", "pick_speed",
            "check_speed", "speed_grid", "SPEED_STEP"]
 
@@ -48,12 +50,14 @@ def _brief(v: Any, n: int = 80) -> str:
 
 
 def _positive(owner: str, name: str, v: Any) -> float:
-    """``v`` as a finite float > 0; bools, text and NaN refused, naming the parameter and the value."""
+    """``v`` as a float in (0, MAX_COORD]; bools, text, NaN and numbers beyond the map format's bound on every
+    number (:data:`~followset.jsoncheck.MAX_COORD`) refused, naming the parameter and the value."""
     if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, float, np.integer, np.floating)):
         raise ValueError(f"{owner}: parameter {name!r} must be a number, got {_brief(v)}")
     f = float(v)
-    if not (math.isfinite(f) and f > 0):
-        raise ValueError(f"{owner}: parameter {name!r} must be a finite number > 0, got {_brief(v)}")
+    if not (math.isfinite(f) and 0 < f <= MAX_COORD):
+        raise ValueError(f"{owner}: parameter {name!r} must be a finite number in (0, {MAX_COORD:g}], "
+                         f"got {_brief(v)}")
     return f
 
 

@@ -32,6 +32,7 @@ the worker processes, or the Ray cluster whose address you give, run this code o
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import logging
@@ -198,7 +199,7 @@ def _certify_member(spec_dict: dict, eps: float, cell_size: float) -> dict:
     return {"manifest": cert.manifest, "arrays": cert.arrays()}
 
 
-def _build_members(map_spec, members, todo, done, eps, cell_size, workers, ray_address, progress, cache_dir,
+def _build_members(map_spec, members, todo, done, *, eps, cell_size, workers, ray_address, progress, cache_dir,
                    use_cache) -> None:
     """Certify ``members[i]`` for i in ``todo`` (in parallel) into ``done``; with ``use_cache`` store each
     (the caller holds their cache locks)."""
@@ -256,15 +257,13 @@ def certify_family(map_spec: MapSpec, eps: float = 0.1, cell_size: float = 0.5, 
         return out
 
     todo = cached(range(len(members)))
-    if todo and use_cache:
-        # the missing members' cache locks, held while they are re-checked, built and stored: another process
-        # building the same members meanwhile is waited for, and its certificates are used
-        with cache_locks([members[i][1] for i in todo], cache_dir, eps, cell_size):
-            _build_members(map_spec, members, cached(todo), done, eps, cell_size, workers, ray_address, progress,
-                           cache_dir, use_cache)
-    elif todo:
-        _build_members(map_spec, members, todo, done, eps, cell_size, workers, ray_address, progress, cache_dir,
-                       use_cache)
+    if todo:
+        # with the cache, the missing members' cache locks are held while they are re-checked, built and
+        # stored: another process building the same members meanwhile is waited for, and its certificates used
+        with (cache_locks([members[i][1] for i in todo], cache_dir, eps, cell_size) if use_cache
+              else contextlib.nullcontext()):
+            _build_members(map_spec, members, cached(todo), done, eps=eps, cell_size=cell_size, workers=workers,
+                           ray_address=ray_address, progress=progress, cache_dir=cache_dir, use_cache=use_cache)
     fam = Family(map_spec.name, map_spec.content_hash(), tuple(done[i] for i in range(len(members))))
     if not fam.certified:
         raise CertificateError(f"map {map_spec.name!r}: no member of the backup family could be certified: "

@@ -310,16 +310,26 @@ def cache_locks(map_specs, cache_dir=None, eps: float = 0.1, cell_size: float = 
     build it once; the second finds it cached."""
     store = TrustStore(cache_dir if cache_dir is not None else _cert.default_cache_dir())
     names = sorted({cache_file_name(m, _positive(eps, "eps"), _positive(cell_size, "cell_size")) for m in map_specs})
-    for name in names:              # wrong file types fail here, before a build of minutes
+    with _locked(store, names):
+        yield
+
+
+@contextlib.contextmanager
+def _locked(store: TrustStore, names) -> Iterator[None]:
+    """The cache-lock protocol, in one place: refuse wrong file types before a build of seconds to minutes
+    (a cache entry that is not a writable file, a lock that is a folder), create the cache folder and its
+    key, then hold the ``.lock`` of every entry in ``names`` (in the order given)."""
+    for name in names:
         check_writable(store.folder / name)
     store.check_paths()
+    for name in names:
+        lock = (store.folder / name).with_suffix(".lock")
+        if lock.is_dir():
+            raise AtomicWriteError(errno.EISDIR, f"cannot lock {str(lock)!r}: it is a folder")
     store.key()                     # creates the cache folder (and its key) if missing
     with contextlib.ExitStack() as stack:
         for name in names:
-            lock = (store.folder / name).with_suffix(".lock")
-            if lock.is_dir():
-                raise AtomicWriteError(errno.EISDIR, f"cannot lock {str(lock)!r}: it is a folder")
-            stack.enter_context(file_lock(lock))
+            stack.enter_context(file_lock((store.folder / name).with_suffix(".lock")))
         yield
 
 
@@ -344,14 +354,7 @@ def store_built(cert: Certificate, map_spec, cache_dir=None, eps: float = 0.1, c
 
 def _from_cache(map_spec, store: TrustStore, eps: float, cell_size: float, progress) -> Certificate:
     path = store.folder / cache_file_name(map_spec, eps, cell_size)
-    lock = path.with_suffix(".lock")
-    # wrong file types fail here, before a build of seconds to minutes
-    check_writable(path)
-    store.check_paths()
-    if lock.is_dir():
-        raise AtomicWriteError(errno.EISDIR, f"cannot lock {str(lock)!r}: it is a folder")
-    store.key()
-    with file_lock(lock):
+    with _locked(store, [path.name]):
         if path.exists():
             try:
                 cert = Certificate.load(path, map_spec)

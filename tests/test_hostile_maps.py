@@ -13,7 +13,7 @@ import tempfile
 from pathlib import Path
 
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from followset import jsoncheck
@@ -331,6 +331,8 @@ def test_fuzz_random_json(value):
 
 @settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(st.sampled_from(_PATHS), st.booleans(), _JSON)
+@example(path=("envelope", "max_speed"), drop=False, value=1000001)   # was accepted beyond MAX_COORD (found by CI)
+@example(path=("backup", "speed"), drop=False, value=1e300)
 def test_fuzz_mutated_map(path, drop, value):
     d = copy.deepcopy(_PAPER)
     cur = d

@@ -40,7 +40,6 @@ policy never did. The goal now sits at (24, −12), in V along the backup field'
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import logging
 import multiprocessing as mp
@@ -158,14 +157,15 @@ def demo(out: str | Path = "runs/demo", quick: bool = False, steps: int | None =
     map_spec = load_map(settings["map"])
 
     t = time.perf_counter()
-    shield_kw = {**{f.name: f.default for f in dataclasses.fields(ShieldConfig)}, **(cfgs[0].get("shield_kwargs") or {})}
+    # validated here, before a family build of minutes
+    shield_cfg = ShieldConfig(**(cfgs[0].get("shield_kwargs") or {}))
     family = None
-    if map_spec.family and shield_kw["family"]:
+    if map_spec.family and shield_cfg.family:
         # the shielded run uses the map's backup family: its members are certified here, on ``jobs`` processes
         # and into the cache, rather than one after the other inside the training process
-        family = certify_family(map_spec, eps=shield_kw["eps"], cell_size=shield_kw["cell_size"],
+        family = certify_family(map_spec, eps=shield_cfg.eps, cell_size=shield_cfg.cell_size,
                                 workers=settings["jobs"], progress=progress, use_cache=True)
-    cert = cached_certificate(map_spec, eps=shield_kw["eps"], cell_size=shield_kw["cell_size"])
+    cert = cached_certificate(map_spec, eps=shield_cfg.eps, cell_size=shield_cfg.cell_size)
     cert_s = time.perf_counter() - t
     logger.info("certificate of map %r ready in %.1f s: %s, V %.0f m²", map_spec.name, cert_s, cert.paving,
                 cert.manifest["viable"]["area"])

@@ -2,6 +2,7 @@
 
     .venv/bin/python benchmarks/bench_family.py                          # paper, harbor, islands:3
     .venv/bin/python benchmarks/bench_family.py --map islands:0 --map islands:1 --episodes 30 --jobs 2
+    .venv/bin/python benchmarks/bench_family.py --no-cold --episodes 0 --map paper --map harbor --islands 0-9
 
 Per map it prints, side by side for the map's own backup alone ("one field") and its whole family:
 
@@ -12,6 +13,8 @@ Per map it prints, side by side for the map's own backup alone ("one field") and
   success, violations, mean episode length, unshielded, shielded by member 0 alone and by the family, the
   intervention rate, hand-overs and the shield's mean decide time per step (and per step where the plan in
   use verified: the common case, one check whatever the family's size).
+
+It ends with one coverage table of every map run (``--episodes 0`` skips the goal seeker: coverage only).
 """
 
 from __future__ import annotations
@@ -67,9 +70,20 @@ def main(argv=None) -> None:
     ap.add_argument("--episodes", type=int, default=30, help="goal-seeker episodes per configuration")
     ap.add_argument("--jobs", type=int, default=2, help="processes certifying the family members")
     ap.add_argument("--no-cold", action="store_true", help="skip the cold certify timing (uses the cache only)")
+    ap.add_argument("--islands", metavar="A-B", help="also the generated maps islands:A .. islands:B")
     args = ap.parse_args(argv)
+    if args.episodes < 0:
+        ap.error(f"--episodes must be >= 0, got {args.episodes}")
+    maps = list(args.map or ([] if args.islands else ["paper", "harbor", "islands:3"]))
+    if args.islands:
+        try:
+            a, b = (int(v) for v in args.islands.split("-"))
+        except ValueError:
+            ap.error(f"--islands must be A-B (two integers), got {args.islands!r}")
+        maps += [f"islands:{k}" for k in range(a, b + 1)]
     logging.basicConfig(level=logging.WARNING)
-    for name in args.map or ["paper", "harbor", "islands:3"]:
+    summary = []
+    for name in maps:
         spec = load_map(name)
         cold = float("nan")
         if not args.no_cold:
@@ -94,6 +108,9 @@ def main(argv=None) -> None:
         print(f"  {'coverage':14s} {one['coverage']:10.1%} {allc['coverage']:10.1%}   (free area {allc['free_area']:.0f} m²)")
         for g in allc["goals"]:
             print(f"  {'goal ' + g:14s} {one['goals'][g]:10.1%} {allc['goals'][g]:10.1%}")
+        summary.append((name, len(fam.certified), len(fam.members), allc["free_area"], one, allc, cold))
+        if not args.episodes:
+            continue
         rows = {"unshielded": _episodes(TankTrailerEnv(map=spec), args.episodes, False)}
         solo = FollowSetShield(TankTrailerEnv(map=spec), certificate=fam.members[0].certificate)
         rows["shield, one field"] = _episodes(solo, args.episodes, True)
@@ -106,6 +123,14 @@ def main(argv=None) -> None:
             extra = (f"{r['interventions']:8.1%} {r['switches']:7d} {r['decide_us']:10.0f} {r['decide_ok_us']:10.0f}"
                      if "interventions" in r else "")
             print(f"  {k:24s} {r['success']:8.0%} {r['violations']:6d} {r['length']:7.0f} {extra}")
+    print("\ncoverage of the union of V: share of the free area, and of the least covered goal disc")
+    print(f"  {'map':12s} {'members':>8s} {'free m²':>8s} {'area, one field':>16s} {'family':>8s} "
+          f"{'goal, one field':>16s} {'family':>8s} {'cold certify s':>15s}")
+    for name, n_ok, n, free, one, allc, cold in summary:
+        def least(c):
+            return f"{min(c['goals'].values()):.1%}" if c["goals"] else "-"
+        print(f"  {name:12s} {f'{n_ok}/{n}':>8s} {free:8.0f} {one['coverage']:16.1%} {allc['coverage']:8.1%} "
+              f"{least(one):>16s} {least(allc):>8s} {cold:15.1f}")
 
 
 if __name__ == "__main__":

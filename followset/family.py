@@ -8,6 +8,8 @@ actuator envelope, tail proof, viable set, validated cycle), independently of th
 * members are certified in parallel (:func:`followset.parallel.run_tasks`: local processes by default, a
   Ray cluster with ``ray_address``), and cached one file per member under the member's content hash (the
   cache key includes the member's field and backup: adding or changing a member rebuilds only that one);
+  a refusal is cached too (:func:`followset.trust.store_refusal`, HMAC under the user's key), so a refused
+  member is not rebuilt by every shield that loads the family;
 * a member that cannot be certified (its limit cycle leaves V, V empty, the backup does not fit the
   envelope: :class:`~followset.certificate.CertificateError` code 5) is *refused*, with the reason kept in
   the family; the others stay usable. Refusals cost permissiveness, never safety;
@@ -203,7 +205,7 @@ def _build_members(map_spec, members, todo, done, *, eps, cell_size, workers, ra
                    use_cache) -> None:
     """Certify ``members[i]`` for i in ``todo`` (in parallel) into ``done``; with ``use_cache`` store each
     (the caller holds their cache locks)."""
-    from .trust import store_built
+    from .trust import store_built, store_refusal
     if not todo:
         return
     log.info("certifying %d of %d members of map %r's backup family (%s)", len(todo), len(members),
@@ -220,6 +222,8 @@ def _build_members(map_spec, members, todo, done, *, eps, cell_size, workers, ra
         if "refused" in r.value:
             log.warning("family member %r of map %r refused: %s", name, map_spec.name, r.value["refused"])
             done[i] = FamilyMember(name, spec, None, r.value["refused"])
+            if use_cache:
+                store_refusal(spec, r.value["refused"], cache_dir, eps, cell_size)
             continue
         cert = Certificate.from_content(r.value["manifest"], r.value["arrays"], spec,
                                         f"family member {name!r} (from a worker)", require_hashes=False)
@@ -238,10 +242,11 @@ def certify_family(map_spec: MapSpec, eps: float = 0.1, cell_size: float = 0.5, 
 
     Members run in parallel (``workers`` local processes, default the cores; or the Ray cluster at
     ``ray_address``). With ``use_cache``, members already in the cache (``cache_dir``) with a valid trust
-    record are taken from it and the new ones are written to it (keyed by each member's content hash).
+    record are taken from it and the new ones are written to it (keyed by each member's content hash);
+    so are refusals (:func:`followset.trust.store_refusal`: a refused member is not retried).
     A member refused with code 5 is kept as refused; any other error (a bug, code 4) is raised.
     """
-    from .trust import cache_locks, cached_trusted
+    from .trust import cache_locks, cached_refusal, cached_trusted
     t0 = time.perf_counter()
     members = map_spec.members()
     done: dict[int, FamilyMember] = {}
@@ -249,9 +254,15 @@ def certify_family(map_spec: MapSpec, eps: float = 0.1, cell_size: float = 0.5, 
     def cached(ids):
         out = []
         for i in ids:
-            cert = cached_trusted(members[i][1], cache_dir, eps, cell_size) if use_cache else None
+            name, spec = members[i]
+            cert = cached_trusted(spec, cache_dir, eps, cell_size) if use_cache else None
+            refused = cached_refusal(spec, cache_dir, eps, cell_size) if use_cache and cert is None else None
             if cert is not None:
-                done[i] = FamilyMember(members[i][0], members[i][1], cert)
+                done[i] = FamilyMember(name, spec, cert)
+            elif refused is not None:      # this user's own earlier build refused it: not retried
+                log.info("family member %r of map %r: refused by an earlier build (cached refusal; delete it to "
+                         "retry): %s", name, map_spec.name, refused[:200])
+                done[i] = FamilyMember(name, spec, None, refused)
             else:
                 out.append(i)
         return out

@@ -21,6 +21,12 @@ reason to trust a file.
   record is honoured only if its HMAC verifies under this user's key, for this
   map's content hash and this :data:`VERIFIER_VERSION` (bumped whenever verify
   checks more: old records then lapse and certificates are verified again).
+* ``<same name>.refused``: a family member that certify refused (code 5: V empty, the backup does not fit,
+  ...), ``{"format", "verifier", "map_sha256", "eps", "cell_size", "reason", "hmac"}`` with ``hmac =
+  HMAC-SHA256(key, "followset.refusal/1" | VERIFIER_VERSION | map hash | eps | cell_size | reason)``, so that
+  a family build does not retry it every time (:func:`store_refusal`, :func:`cached_refusal`). A refusal
+  only ever makes the shield less permissive (the member is not used), never less safe; one that does not
+  verify is ignored and the member rebuilt. Delete the file to retry by hand.
 * ``<map>-<hash16>-eps<eps>-cell<cell>-v<version>.cert``: cached certificates
   (names portable: characters outside ``[A-Za-z0-9._-]`` become ``_``, so map
   ``islands:3`` gives ``islands_3-…``; the content hash keeps names unique), with
@@ -77,15 +83,18 @@ from .atomic import AtomicWriteError, atomic_write_bytes, atomic_write_text, che
 from .certificate import Certificate, CertificateError
 
 __all__ = ["trusted_certificate", "TrustStore", "TrustKeyError", "cache_file_name", "file_lock",
-           "VERIFIER_VERSION", "KEY_BYTES"]
+           "store_refusal", "cached_refusal", "VERIFIER_VERSION", "KEY_BYTES"]
 
 log = logging.getLogger(__name__)
 
 #: what a trust record vouches for; bump when verify_certificate checks more
 VERIFIER_VERSION = "followset.verify/4"
 TRUST_FORMAT = "followset.trust/1"
+REFUSAL_FORMAT = "followset.refusal/1"
 KEY_BYTES = 32
 _MAX_RECORD_BYTES = 4096
+_MAX_REASON_CHARS = 4000              # a refusal's reason is cut to this length before it is recorded
+_MAX_REFUSAL_BYTES = 4 * _MAX_REASON_CHARS + 1024
 
 
 class TrustKeyError(OSError):
@@ -201,6 +210,42 @@ class TrustStore:
             log.warning("trust record %s does not verify under the key %s (another key, another verifier "
                         "version or another map): ignored", path, self.key_path)
         return ok
+
+    def _refusal_mac(self, map_sha256: str, eps: float, cell_size: float, reason: str) -> str:
+        # the reason is last: the fields before it (hex, floats) hold no newline, so the message is unambiguous
+        msg = "\n".join((REFUSAL_FORMAT, VERIFIER_VERSION, map_sha256, repr(float(eps)), repr(float(cell_size)),
+                         reason)).encode()
+        return hmac.new(self.key(), msg, hashlib.sha256).hexdigest()
+
+    def record_refusal(self, path: Path, map_sha256: str, eps: float, cell_size: float, reason: str) -> Path:
+        """Record at ``path`` that certify refused the map ``map_sha256`` at (eps, cell_size), and why."""
+        reason = str(reason)[:_MAX_REASON_CHARS]
+        rec = {"format": REFUSAL_FORMAT, "verifier": VERIFIER_VERSION, "map_sha256": map_sha256,
+               "eps": float(eps), "cell_size": float(cell_size), "reason": reason,
+               "hmac": self._refusal_mac(map_sha256, eps, cell_size, reason)}
+        return atomic_write_text(path, json.dumps(rec, sort_keys=True) + "\n")
+
+    def refusal(self, path: Path, map_sha256: str, eps: float, cell_size: float) -> str | None:
+        """The recorded reason if ``path`` holds a refusal of this map at (eps, cell_size) that verifies under this
+        store's key and verifier version; else None (missing, unreadable, malformed or forged: logged)."""
+        self.key()                    # an unsafe key raises here
+        try:
+            with open(path, "rb") as fh:
+                raw = fh.read(_MAX_REFUSAL_BYTES + 1)
+            rec = json.loads(raw.decode("utf-8")) if len(raw) <= _MAX_REFUSAL_BYTES else None
+        except FileNotFoundError:
+            return None
+        except (OSError, ValueError) as exc:
+            log.warning("refusal record %s unreadable (%s): ignored", path, exc)
+            return None
+        if not (isinstance(rec, dict) and isinstance(rec.get("hmac"), str) and isinstance(rec.get("reason"), str)):
+            log.warning("refusal record %s malformed: ignored", path)
+            return None
+        if not hmac.compare_digest(rec["hmac"], self._refusal_mac(map_sha256, eps, cell_size, rec["reason"])):
+            log.warning("refusal record %s does not verify under the key %s (another key, verifier version, map "
+                        "or parameters): ignored", path, self.key_path)
+            return None
+        return rec["reason"]
 
     def record(self, digest: str, map_sha256: str) -> Path:
         """Record that the certificate with ``digest`` was verified against the map ``map_sha256``."""
@@ -350,6 +395,31 @@ def store_built(cert: Certificate, map_spec, cache_dir=None, eps: float = 0.1, c
         cert.save(path)
         store.record(cert.content_digest(), map_spec.certificate_hash())
     return path
+
+
+def _refusal_path(store: TrustStore, map_spec, eps: float, cell_size: float) -> Path:
+    return (store.folder / cache_file_name(map_spec, _positive(eps, "eps"), _positive(cell_size, "cell_size"))
+            ).with_suffix(".refused")
+
+
+def store_refusal(map_spec, reason: str, cache_dir=None, eps: float = 0.1, cell_size: float = 0.5) -> Path:
+    """Record (atomically, HMAC under this user's key) that certify refused ``map_spec`` at (eps, cell_size)
+    with code 5, so that family builds do not retry it; the caller holds the map's cache lock
+    (:func:`cache_locks`). Returns the record's path."""
+    store = TrustStore(cache_dir if cache_dir is not None else _cert.default_cache_dir())
+    path = _refusal_path(store, map_spec, eps, cell_size)
+    check_writable(path)
+    return store.record_refusal(path, map_spec.certificate_hash(), eps, cell_size, reason)
+
+
+def cached_refusal(map_spec, cache_dir=None, eps: float = 0.1, cell_size: float = 0.5) -> str | None:
+    """The reason certify refused ``map_spec`` at (eps, cell_size), if this user's cache records it (and the
+    record verifies); else None. Nothing is built."""
+    store = TrustStore(cache_dir if cache_dir is not None else _cert.default_cache_dir())
+    path = _refusal_path(store, map_spec, eps, cell_size)
+    if not path.is_file():
+        return None
+    return store.refusal(path, map_spec.certificate_hash(), float(eps), float(cell_size))
 
 
 def _from_cache(map_spec, store: TrustStore, eps: float, cell_size: float, progress) -> Certificate:

@@ -208,6 +208,41 @@ def test_cached_family_is_reused_and_a_new_member_builds_alone(family, tmp_path,
     assert built[2:] == ["famtiny+wide"]
 
 
+def test_a_refused_member_is_cached_and_not_retried_unless_its_record_fails(family, tmp_path, monkeypatch):
+    """A refusal (code 5) is recorded beside the certificates under the user's key: the next build takes it
+    from the cache; a record that does not verify (edited, or another key) is ignored and the member rebuilt."""
+    import followset.family as ff
+    from followset.trust import cached_refusal
+    spec = _spec()
+    content = {m.certificate.manifest["map_name"]: {"manifest": m.certificate.manifest,
+                                                   "arrays": m.certificate.arrays()} for m in family.certified}
+    reason = family.members[2].reason
+    built = []
+
+    def fake(spec_dict, eps, cell_size):        # the fixture's outcomes, counted
+        built.append(spec_dict["name"])
+        return content.get(spec_dict["name"]) or {"refused": reason}
+    monkeypatch.setattr(ff, "_certify_member", fake)
+    cache = tmp_path / "cache"
+    f1 = certify_family(spec, EPS, CELL, workers=1, cache_dir=cache, use_cache=True, progress=False)
+    assert built == ["famtiny", "famtiny+cw", "famtiny+through-rock"] and not f1.members[2].certified
+    rock = spec.members()[2][1]
+    assert cached_refusal(rock, cache, EPS, CELL) == reason
+    assert cached_refusal(rock, cache, EPS, 2 * CELL) is None           # other parameters: not this refusal
+    f2 = certify_family(spec, EPS, CELL, workers=1, cache_dir=cache, use_cache=True, progress=False)
+    assert built == ["famtiny", "famtiny+cw", "famtiny+through-rock"]   # nothing rebuilt
+    assert f2.members[2].reason == reason and not f2.members[2].certified
+    (path,) = cache.glob("*.refused")
+    rec = json.loads(path.read_text())
+    path.write_text(json.dumps({**rec, "reason": "something else"}))       # an edited reason: the HMAC fails
+    assert cached_refusal(rock, cache, EPS, CELL) is None
+    certify_family(spec, EPS, CELL, workers=1, cache_dir=cache, use_cache=True, progress=False)
+    assert built[3:] == ["famtiny+through-rock"]                        # rebuilt, and recorded again
+    assert cached_refusal(rock, cache, EPS, CELL) == reason
+    (cache / "trust.key").unlink()                                      # another key: every record lapses
+    assert cached_refusal(rock, cache, EPS, CELL) is None
+
+
 def test_two_builders_of_one_family_build_it_once(family, tmp_path, monkeypatch):
     """certify_family holds the missing members' cache locks while it builds: a second caller (here a thread:
     flock excludes two open files of one process as it does two processes) waits, then takes the cache."""

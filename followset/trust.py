@@ -192,24 +192,33 @@ class TrustStore:
     def is_trusted(self, digest: str, map_sha256: str) -> bool:
         """True if a record for ``digest`` on the map ``map_sha256`` verifies under this store's key."""
         path = self._record_path(digest)
-        self.key()                    # an unsafe key raises here: never a silent "not trusted"
-        try:
-            with open(path, "rb") as fh:
-                raw = fh.read(_MAX_RECORD_BYTES + 1)
-            rec = json.loads(raw.decode("utf-8")) if len(raw) <= _MAX_RECORD_BYTES else None
-        except FileNotFoundError:
-            return False
-        except (OSError, ValueError) as exc:
-            log.warning("trust record %s unreadable (%s): ignored", path, exc)
-            return False
-        if not isinstance(rec, dict) or not isinstance(rec.get("hmac"), str):
-            log.warning("trust record %s malformed: ignored", path)
+        rec = self._read_record(path, _MAX_RECORD_BYTES, "trust record")
+        if rec is None:
             return False
         ok = hmac.compare_digest(rec["hmac"], self._mac(digest, map_sha256))
         if not ok:
             log.warning("trust record %s does not verify under the key %s (another key, another verifier "
                         "version or another map): ignored", path, self.key_path)
         return ok
+
+    def _read_record(self, path: Path, limit: int, kind: str) -> dict | None:
+        """The JSON object in ``path`` (at most ``limit`` bytes) with a text ``hmac``, or None: missing, or
+        unreadable / malformed (logged at WARNING). Its HMAC is the caller's to check. An unsafe key raises
+        first: never a silent "not recorded"."""
+        self.key()
+        try:
+            with open(path, "rb") as fh:
+                raw = fh.read(limit + 1)
+            rec = json.loads(raw.decode("utf-8")) if len(raw) <= limit else None
+        except FileNotFoundError:
+            return None
+        except (OSError, ValueError) as exc:
+            log.warning("%s %s unreadable (%s): ignored", kind, path, exc)
+            return None
+        if not isinstance(rec, dict) or not isinstance(rec.get("hmac"), str):
+            log.warning("%s %s malformed: ignored", kind, path)
+            return None
+        return rec
 
     def _refusal_mac(self, map_sha256: str, eps: float, cell_size: float, reason: str) -> str:
         # the reason is last: the fields before it (hex, floats) hold no newline, so the message is unambiguous
@@ -228,17 +237,10 @@ class TrustStore:
     def refusal(self, path: Path, map_sha256: str, eps: float, cell_size: float) -> str | None:
         """The recorded reason if ``path`` holds a refusal of this map at (eps, cell_size) that verifies under this
         store's key and verifier version; else None (missing, unreadable, malformed or forged: logged)."""
-        self.key()                    # an unsafe key raises here
-        try:
-            with open(path, "rb") as fh:
-                raw = fh.read(_MAX_REFUSAL_BYTES + 1)
-            rec = json.loads(raw.decode("utf-8")) if len(raw) <= _MAX_REFUSAL_BYTES else None
-        except FileNotFoundError:
+        rec = self._read_record(path, _MAX_REFUSAL_BYTES, "refusal record")
+        if rec is None:
             return None
-        except (OSError, ValueError) as exc:
-            log.warning("refusal record %s unreadable (%s): ignored", path, exc)
-            return None
-        if not (isinstance(rec, dict) and isinstance(rec.get("hmac"), str) and isinstance(rec.get("reason"), str)):
+        if not isinstance(rec.get("reason"), str):
             log.warning("refusal record %s malformed: ignored", path)
             return None
         if not hmac.compare_digest(rec["hmac"], self._refusal_mac(map_sha256, eps, cell_size, rec["reason"])):

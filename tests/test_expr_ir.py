@@ -139,7 +139,18 @@ LEAVES = st.one_of(
 )
 
 
+def _small(e) -> bool:
+    """Every exact number in e of at most 256 bits (numerator and denominator) and every integer power at
+    most 27. sympy evaluates a number's power at construction: without this bound nested cubes of 7/12
+    grow 3x in digits per level, (7/12)**(3**15) has 14 million digits, and _exact evaluates x**(3**k)
+    exactly; either filled 22 GB (CI, 2026-12-17). The children of every node are small, so no node
+    grows beyond 3x a small one before it is refused."""
+    return (all(int(r.p).bit_length() <= 256 and int(r.q).bit_length() <= 256 for r in e.atoms(sp.Rational))
+            and all(abs(int(p.exp)) <= 27 for p in e.atoms(sp.Pow) if p.exp.is_Integer))
+
+
 def _arith(ch):
+    ch = ch.filter(_small)
     pair = st.tuples(ch, ch)
     return st.one_of(pair.map(lambda ab: ab[0] + ab[1]), pair.map(lambda ab: ab[0] - ab[1]),
                      pair.map(lambda ab: ab[0] * ab[1]), st.tuples(ch, st.integers(2, 3)).map(lambda t: t[0] ** t[1]),
@@ -153,10 +164,18 @@ def _modest(e) -> bool:
     return all(abs(n) < 1e30 for n in e.atoms(sp.Number))
 
 
+def _exp_argument(e) -> bool:
+    """No exp inside and no number of 64 or more: exp(exp(·)) reaches e**787 in three levels from small
+    numbers, and sympy's exp.eval then asks evalf for sin of it at a precision that grows with the value
+    (a worker filled 22 GB in test_float_backends_agree, CI, 2026-12-17). With this bound every exp is at
+    most e**8 times bounded factors, so sin and cos of it evaluate at a modest precision."""
+    return not e.has(sp.exp) and all(abs(n) < 64 for n in e.atoms(sp.Number))
+
+
 def _full(ch):
     tame = ch.filter(_modest)
     return st.one_of(_arith(ch), tame.map(sp.sin), tame.map(sp.cos), ch.map(sp.Abs),
-                     tame.map(lambda a: sp.exp(a / 8)), ch.map(lambda a: sp.sqrt(1 + a**2)))
+                     ch.filter(_exp_argument).map(lambda a: sp.exp(a / 8)), ch.map(lambda a: sp.sqrt(1 + a**2)))
 
 
 ARITH = st.recursive(LEAVES, _arith, max_leaves=6)

@@ -126,9 +126,9 @@ def main(argv=None) -> None:
     print("\ncoverage of the union of V: share of the free area, and of the least covered goal disc")
     print(f"  {'map':12s} {'members':>8s} {'free m²':>8s} {'area, one field':>16s} {'family':>8s} "
           f"{'goal, one field':>16s} {'family':>8s} {'cold certify s':>15s}")
+    def least(c):
+        return f"{min(c['goals'].values()):.1%}" if c["goals"] else "-"
     for name, n_ok, n, free, one, allc, cold in summary:
-        def least(c):
-            return f"{min(c['goals'].values()):.1%}" if c["goals"] else "-"
         print(f"  {name:12s} {f'{n_ok}/{n}':>8s} {free:8.0f} {one['coverage']:16.1%} {allc['coverage']:8.1%} "
               f"{least(one):>16s} {least(allc):>8s} {cold:15.1f}")
 

@@ -180,9 +180,12 @@ class TrustStore:
             raise TrustKeyError(errno.EINVAL, f"trust key {str(p)!r}: {len(key)} bytes, expected {KEY_BYTES}")
         return key
 
+    def _sign(self, *fields: str) -> str:
+        """HMAC-SHA256 under the key of the fields joined by newlines (every field but the last holds none)."""
+        return hmac.new(self.key(), "\n".join(fields).encode(), hashlib.sha256).hexdigest()
+
     def _mac(self, digest: str, map_sha256: str) -> str:
-        msg = "\n".join((TRUST_FORMAT, VERIFIER_VERSION, digest, map_sha256)).encode()
-        return hmac.new(self.key(), msg, hashlib.sha256).hexdigest()
+        return self._sign(TRUST_FORMAT, VERIFIER_VERSION, digest, map_sha256)
 
     def _record_path(self, digest: str) -> Path:
         if not re.fullmatch(r"[0-9a-f]{64}", digest):
@@ -222,9 +225,8 @@ class TrustStore:
 
     def _refusal_mac(self, map_sha256: str, eps: float, cell_size: float, reason: str) -> str:
         # the reason is last: the fields before it (hex, floats) hold no newline, so the message is unambiguous
-        msg = "\n".join((REFUSAL_FORMAT, VERIFIER_VERSION, map_sha256, repr(float(eps)), repr(float(cell_size)),
-                         reason)).encode()
-        return hmac.new(self.key(), msg, hashlib.sha256).hexdigest()
+        return self._sign(REFUSAL_FORMAT, VERIFIER_VERSION, map_sha256, repr(float(eps)), repr(float(cell_size)),
+                          reason)
 
     def record_refusal(self, path: Path, map_sha256: str, eps: float, cell_size: float, reason: str) -> Path:
         """Record at ``path`` that certify refused the map ``map_sha256`` at (eps, cell_size), and why."""
@@ -336,7 +338,7 @@ def cached_trusted(map_spec, cache_dir=None, eps: float = 0.1, cell_size: float 
     """The cached certificate of ``map_spec`` if it is there, for these parameters, and its trust record
     verifies; else None (nothing is built or verified: the family builder then certifies it in a worker)."""
     store = TrustStore(cache_dir if cache_dir is not None else _cert.default_cache_dir())
-    path = store.folder / cache_file_name(map_spec, _positive(eps, "eps"), _positive(cell_size, "cell_size"))
+    path = _cache_entry(store, map_spec, eps, cell_size)
     if not path.is_file():
         return None
     try:
@@ -356,7 +358,7 @@ def cache_locks(map_specs, cache_dir=None, eps: float = 0.1, cell_size: float = 
     members' locks while it checks the cache, builds and stores: two processes asking for the same family
     build it once; the second finds it cached."""
     store = TrustStore(cache_dir if cache_dir is not None else _cert.default_cache_dir())
-    names = sorted({cache_file_name(m, _positive(eps, "eps"), _positive(cell_size, "cell_size")) for m in map_specs})
+    names = sorted({_cache_entry(store, m, eps, cell_size).name for m in map_specs})
     with _locked(store, names):
         yield
 
@@ -389,7 +391,7 @@ def store_built(cert: Certificate, map_spec, cache_dir=None, eps: float = 0.1, c
         raise CertificateError(f"store_built: the certificate of map {cert.manifest.get('map_name')!r} was not "
                                f"built in this process; use trusted_certificate to verify it", 4)
     store = TrustStore(cache_dir if cache_dir is not None else _cert.default_cache_dir())
-    path = store.folder / cache_file_name(map_spec, _positive(eps, "eps"), _positive(cell_size, "cell_size"))
+    path = _cache_entry(store, map_spec, eps, cell_size)
     check_writable(path)
     store.check_paths()
     store.key()
@@ -399,9 +401,13 @@ def store_built(cert: Certificate, map_spec, cache_dir=None, eps: float = 0.1, c
     return path
 
 
+def _cache_entry(store: TrustStore, map_spec, eps: float, cell_size: float) -> Path:
+    """The cached certificate's path of ``map_spec`` at (eps, cell_size) in ``store`` (parameters checked)."""
+    return store.folder / cache_file_name(map_spec, _positive(eps, "eps"), _positive(cell_size, "cell_size"))
+
+
 def _refusal_path(store: TrustStore, map_spec, eps: float, cell_size: float) -> Path:
-    return (store.folder / cache_file_name(map_spec, _positive(eps, "eps"), _positive(cell_size, "cell_size"))
-            ).with_suffix(".refused")
+    return _cache_entry(store, map_spec, eps, cell_size).with_suffix(".refused")
 
 
 def store_refusal(map_spec, reason: str, cache_dir=None, eps: float = 0.1, cell_size: float = 0.5) -> Path:
@@ -425,7 +431,7 @@ def cached_refusal(map_spec, cache_dir=None, eps: float = 0.1, cell_size: float 
 
 
 def _from_cache(map_spec, store: TrustStore, eps: float, cell_size: float, progress) -> Certificate:
-    path = store.folder / cache_file_name(map_spec, eps, cell_size)
+    path = _cache_entry(store, map_spec, eps, cell_size)
     with _locked(store, [path.name]):
         if path.exists():
             try:

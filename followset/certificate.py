@@ -663,6 +663,12 @@ TAIL_SPLITS = 2
 #: refinement of the cells that fail (:func:`followset.error_set.sampled_zoh_bound`'s ``refine``)
 TAIL_Y_SPLITS = 2
 TAIL_REFINE = (2, 2)
+#: the per-cell proofs run cheapest first: a cell is checked at the next level (error splits, y splits, refine)
+#: only while the previous ones did not prove it. Every level's verdict is a proof on its own (A4: the cell's β
+#: range fits; A5: D̄ is an upper bound of sup|D'|), so a cell passes if one level proves it, and its D̄ is the
+#: smallest bound found. The last level is the full one: the cascade proves the same cells as it alone, and
+#: most cells pass at the first level for 1/64 of its work (paper's wide: 4x faster, measured)
+TAIL_LEVELS = ((1, 1, ()), (TAIL_SPLITS, TAIL_Y_SPLITS, TAIL_REFINE))
 #: cells probed first when the field has no known limit cycle (the tail proof stops if none passes)
 PROBE_CELLS = 256
 
@@ -724,31 +730,41 @@ def _cell_intervals(cells: np.ndarray):
             ia.Interval(cells[:, 1, 0].copy(), cells[:, 1, 1].copy()))
 
 
-def _actuator_checks(tp: dict, cells: np.ndarray, splits: int = TAIL_SPLITS) -> np.ndarray:
-    """A4 per cell: β over the cell × the error region inside the interior of the agent's input set."""
+def _actuator_checks(tp: dict, cells: np.ndarray) -> np.ndarray:
+    """A4 per cell: β over the cell × the error region inside the interior of the agent's input set, proved at
+    one of the error-split levels of :data:`TAIL_LEVELS` (cheapest first)."""
     from .error_set import actuator_feasible
-    y1, y2 = _cell_intervals(cells)
-    return np.asarray(actuator_feasible(tp["field"], y1, y2, tp["error_set"].region, tp["envelope"], splits), bool)
+    ok = np.zeros(len(cells), bool)
+    for splits in dict.fromkeys(level[0] for level in TAIL_LEVELS):
+        todo = np.nonzero(~ok)[0]
+        if len(todo) == 0:
+            break
+        y1, y2 = _cell_intervals(cells[todo])
+        ok[todo] = np.asarray(actuator_feasible(tp["field"], y1, y2, tp["error_set"].region, tp["envelope"],
+                                                splits), bool)
+    return ok
 
 
-def tail_cell_checks(tp: dict, cells: np.ndarray, splits: int = TAIL_SPLITS, actuator=None) -> dict:
+def tail_cell_checks(tp: dict, cells: np.ndarray, actuator=None) -> dict:
     """Per cell (K, 2, 2): ``actuator`` (A4: β over the cell × the error region inside the interior of the agent's
     set) and ``zoh`` (D̄ [m/s³] ≥ sup|D'| over a held period from the cell, +inf where A4 fails; A5 by S6 of
     :mod:`followset.error_set`: E(c) is invariant at the samples, and the region between them, while
-    D̄ ≤ D_max). ``actuator``: the A4 verdicts of these cells when already computed (not recomputed)."""
-    from . import interval as ia
+    D̄ ≤ D_max). Both by the levels of :data:`TAIL_LEVELS`, cheapest first. ``actuator``: the A4 verdicts of these
+    cells when already computed (not recomputed)."""
     from .error_set import sampled_zoh_bound
     if len(cells) == 0:
         return {"actuator": np.zeros(0, bool), "zoh": np.zeros(0)}
-    y1, y2 = _cell_intervals(cells)
     err, env = tp["error_set"], tp["envelope"]
-    act = _actuator_checks(tp, cells, splits) if actuator is None else np.asarray(actuator, bool)
+    act = _actuator_checks(tp, cells) if actuator is None else np.asarray(actuator, bool)
     D = np.full(len(cells), np.inf)        # a cell failing A4 is out of R whatever its ZOH bound: not computed
-    if act.any():
-        a1 = ia.Interval(y1.lo[act], y1.hi[act])
-        a2 = ia.Interval(y2.lo[act], y2.hi[act])
-        D[act] = np.asarray(sampled_zoh_bound(tp["field"], a1, a2, err, env, splits, TAIL_Y_SPLITS,
-                                              refine=TAIL_REFINE), float)
+    D_max = float(err.D_max)
+    for splits, y_splits, refine in TAIL_LEVELS:
+        todo = np.nonzero(act & ~(D <= D_max))[0]
+        if len(todo) == 0:
+            break
+        y1, y2 = _cell_intervals(cells[todo])
+        D[todo] = np.minimum(D[todo], np.asarray(sampled_zoh_bound(tp["field"], y1, y2, err, env, splits, y_splits,
+                                                                   refine=refine), float))
     return {"actuator": act, "zoh": D}
 
 
@@ -993,8 +1009,13 @@ def verify_certificate(cert: Certificate, map_spec, where: str | None = None) ->
         if len(p.inside) else np.zeros(0)
     bad = np.nonzero(verdicts != Verdict.INSIDE)[0]
     if bad.size:
+        from . import __version__
+        built_by = cert.manifest["followset_version"]
+        hint = "" if built_by == __version__ else (
+            f" (the certificate was built by followset {jsoncheck.brief(built_by)}, this is {__version__!r}, whose "
+            f"interval engine may enclose some boxes differently: re-certify with this version)")
         raise CertificateError(f"{where}: {bad.size} INSIDE box(es) are not proven safe on re-evaluation, "
-                               f"first {p.inside[bad[0]].tolist()}", 5)
+                               f"first {p.inside[bad[0]].tolist()}{hint}", 5)
     split = split_cells(p.inside, man["cell_size"])
     if proved:
         # R: cells of the split INSIDE boxes (exactly), each re-proved (A4, ZOH bound D̄ <= D_max)
@@ -1005,7 +1026,7 @@ def verify_certificate(cert: Certificate, map_spec, where: str | None = None) ->
         if stray:
             raise CertificateError(f"{where}: robust cell {robust[stray[0]].tolist()} is not a cell of the INSIDE "
                                    f"paving", 5)
-        checks = tail_cell_checks(tp, robust, int(tail["splits"]))
+        checks = tail_cell_checks(tp, robust)
         fail = np.nonzero(~checks["actuator"] | ~(checks["zoh"] <= float(err.D_max)))[0]
         if fail.size:
             i = int(fail[0])

@@ -205,7 +205,7 @@ def translate(exprs: Sequence[sp.Expr], inputs: Sequence[sp.Symbol], constants: 
     bound.update({s: constant(n) for n, s in hidden.items()})
     b = _Builder(owner, ops, finite_constants, inputs, bound, {s: n for n, s in hidden.items()})
     reps, reduced = sp.cse(exprs, symbols=sp.numbered_symbols("_s", exclude=taken | set(bound)),
-                           optimizations="basic")
+                           optimizations=None)
     for sym, val in reps:
         b.memo[sym] = b.expr(val)
     outputs = tuple(b.expr(r) for r in reduced)   # before the nodes are read: this adds nodes

@@ -300,10 +300,14 @@ class _Derivations:
             return list(psi)
         if name == "jacobian":
             return list(psi.jacobian(y))
-        if name == "hessian":
-            return [sp.diff(psi[i], y[j], y[k]) for i in range(2) for j in range(2) for k in range(2)]
+        # higher derivatives one order at a time from the lower one (sympy's n-fold rule on a product
+        # re-derives every factor for each order, and simplifies the result: 5x slower)
+        if name == "hessian":  # ∂²Ψ_i/∂y_j∂y_k at i·4 + j·2 + k
+            jac = self._inner("jacobian")
+            return [sp.diff(jac[2 * i + j], y[k]) for i in range(2) for j in range(2) for k in range(2)]
         if name == "d3psi":  # third derivatives ∂³Ψ_i/∂y_j∂y_k∂y_l at i·8 + j·4 + k·2 + l (ZOH bound, error_set)
-            return [sp.diff(psi[i], y[j], y[k], y[l]) for i in range(2) for j in range(2) for k in range(2)
+            hess = self._inner("hessian")
+            return [sp.diff(hess[4 * i + 2 * j + k], y[l]) for i in range(2) for j in range(2) for k in range(2)
                     for l in range(2)]
         if name == "lie2":   # L²_Ψ y = JΨ·Ψ
             return [_tidy(e) for e in psi.jacobian(y) * psi]
@@ -385,8 +389,12 @@ class _ConstantSpeedDerivations(_Derivations):
         out = self._diffs.get(atom)
         if out is None:
             if isinstance(atom, sp.Derivative):
-                fn, variables = atom.expr, atom.variables
-                out = sp.diff(self._base_exprs[type(fn)], *variables)
+                # one variable at a time, from the memoized lower derivative: ∂²Ψ/∂y1∂y2 reuses ∂Ψ/∂y1
+                # (sympy's n-fold Leibniz rule on a product re-derives every factor for each order)
+                *lower, last = atom.variables
+                fn = atom.expr
+                prev = self._base_derivative(sp.Derivative(fn, *lower)) if lower else self._base_exprs[type(fn)]
+                out = sp.diff(prev, last)
             else:
                 out = self._base_exprs[type(atom)]
             self._diffs[atom] = out

@@ -595,3 +595,52 @@ def test_pi_constant_encloses_pi():
     with mpmath.workprec(PREC):
         assert_encloses(ia.PI, +mpmath.pi, "PI")
         assert_encloses(ia.PI * 2, 2 * mpmath.pi, "2 PI")
+
+
+# --------------------------------------------------------------------------- fused kernels
+def _unfused_mul(a: Interval, b: Interval):
+    """The product's bounds by the numpy formula the fused kernels replace (four products, NaN-skipping
+    min/max, an all-NaN bound read as 0, then one ulp outward)."""
+    from followset.interval.rounding import down, up
+    with np.errstate(invalid="ignore", over="ignore"):
+        p = (a.lo * b.lo, a.lo * b.hi, a.hi * b.lo, a.hi * b.hi)
+    lo = np.fmin(np.fmin(p[0], p[1]), np.fmin(p[2], p[3]))
+    hi = np.fmax(np.fmax(p[0], p[1]), np.fmax(p[2], p[3]))
+    return down(np.where(np.isnan(lo), 0.0, lo)), up(np.where(np.isnan(hi), 0.0, hi))
+
+
+EDGE = st.sampled_from([0.0, -0.0, INF, -INF, 5e-324, -5e-324, 1.7976931348623157e308, -1.7976931348623157e308,
+                        1.0, -1.0, 1e-300, 3.0])
+ANY_FLOAT = st.one_of(EDGE, st.floats(allow_nan=False))
+
+
+@st.composite
+def float_intervals(draw, n):
+    """n intervals [lo, hi] of any finite or infinite floats (lo <= hi), edge values often."""
+    pairs = [sorted((draw(ANY_FLOAT), draw(ANY_FLOAT))) for _ in range(n)]
+    return Interval(np.array([p[0] for p in pairs]), np.array([p[1] for p in pairs]))
+
+
+@SETTINGS
+@given(st.integers(1, 100).flatmap(lambda n: st.tuples(float_intervals(n), float_intervals(n))))
+@example((Interval(np.array([0.0]), np.array([0.0])), Interval(np.array([-INF]), np.array([INF]))))
+@example((Interval(np.array([-0.0] * 70), np.array([1.0] * 70)), Interval(np.array([1.0] * 70), np.array([INF] * 70))))
+def test_fused_kernels_match_the_numpy_formulas(ab):
+    """The fused product and sum (numba ufuncs) give the unfused numpy formulas' bounds bit for bit, on small
+    arrays (np.nextafter path) and large ones (the bit-step path), with zeros, infinities and subnormals; and they
+    broadcast like numpy."""
+    a, b = ab
+    pairs = [(a, b), (Interval(np.tile(a.lo, 80), np.tile(a.hi, 80)), Interval(np.tile(b.lo, 80), np.tile(b.hi, 80)))]
+    for x, y in pairs:
+        got, ref = x * y, _unfused_mul(x, y)
+        assert np.array_equal(got.lo, ref[0]) and np.array_equal(got.hi, ref[1])
+        from followset.interval.rounding import down, up
+        with np.errstate(invalid="ignore", over="ignore"):
+            s, d = x + y, x - y
+            s_ref = (down(x.lo + y.lo), up(x.hi + y.hi))
+            d_ref = (down(x.lo - y.hi), up(x.hi - y.lo))
+        assert np.array_equal(s.lo, s_ref[0], equal_nan=True) and np.array_equal(s.hi, s_ref[1], equal_nan=True)
+        assert np.array_equal(d.lo, d_ref[0], equal_nan=True) and np.array_equal(d.hi, d_ref[1], equal_nan=True)
+    col = Interval(a.lo[:, None], a.hi[:, None])          # (n, 1) x (n,) -> (n, n), as numpy broadcasts
+    got, ref = col * b, _unfused_mul(col, b)
+    assert got.shape == (len(a), len(b)) and np.array_equal(got.lo, ref[0]) and np.array_equal(got.hi, ref[1])

@@ -10,8 +10,8 @@ import json
 import numpy as np
 import pytest
 
-from followset.certificate import (Certificate, CertificateError, cached_certificate, tail_cell_checks,
-                                   tail_problem, verify, verify_certificate)
+from followset.certificate import (TAIL_REFINE, TAIL_SPLITS, TAIL_Y_SPLITS, Certificate, CertificateError,
+                                   cached_certificate, tail_cell_checks, tail_problem, verify, verify_certificate)
 from followset.error_set import SampledErrorSet, sampled_error_set
 from followset.mapspec import ISLANDS_BACKUP, load_map
 from followset.viability import split_cells
@@ -56,6 +56,29 @@ def test_islands_tail_is_proved_and_every_claim_holds(islands):
     if len(out):
         chk = tail_cell_checks(tp, out)
         assert np.all(~chk["actuator"] | (chk["zoh"] > es.D_max))
+
+
+def test_the_cheap_first_levels_prove_exactly_what_the_full_level_and_the_cheap_ones_prove(islands):
+    """TAIL_LEVELS runs a cell's next level only while the previous ones did not prove it: its verdicts are the
+    union of each level's own verdicts (so the cascade loses no cell of the full level), and its D̄ is the
+    smallest bound of the levels it ran (each a valid bound)."""
+    from followset.certificate import TAIL_LEVELS, _cell_intervals
+    from followset.error_set import sampled_zoh_bound
+    spec, cert, _ = islands
+    tp = tail_problem(spec, cert.backup_speed)
+    cells = split_cells(cert.paving.inside, cert.manifest["viable"]["cell_size"])
+    cells = cells[np.linspace(0, len(cells) - 1, 120).astype(int)]
+    D_max = float(tp["error_set"].D_max)
+    y1, y2 = _cell_intervals(cells)
+    own = [np.asarray(sampled_zoh_bound(tp["field"], y1, y2, tp["error_set"], tp["envelope"], s, ys, refine=r))
+           for s, ys, r in TAIL_LEVELS]
+    assert len(TAIL_LEVELS) >= 2 and TAIL_LEVELS[-1] == (TAIL_SPLITS, TAIL_Y_SPLITS, TAIL_REFINE)
+    chk = tail_cell_checks(tp, cells)
+    act = chk["actuator"]
+    proved = np.any([d <= D_max for d in own], axis=0) & act
+    assert np.array_equal(chk["zoh"] <= D_max, proved)
+    assert np.all(chk["zoh"][act] >= np.min(own, axis=0)[act])
+    assert (own[0] <= D_max).sum() < (own[-1] <= D_max).sum() <= proved.sum()   # the levels differ here
 
 
 def test_islands_certificate_verifies_from_scratch(islands):

@@ -24,7 +24,9 @@ import math
 
 import numpy as np
 
-from .rounding import down, up, widen_down, widen_up
+import numba
+
+from .rounding import down, down_s, up, up_s, widen_down, widen_up
 
 __all__ = ["Interval", "as_interval", "sqr", "sqrt", "isqrt_pos", "power", "absolute",
            "minimum", "maximum", "sin", "cos", "hull", "intersect", "PI"]
@@ -98,7 +100,8 @@ class Interval:
         if isinstance(other, np.ndarray):
             other = Interval(other)
         if isinstance(other, Interval):
-            return Interval(down(self.lo + other.lo), up(self.hi + other.hi))
+            with np.errstate(invalid="ignore", over="ignore"):   # inf - inf: NaN, as the unfused sum
+                return Interval(_add_down(self.lo, other.lo), _add_up(self.hi, other.hi))
         c = _scalar(other)
         if c == 0.0:
             return self
@@ -110,7 +113,8 @@ class Interval:
         if isinstance(other, np.ndarray):
             other = Interval(other)
         if isinstance(other, Interval):
-            return Interval(down(self.lo - other.hi), up(self.hi - other.lo))
+            with np.errstate(invalid="ignore", over="ignore"):
+                return Interval(_sub_down(self.lo, other.hi), _sub_up(self.hi, other.lo))
         c = _scalar(other)
         if c == 0.0:
             return self
@@ -186,23 +190,75 @@ def as_interval(v, like=None) -> Interval:
     return Interval(np.asarray(v, dtype=float))
 
 
+# ------------------------------------------------------------------ fused kernels
+# The product's bounds and the sum's, element by element in one pass (numpy ufuncs compiled by numba: they
+# broadcast like numpy). Each is the numpy formula it replaces, operation for operation: the same correctly
+# rounded IEEE products / sums, then the one-ulp step of :func:`.rounding.down_s` / :func:`.rounding.up_s`
+# (bit for bit np.nextafter), so results are identical to the unfused code, bit for bit
+# (``tests/test_interval_enclosure.py::test_fused_kernels_match_the_numpy_formulas``); they only skip the
+# ~14 temporaries of the numpy version (the interval engine's hot path: 40 % of a tail proof).
+@numba.njit(inline="always")
+def _fmin(a, b):
+    """np.fmin: the smaller, ignoring a NaN operand (NaN only if both are)."""
+    if a != a:
+        return b
+    if b != b:
+        return a
+    return a if a <= b else b
+
+
+@numba.njit(inline="always")
+def _fmax(a, b):
+    """np.fmax: the larger, ignoring a NaN operand (NaN only if both are)."""
+    if a != a:
+        return b
+    if b != b:
+        return a
+    return a if a >= b else b
+
+
+_SIG4 = ["float64(float64, float64, float64, float64)"]
+_SIG2 = ["float64(float64, float64)"]
+
+
+@numba.vectorize(_SIG4, cache=True)
+def _mul_lo(alo, ahi, blo, bhi):
+    # fmin skips NaN: 0 * inf = nan arises only when one factor's bound is 0 and the other's is infinite,
+    # and the exact product set then has its bound among the remaining (non-NaN) products, e.g.
+    # [0, 1] * [1, inf] = [0, inf]; all four NaN only for [0, 0] * [±inf, ±inf]-like operands: {0}
+    m = _fmin(_fmin(alo * blo, alo * bhi), _fmin(ahi * blo, ahi * bhi))
+    return down_s(0.0 if m != m else m)
+
+
+@numba.vectorize(_SIG4, cache=True)
+def _mul_hi(alo, ahi, blo, bhi):
+    m = _fmax(_fmax(alo * blo, alo * bhi), _fmax(ahi * blo, ahi * bhi))
+    return up_s(0.0 if m != m else m)
+
+
+@numba.vectorize(_SIG2, cache=True)
+def _add_down(a, b):
+    return down_s(a + b)
+
+
+@numba.vectorize(_SIG2, cache=True)
+def _add_up(a, b):
+    return up_s(a + b)
+
+
+@numba.vectorize(_SIG2, cache=True)
+def _sub_down(a, b):
+    return down_s(a - b)
+
+
+@numba.vectorize(_SIG2, cache=True)
+def _sub_up(a, b):
+    return up_s(a - b)
+
+
 def _mul(a: Interval, b: Interval) -> Interval:
-    with np.errstate(invalid="ignore", over="ignore"):  # 0·inf and overflow handled below / by inf
-        p1 = a.lo * b.lo
-        p2 = a.lo * b.hi
-        p3 = a.hi * b.lo
-        p4 = a.hi * b.hi
-    # fmin/fmax skip NaN: 0 * inf = nan arises only when one factor's bound is 0
-    # and the other's is infinite, and the exact product set then has its bound
-    # among the remaining (non-NaN) products, e.g. [0, 1] * [1, inf] = [0, inf].
-    lo = np.fmin(np.fmin(p1, p2), np.fmin(p3, p4))
-    hi = np.fmax(np.fmax(p1, p2), np.fmax(p3, p4))
-    # all four NaN only for [0, 0] * [±inf, ±inf]-like operands: the product is {0}.
-    # (one cheap reduction; a sum of mixed infinities is NaN too, a harmless false alarm)
-    if np.isnan(np.sum(lo)) or np.isnan(np.sum(hi)):
-        lo = np.where(np.isnan(lo), 0.0, lo)
-        hi = np.where(np.isnan(hi), 0.0, hi)
-    return Interval(down(lo), up(hi))
+    with np.errstate(invalid="ignore", over="ignore"):  # 0·inf and overflow: handled in the kernels / inf
+        return Interval(_mul_lo(a.lo, a.hi, b.lo, b.hi), _mul_hi(a.lo, a.hi, b.lo, b.hi))
 
 
 def _div(a: Interval, b: Interval) -> Interval:
@@ -234,12 +290,13 @@ def _pow_nonneg(v, n: int, rnd):
     """v**n for float arrays v >= 0 by repeated squaring, each product rounded by ``rnd``."""
     result = np.ones_like(v)
     base = v
-    while n:
-        if n & 1:
-            result = rnd(result * base)
-        n >>= 1
-        if n:
-            base = rnd(base * base)
+    with np.errstate(over="ignore"):    # overflow to inf is an enclosure (unbounded results are allowed)
+        while n:
+            if n & 1:
+                result = rnd(result * base)
+            n >>= 1
+            if n:
+                base = rnd(base * base)
     return np.maximum(result, 0.0) if rnd is down else result
 
 

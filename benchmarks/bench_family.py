@@ -20,13 +20,14 @@ It ends with one coverage table of every map run (``--episodes 0`` skips the goa
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import tempfile
 import time
 
 
 import trailer_env  # noqa: F401
-from followset.family import certify_family, family_coverage
+from followset.family import candidate_loiters, certify_family, family_coverage
 from followset.mapspec import load_map
 from trailer_env.env import TankTrailerEnv
 from trailer_env.policies import GoalSeekerPolicy
@@ -64,6 +65,30 @@ def _episodes(env, n: int, shielded: bool) -> dict:
     return out
 
 
+def _padded(spec, n: int):
+    """``spec`` with its family padded to ``n`` members (the map's own field counts as one): first the clockwise
+    twins of its loiter members (both directions, as issue #13 asks), then the candidates of
+    :func:`followset.family.candidate_loiters`, free-space loiters before goal loiters; a field already in the
+    family is skipped."""
+    from followset.fields import Loiter
+    from followset.mapspec import BackupMember
+    family = list(spec.family)
+    if n <= len(spec.members()):
+        return spec
+    twins = [BackupMember(f"{m.name}-cw", dataclasses.replace(m.field, clockwise=True), m.backup)
+             for m in family if isinstance(m.field, Loiter) and not m.field.clockwise]
+    cands = candidate_loiters(spec)
+    order = twins + [c for c in cands if c.name.startswith("free")] + [c for c in cands if not c.name.startswith("free")]
+    seen = {spec.field} | {m.field for m in family}
+    for c in order:
+        if len(family) + 1 >= n:
+            break
+        if c.field not in seen:
+            seen.add(c.field)
+            family.append(c)
+    return dataclasses.replace(spec, family=tuple(family))
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--map", action="append", help="map (repeatable; default paper, harbor, islands:3)")
@@ -71,7 +96,13 @@ def main(argv=None) -> None:
     ap.add_argument("--jobs", type=int, default=2, help="processes certifying the family members")
     ap.add_argument("--no-cold", action="store_true", help="skip the cold certify timing (uses the cache only)")
     ap.add_argument("--islands", metavar="A-B", help="also the generated maps islands:A .. islands:B")
+    ap.add_argument("--members", type=int, metavar="N",
+                    help="pad every map's family to N members (clockwise twins of its loiters, then candidates of "
+                         "followset.family.candidate_loiters): the certify-time figure of issue #13 is for >= 8 "
+                         "members on paper, whose own family has 3")
     args = ap.parse_args(argv)
+    if args.members is not None and args.members < 1:
+        ap.error(f"--members must be >= 1, got {args.members}")
     if args.episodes < 0:
         ap.error(f"--episodes must be >= 0, got {args.episodes}")
     maps = list(args.map or ([] if args.islands else ["paper", "harbor", "islands:3"]))
@@ -85,6 +116,8 @@ def main(argv=None) -> None:
     summary = []
     for name in maps:
         spec = load_map(name)
+        if args.members is not None:
+            spec = _padded(spec, args.members)
         cold = float("nan")
         if not args.no_cold:
             with tempfile.TemporaryDirectory() as tmp:

@@ -669,6 +669,12 @@ TAIL_REFINE = (2, 2)
 #: smallest bound found. The last level is the full one: the cascade proves the same cells as it alone, and
 #: most cells pass at the first level for 1/64 of its work (paper's wide: 4x faster, measured)
 TAIL_LEVELS = ((1, 1, ()), (TAIL_SPLITS, TAIL_Y_SPLITS, TAIL_REFINE))
+#: a cell whose first-level ZOH bound exceeds D_max more than this factor is not tried at the later levels: their
+#: finer pieces never brought such a cell under D_max (measured on samples of 3000 cells of paper's wide and
+#: harbor's outer-basin-north-cw: of 407 such cells none passed, while 3 of 29 with a factor in [8, 12) did), and
+#: they cost most of the tail proof (each goes through every refinement). It bounds work only: a cell skipped is
+#: left out of R, which never costs safety (R's cells are each proved; verify re-proves them the same way)
+TAIL_HOPELESS = 12.0
 #: cells probed first when the field has no known limit cycle (the tail proof stops if none passes)
 PROBE_CELLS = 256
 
@@ -749,8 +755,8 @@ def tail_cell_checks(tp: dict, cells: np.ndarray, actuator=None) -> dict:
     """Per cell (K, 2, 2): ``actuator`` (A4: β over the cell × the error region inside the interior of the agent's
     set) and ``zoh`` (D̄ [m/s³] ≥ sup|D'| over a held period from the cell, +inf where A4 fails; A5 by S6 of
     :mod:`followset.error_set`: E(c) is invariant at the samples, and the region between them, while
-    D̄ ≤ D_max). Both by the levels of :data:`TAIL_LEVELS`, cheapest first. ``actuator``: the A4 verdicts of these
-    cells when already computed (not recomputed)."""
+    D̄ ≤ D_max). Both by the levels of :data:`TAIL_LEVELS`, cheapest first (a cell beyond :data:`TAIL_HOPELESS`
+    after the first stops there). ``actuator``: the A4 verdicts of these cells when already computed."""
     from .error_set import sampled_zoh_bound
     if len(cells) == 0:
         return {"actuator": np.zeros(0, bool), "zoh": np.zeros(0)}
@@ -758,8 +764,9 @@ def tail_cell_checks(tp: dict, cells: np.ndarray, actuator=None) -> dict:
     act = _actuator_checks(tp, cells) if actuator is None else np.asarray(actuator, bool)
     D = np.full(len(cells), np.inf)        # a cell failing A4 is out of R whatever its ZOH bound: not computed
     D_max = float(err.D_max)
-    for splits, y_splits, refine in TAIL_LEVELS:
-        todo = np.nonzero(act & ~(D <= D_max))[0]
+    for k, (splits, y_splits, refine) in enumerate(TAIL_LEVELS):
+        hopeless = (D > TAIL_HOPELESS * D_max) if k > 0 else np.zeros(len(D), bool)
+        todo = np.nonzero(act & ~(D <= D_max) & ~hopeless)[0]
         if len(todo) == 0:
             break
         y1, y2 = _cell_intervals(cells[todo])

@@ -59,10 +59,10 @@ def test_islands_tail_is_proved_and_every_claim_holds(islands):
 
 
 def test_the_cheap_first_levels_prove_exactly_what_the_full_level_and_the_cheap_ones_prove(islands):
-    """TAIL_LEVELS runs a cell's next level only while the previous ones did not prove it: its verdicts are the
-    union of each level's own verdicts (so the cascade loses no cell of the full level), and its D̄ is the
-    smallest bound of the levels it ran (each a valid bound)."""
-    from followset.certificate import TAIL_LEVELS, _cell_intervals
+    """TAIL_LEVELS runs a cell's next level only while the previous ones did not prove it (and its first bound is
+    within TAIL_HOPELESS × D_max): its verdicts are the union of each level's own verdicts on those cells, and its
+    D̄ is the smallest bound of the levels it ran (each a valid bound)."""
+    from followset.certificate import TAIL_HOPELESS, TAIL_LEVELS, _cell_intervals
     from followset.error_set import sampled_zoh_bound
     spec, cert, _ = islands
     tp = tail_problem(spec, cert.backup_speed)
@@ -75,7 +75,8 @@ def test_the_cheap_first_levels_prove_exactly_what_the_full_level_and_the_cheap_
     assert len(TAIL_LEVELS) >= 2 and TAIL_LEVELS[-1] == (TAIL_SPLITS, TAIL_Y_SPLITS, TAIL_REFINE)
     chk = tail_cell_checks(tp, cells)
     act = chk["actuator"]
-    proved = np.any([d <= D_max for d in own], axis=0) & act
+    tried = own[0] <= TAIL_HOPELESS * D_max
+    proved = ((own[0] <= D_max) | (tried & np.any([d <= D_max for d in own[1:]], axis=0))) & act
     assert np.array_equal(chk["zoh"] <= D_max, proved)
     assert np.all(chk["zoh"][act] >= np.min(own, axis=0)[act])
     assert (own[0] <= D_max).sum() < (own[-1] <= D_max).sum() <= proved.sum()   # the levels differ here

@@ -204,6 +204,8 @@ def translate(exprs: Sequence[sp.Expr], inputs: Sequence[sp.Symbol], constants: 
     exprs = [e.xreplace(hidden) for e in exprs] if hidden else exprs
     bound.update({s: constant(n) for n, s in hidden.items()})
     b = _Builder(owner, ops, finite_constants, inputs, bound, {s: n for n, s in hidden.items()})
+    # no pre-optimizations: "basic" runs factor_terms over every tree, 60 % of a Loiter's compile time (26 of 43 s),
+    # for enclosures of the same width (paper's west: INSIDE 3410 m² either way)
     reps, reduced = sp.cse(exprs, symbols=sp.numbered_symbols("_s", exclude=taken | set(bound)),
                            optimizations=None)
     for sym, val in reps:

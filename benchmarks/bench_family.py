@@ -78,7 +78,8 @@ def _padded(spec, n: int):
     twins = [BackupMember(f"{m.name}-cw", dataclasses.replace(m.field, clockwise=True), m.backup)
              for m in family if isinstance(m.field, Loiter) and not m.field.clockwise]
     cands = candidate_loiters(spec)
-    order = twins + [c for c in cands if c.name.startswith("free")] + [c for c in cands if not c.name.startswith("free")]
+    free = [c for c in cands if c.name.startswith("free")]
+    order = twins + free + [c for c in cands if not c.name.startswith("free")]
     seen = {spec.field} | {m.field for m in family}
     for c in order:
         if len(family) + 1 >= n:

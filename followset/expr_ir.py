@@ -157,6 +157,9 @@ class _Builder:
         if e is sp.pi:
             self._need("PI", "pi", e)
             return self.add("PI")
+        if e is sp.E:        # sympy's atom for exp(1) (what exp of 1 evaluates to): computed as exp(1)
+            self._need("EXP", "exp", e)
+            return self.add("EXP", (self.const(sp.Integer(1)),))
         if e.is_Add:
             return self._fold("ADD", e.args)
         if e.is_Mul:

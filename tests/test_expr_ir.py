@@ -202,6 +202,7 @@ _CORRECTLY_ROUNDED = {"INPUT", "CONST", "ADD", "MUL", "NEG", "SQRT", "ABS"}
 @SETTINGS
 @given(FULL, FULL, st.lists(POINTS, min_size=1, max_size=6))
 @example(sp.Float("0.1") * X + Y, X * Y - sp.Rational(1, 3), [(1.0, 2.0)])
+@example(X, sp.sqrt(1 + sp.E), [(0.0, 0.0)])     # found by CI: E (sympy's atom for exp(1)) was refused
 def test_float_backends_agree(e1, e2, pts):
     pts = np.array(pts, dtype=float)
     a = np.stack(compile_float([e1, e2], [X, Y])(pts[:, 0], pts[:, 1]), -1)
@@ -238,6 +239,18 @@ def test_interval_backends_enclose_the_exact_value(e1, e2, pt):
             for name, res in (("symbolic", symbolic), ("scalar", scalar), ("taylor", taylor)):
                 if res:
                     assert _holds(*res[i], v), (name, e, r, pt, res[i], v)
+
+
+def test_eulers_number_is_exp_of_one_in_every_backend():
+    """sympy writes exp(1) as the atom E (formulas may name it too: followset.formula.CONSTANTS): every backend
+    computes it as exp(1), the interval ones enclosing e."""
+    import mpmath
+    (f,) = compile_float([sp.E * X], [X, Y])(np.array([2.0]), np.array([0.0]))
+    assert f[0] == pytest.approx(2 * math.e, rel=1e-15)
+    assert compile_tape([sp.E * X], [X, Y])(np.array([[2.0, 0.0]]))[0, 0] == pytest.approx(2 * math.e, rel=1e-15)
+    (iv,) = compile_interval([sp.E + 0 * X], [X, Y])(ia.Interval(0.0), ia.Interval(0.0))
+    with mpmath.workprec(200):
+        assert mpmath.mpf(float(iv.lo)) < mpmath.e < mpmath.mpf(float(iv.hi))
 
 
 # ------------------------------------------------------------------ rejection, no text in source

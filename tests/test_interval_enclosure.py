@@ -609,6 +609,16 @@ def _unfused_mul(a: Interval, b: Interval):
     return down(np.where(np.isnan(lo), 0.0, lo)), up(np.where(np.isnan(hi), 0.0, hi))
 
 
+def _unfused_sqr(x: Interval):
+    """x² by the numpy formula the fused kernels replace (mig², mag², one ulp outward, the lower bound >= 0)."""
+    from followset.interval.rounding import down, up
+    with np.errstate(over="ignore"):
+        m = np.minimum(np.abs(x.lo), np.abs(x.hi))
+        mig = np.where((x.lo <= 0) & (x.hi >= 0), 0.0, m)
+        mag = np.maximum(np.abs(x.lo), np.abs(x.hi))
+        return np.where(mig == 0.0, 0.0, np.maximum(down(mig * mig), 0.0)), up(mag * mag)
+
+
 EDGE = st.sampled_from([0.0, -0.0, INF, -INF, 5e-324, -5e-324, 1.7976931348623157e308, -1.7976931348623157e308,
                         1.0, -1.0, 1e-300, 3.0])
 ANY_FLOAT = st.one_of(EDGE, st.floats(allow_nan=False))
@@ -626,9 +636,9 @@ def float_intervals(draw, n):
 @example((Interval(np.array([0.0]), np.array([0.0])), Interval(np.array([-INF]), np.array([INF]))))
 @example((Interval(np.array([-0.0] * 70), np.array([1.0] * 70)), Interval(np.array([1.0] * 70), np.array([INF] * 70))))
 def test_fused_kernels_match_the_numpy_formulas(ab):
-    """The fused product and sum (numba ufuncs) give the unfused numpy formulas' bounds bit for bit, on small
-    arrays (np.nextafter path) and large ones (the bit-step path), with zeros, infinities and subnormals; and they
-    broadcast like numpy."""
+    """The fused product, sum, difference and square (numba ufuncs) give the unfused numpy formulas' bounds bit for
+    bit, on small arrays (np.nextafter path) and large ones (the bit-step path), with zeros, infinities and
+    subnormals; and they broadcast like numpy."""
     a, b = ab
     pairs = [(a, b), (Interval(np.tile(a.lo, 80), np.tile(a.hi, 80)), Interval(np.tile(b.lo, 80), np.tile(b.hi, 80)))]
     for x, y in pairs:
@@ -641,6 +651,8 @@ def test_fused_kernels_match_the_numpy_formulas(ab):
             d_ref = (down(x.lo - y.hi), up(x.hi - y.lo))
         assert np.array_equal(s.lo, s_ref[0], equal_nan=True) and np.array_equal(s.hi, s_ref[1], equal_nan=True)
         assert np.array_equal(d.lo, d_ref[0], equal_nan=True) and np.array_equal(d.hi, d_ref[1], equal_nan=True)
+        q, q_ref = ia.sqr(x), _unfused_sqr(x)
+        assert np.array_equal(q.lo, q_ref[0]) and np.array_equal(q.hi, q_ref[1])
     col = Interval(a.lo[:, None], a.hi[:, None])          # (n, 1) x (n,) -> (n, n), as numpy broadcasts
     got, ref = col * b, _unfused_mul(col, b)
     assert got.shape == (len(a), len(b)) and np.array_equal(got.lo, ref[0]) and np.array_equal(got.hi, ref[1])

@@ -219,9 +219,20 @@ def _fmax(a, b):
 
 _SIG4 = ["float64(float64, float64, float64, float64)"]
 _SIG2 = ["float64(float64, float64)"]
+_KEEP: list = []
 
 
-@numba.vectorize(_SIG4, cache=True)
+def _ufunc(signatures):
+    """``numba.vectorize(signatures, cache=True)`` as the plain numpy ufunc it builds: the DUFunc wrapper's
+    Python-level ``__call__`` costs ~2.5 µs a call, and a certificate makes ~10⁶ calls."""
+    def deco(fn):
+        du = numba.vectorize(signatures, cache=True)(fn)
+        _KEEP.append(du)            # the ufunc's loops live in the DUFunc's compiled library: keep it alive
+        return du.ufunc
+    return deco
+
+
+@_ufunc(_SIG4)
 def _mul_lo(alo, ahi, blo, bhi):
     # fmin skips NaN: 0 * inf = nan arises only when one factor's bound is 0 and the other's is infinite,
     # and the exact product set then has its bound among the remaining (non-NaN) products, e.g.
@@ -230,30 +241,49 @@ def _mul_lo(alo, ahi, blo, bhi):
     return down_s(0.0 if m != m else m)
 
 
-@numba.vectorize(_SIG4, cache=True)
+@_ufunc(_SIG4)
 def _mul_hi(alo, ahi, blo, bhi):
     m = _fmax(_fmax(alo * blo, alo * bhi), _fmax(ahi * blo, ahi * bhi))
     return up_s(0.0 if m != m else m)
 
 
-@numba.vectorize(_SIG2, cache=True)
+@_ufunc(_SIG2)
 def _add_down(a, b):
     return down_s(a + b)
 
 
-@numba.vectorize(_SIG2, cache=True)
+@_ufunc(_SIG2)
 def _add_up(a, b):
     return up_s(a + b)
 
 
-@numba.vectorize(_SIG2, cache=True)
+@_ufunc(_SIG2)
 def _sub_down(a, b):
     return down_s(a - b)
 
 
-@numba.vectorize(_SIG2, cache=True)
+@_ufunc(_SIG2)
 def _sub_up(a, b):
     return up_s(a - b)
+
+
+@_ufunc(_SIG2)
+def _sqr_lo(lo, hi):
+    if lo != lo or hi != hi:        # NaN in, NaN out (as np.minimum / np.maximum)
+        return lo + hi
+    if lo <= 0.0 <= hi:
+        return 0.0
+    m = min(abs(lo), abs(hi))
+    r = down_s(m * m)
+    return r if r > 0.0 else 0.0
+
+
+@_ufunc(_SIG2)
+def _sqr_hi(lo, hi):
+    if lo != lo or hi != hi:
+        return lo + hi
+    m = max(abs(lo), abs(hi))
+    return up_s(m * m)
 
 
 def _mul(a: Interval, b: Interval) -> Interval:
@@ -281,9 +311,9 @@ def _div(a: Interval, b: Interval) -> Interval:
 def sqr(x: Interval) -> Interval:
     """x**2, exact range (the dependency of x*x removed). Domain: all reals."""
     x = as_interval(x)
-    mig, mag = x.mig, x.mag
-    lo = np.maximum(down(mig * mig), 0.0)
-    return Interval(np.where(mig == 0.0, 0.0, lo), up(mag * mag))
+    # (compiled branches may be evaluated eagerly: flags of the unused branch, e.g. inf + -inf, mean nothing)
+    with np.errstate(over="ignore", invalid="ignore"):
+        return Interval(_sqr_lo(x.lo, x.hi), _sqr_hi(x.lo, x.hi))
 
 
 def _pow_nonneg(v, n: int, rnd):

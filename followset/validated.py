@@ -68,6 +68,7 @@ from . import interval as ia
 from .budget import box_limit, check_time, exceeded_boxes
 from .fields import VectorField, Y1, Y2
 from .interval.rounding import down, down_s, up, up_s
+from .interval.scalar import iadd_s, idiv_s, imul_s, isub_s, nmax_s, nmin_s
 from .interval.scalar_codegen import compile_scalar_interval
 from .interval.taylor import TAYLOR_OPS, compile_taylor_tape
 from .sivia import MAX_COORD  # one coordinate bound for search boxes, starts and tube boxes
@@ -339,76 +340,6 @@ _MAXF = 1.7976931348623157e308
 
 
 @numba.njit(inline="always", **_JIT)
-def _nmax(a, b):
-    """np.maximum: NaN propagates from either side."""
-    return a if (a >= b or a != a) else b
-
-
-@numba.njit(inline="always", **_JIT)
-def _nmin(a, b):
-    """np.minimum: NaN propagates from either side."""
-    return a if (a <= b or a != a) else b
-
-
-@numba.njit(inline="always", **_JIT)
-def _fmin(a, b):
-    """np.fmin: a NaN operand is ignored."""
-    if a != a:
-        return b
-    if b != b:
-        return a
-    return a if a <= b else b
-
-
-@numba.njit(inline="always", **_JIT)
-def _fmax(a, b):
-    """np.fmax: a NaN operand is ignored."""
-    if a != a:
-        return b
-    if b != b:
-        return a
-    return a if a >= b else b
-
-
-@numba.njit(inline="always", **_JIT)
-def _iadd(al, ah, bl, bh):
-    return down_s(al + bl), up_s(ah + bh)
-
-
-@numba.njit(inline="always", **_JIT)
-def _isub(al, ah, bl, bh):
-    return down_s(al - bh), up_s(ah - bl)
-
-
-@numba.njit(inline="always", **_JIT)
-def _imul(al, ah, bl, bh):
-    p1 = al * bl
-    p2 = al * bh
-    p3 = ah * bl
-    p4 = ah * bh
-    lo = _fmin(_fmin(p1, p2), _fmin(p3, p4))
-    hi = _fmax(_fmax(p1, p2), _fmax(p3, p4))
-    if lo != lo:            # all four NaN: [0, 0] times an infinite interval is {0}
-        lo = 0.0
-    if hi != hi:
-        hi = 0.0
-    return down_s(lo), up_s(hi)
-
-
-@numba.njit(inline="always", **_JIT)
-def _idiv(al, ah, bl, bh):
-    q1 = al / bl
-    q2 = al / bh
-    q3 = ah / bl
-    q4 = ah / bh
-    lo = _nmin(_nmin(q1, q2), _nmin(q3, q4))
-    hi = _nmax(_nmax(q1, q2), _nmax(q3, q4))
-    if (bl <= 0.0 and bh >= 0.0) or lo != lo or hi != hi:
-        return -math.inf, math.inf
-    return down_s(lo), up_s(hi)
-
-
-@numba.njit(inline="always", **_JIT)
 def _imid(lo, hi):
     """Interval.mid: 0.5·lo + 0.5·hi clipped into [lo, hi] (np.clip's NaN rule)."""
     m = 0.5 * lo + 0.5 * hi
@@ -463,11 +394,11 @@ def _taylor_sum(y, C, tp, K, rem, with_rem, out):
         for i in range(2):
             lo, hi = y[n, i, 0], y[n, i, 1]
             for k in range(1, K + 1):
-                ml, mh = _imul(tp[k, 0], tp[k, 1], C[n, k, i, 0], C[n, k, i, 1])
-                lo, hi = _iadd(lo, hi, ml, mh)
+                ml, mh = imul_s(tp[k, 0], tp[k, 1], C[n, k, i, 0], C[n, k, i, 1])
+                lo, hi = iadd_s(lo, hi, ml, mh)
             if with_rem:
-                ml, mh = _imul(tp[K + 1, 0], tp[K + 1, 1], rem[n, i, 0], rem[n, i, 1])
-                lo, hi = _iadd(lo, hi, ml, mh)
+                ml, mh = imul_s(tp[K + 1, 0], tp[K + 1, 1], rem[n, i, 0], rem[n, i, 1])
+                lo, hi = iadd_s(lo, hi, ml, mh)
             out[n, i, 0] = lo
             out[n, i, 1] = hi
 
@@ -477,8 +408,8 @@ def _plus_remainder(P, t, tK1, out):
     """out = P + [0,h]^{K+1}·t: the Taylor polynomial over the step closed by a remainder t."""
     for n in range(P.shape[0]):
         for i in range(2):
-            ml, mh = _imul(tK1[0], tK1[1], t[n, i, 0], t[n, i, 1])
-            out[n, i, 0], out[n, i, 1] = _iadd(P[n, i, 0], P[n, i, 1], ml, mh)
+            ml, mh = imul_s(tK1[0], tK1[1], t[n, i, 0], t[n, i, 1])
+            out[n, i, 0], out[n, i, 1] = iadd_s(P[n, i, 0], P[n, i, 1], ml, mh)
 
 
 @numba.njit(inline="always", **_JIT)
@@ -492,7 +423,7 @@ def _apriori_start(c, B, tight):
     """First candidate B ⊃ c: per axis, c grown by :func:`_axis_pad` (rounded outward), or on every
     side by half the widest side of c + 1e-9 m."""
     for n in range(c.shape[0]):
-        pad = 0.5 * _nmax(c[n, 0, 1] - c[n, 0, 0], c[n, 1, 1] - c[n, 1, 0]) + 1e-9
+        pad = 0.5 * nmax_s(c[n, 0, 1] - c[n, 0, 0], c[n, 1, 1] - c[n, 1, 0]) + 1e-9
         for i in range(2):
             if tight:
                 d = _axis_pad(c[n, i, 0], c[n, i, 1])
@@ -519,10 +450,10 @@ def _apriori_grow(B, c, verified, tight):
     for n in range(B.shape[0]):
         if verified[n]:
             continue
-        g = 0.5 * _nmax(c[n, 0, 1] - c[n, 0, 0], c[n, 1, 1] - c[n, 1, 0]) + 1e-9
+        g = 0.5 * nmax_s(c[n, 0, 1] - c[n, 0, 0], c[n, 1, 1] - c[n, 1, 0]) + 1e-9
         for i in range(2):
-            lo = _nmin(B[n, i, 0], c[n, i, 0])
-            hi = _nmax(B[n, i, 1], c[n, i, 1])
+            lo = nmin_s(B[n, i, 0], c[n, i, 0])
+            hi = nmax_s(B[n, i, 1], c[n, i, 1])
             if tight:
                 d = _axis_pad(lo, hi)
                 B[n, i, 0] = down_s(lo - d)
@@ -548,20 +479,20 @@ def _lohner_update(y, yh, A, r, C, J, Cm, rem, hp, K, y_out, yh_out, Q_out, r_ou
         v0l, v0h, v1l, v1h = yh0, yh0, yh1, yh1
         d0l, d0h, d1l, d1h = y[n, 0, 0], y[n, 0, 1], y[n, 1, 0], y[n, 1, 1]
         for k in range(1, K + 1):
-            ml, mh = _imul(hp[k, 0], hp[k, 1], Cm[n, k, 0, 0], Cm[n, k, 0, 1])
-            v0l, v0h = _iadd(v0l, v0h, ml, mh)
-            ml, mh = _imul(hp[k, 0], hp[k, 1], Cm[n, k, 1, 0], Cm[n, k, 1, 1])
-            v1l, v1h = _iadd(v1l, v1h, ml, mh)
-            ml, mh = _imul(hp[k, 0], hp[k, 1], C[n, k, 0, 0], C[n, k, 0, 1])
-            d0l, d0h = _iadd(d0l, d0h, ml, mh)
-            ml, mh = _imul(hp[k, 0], hp[k, 1], C[n, k, 1, 0], C[n, k, 1, 1])
-            d1l, d1h = _iadd(d1l, d1h, ml, mh)
-        r0l, r0h = _imul(hp[K + 1, 0], hp[K + 1, 1], rem[n, 0, 0], rem[n, 0, 1])
-        r1l, r1h = _imul(hp[K + 1, 0], hp[K + 1, 1], rem[n, 1, 0], rem[n, 1, 1])
-        v0l, v0h = _iadd(v0l, v0h, r0l, r0h)
-        v1l, v1h = _iadd(v1l, v1h, r1l, r1h)
-        d0l, d0h = _iadd(d0l, d0h, r0l, r0h)
-        d1l, d1h = _iadd(d1l, d1h, r1l, r1h)
+            ml, mh = imul_s(hp[k, 0], hp[k, 1], Cm[n, k, 0, 0], Cm[n, k, 0, 1])
+            v0l, v0h = iadd_s(v0l, v0h, ml, mh)
+            ml, mh = imul_s(hp[k, 0], hp[k, 1], Cm[n, k, 1, 0], Cm[n, k, 1, 1])
+            v1l, v1h = iadd_s(v1l, v1h, ml, mh)
+            ml, mh = imul_s(hp[k, 0], hp[k, 1], C[n, k, 0, 0], C[n, k, 0, 1])
+            d0l, d0h = iadd_s(d0l, d0h, ml, mh)
+            ml, mh = imul_s(hp[k, 0], hp[k, 1], C[n, k, 1, 0], C[n, k, 1, 1])
+            d1l, d1h = iadd_s(d1l, d1h, ml, mh)
+        r0l, r0h = imul_s(hp[K + 1, 0], hp[K + 1, 1], rem[n, 0, 0], rem[n, 0, 1])
+        r1l, r1h = imul_s(hp[K + 1, 0], hp[K + 1, 1], rem[n, 1, 0], rem[n, 1, 1])
+        v0l, v0h = iadd_s(v0l, v0h, r0l, r0h)
+        v1l, v1h = iadd_s(v1l, v1h, r1l, r1h)
+        d0l, d0h = iadd_s(d0l, d0h, r0l, r0h)
+        d1l, d1h = iadd_s(d1l, d1h, r1l, r1h)
         # S = I + Σ h^k ∂f^[k]/∂y over [y]  (row major S0 S1 / S2 S3)
         s = np.empty((4, 2))
         s[0, 0], s[0, 1] = 1.0, 1.0
@@ -570,20 +501,20 @@ def _lohner_update(y, yh, A, r, C, J, Cm, rem, hp, K, y_out, yh_out, Q_out, r_ou
         s[3, 0], s[3, 1] = 1.0, 1.0
         for k in range(1, K + 1):
             for e in range(4):
-                ml, mh = _imul(hp[k, 0], hp[k, 1], J[n, k, e, 0], J[n, k, e, 1])
-                s[e, 0], s[e, 1] = _iadd(s[e, 0], s[e, 1], ml, mh)
+                ml, mh = imul_s(hp[k, 0], hp[k, 1], J[n, k, e, 0], J[n, k, e, 1])
+                s[e, 0], s[e, 1] = iadd_s(s[e, 0], s[e, 1], ml, mh)
         # M = S·A
         a00, a01, a10, a11 = A[n, 0, 0], A[n, 0, 1], A[n, 1, 0], A[n, 1, 1]
         m = np.empty((4, 2))
         for row in range(2):
             sal, sah = s[2 * row, 0], s[2 * row, 1]
             sbl, sbh = s[2 * row + 1, 0], s[2 * row + 1, 1]
-            xl, xh = _imul(sal, sah, a00, a00)
-            zl, zh = _imul(sbl, sbh, a10, a10)
-            m[2 * row, 0], m[2 * row, 1] = _iadd(xl, xh, zl, zh)
-            xl, xh = _imul(sal, sah, a01, a01)
-            zl, zh = _imul(sbl, sbh, a11, a11)
-            m[2 * row + 1, 0], m[2 * row + 1, 1] = _iadd(xl, xh, zl, zh)
+            xl, xh = imul_s(sal, sah, a00, a00)
+            zl, zh = imul_s(sbl, sbh, a10, a10)
+            m[2 * row, 0], m[2 * row, 1] = iadd_s(xl, xh, zl, zh)
+            xl, xh = imul_s(sal, sah, a01, a01)
+            zl, zh = imul_s(sbl, sbh, a11, a11)
+            m[2 * row + 1, 0], m[2 * row + 1, 1] = iadd_s(xl, xh, zl, zh)
         # new orthonormal basis from mid(M): longest (column · r width) first (QR-Lohner)
         mm = np.empty(4)
         for e in range(4):
@@ -601,47 +532,47 @@ def _lohner_update(y, yh, A, r, C, J, Cm, rem, hp, K, y_out, yh_out, Q_out, r_ou
             q0, q1 = 1.0, 0.0
         Q_out[n, 0, 0], Q_out[n, 0, 1], Q_out[n, 1, 0], Q_out[n, 1, 1] = q0, -q1, q1, q0
         # rigorous inverse of the float matrix Q = [[a, b], [c, d]]: adj(Q) / det(Q) in intervals
-        xl, xh = _imul(q0, q0, q0, q0)
-        zl, zh = _imul(-q1, -q1, q1, q1)
-        dtl, dth = _isub(xl, xh, zl, zh)
+        xl, xh = imul_s(q0, q0, q0, q0)
+        zl, zh = imul_s(-q1, -q1, q1, q1)
+        dtl, dth = isub_s(xl, xh, zl, zh)
         qi = np.empty((4, 2))
-        qi[0, 0], qi[0, 1] = _idiv(q0, q0, dtl, dth)
-        qi[1, 0], qi[1, 1] = _idiv(q1, q1, dtl, dth)          # −b = q1
-        qi[2, 0], qi[2, 1] = _idiv(-q1, -q1, dtl, dth)        # −c
-        qi[3, 0], qi[3, 1] = _idiv(q0, q0, dtl, dth)
+        qi[0, 0], qi[0, 1] = idiv_s(q0, q0, dtl, dth)
+        qi[1, 0], qi[1, 1] = idiv_s(q1, q1, dtl, dth)          # −b = q1
+        qi[2, 0], qi[2, 1] = idiv_s(-q1, -q1, dtl, dth)        # −c
+        qi[3, 0], qi[3, 1] = idiv_s(q0, q0, dtl, dth)
         yn0 = _imid(v0l, v0h)
         yn1 = _imid(v1l, v1h)
-        dv0l, dv0h = _isub(v0l, v0h, yn0, yn0)
-        dv1l, dv1h = _isub(v1l, v1h, yn1, yn1)
+        dv0l, dv0h = isub_s(v0l, v0h, yn0, yn0)
+        dv1l, dv1h = isub_s(v1l, v1h, yn1, yn1)
         # Q⁻¹·M
         qm = np.empty((4, 2))
         for row in range(2):
             for col in range(2):
-                xl, xh = _imul(qi[2 * row, 0], qi[2 * row, 1], m[col, 0], m[col, 1])
-                zl, zh = _imul(qi[2 * row + 1, 0], qi[2 * row + 1, 1], m[2 + col, 0], m[2 + col, 1])
-                qm[2 * row + col, 0], qm[2 * row + col, 1] = _iadd(xl, xh, zl, zh)
+                xl, xh = imul_s(qi[2 * row, 0], qi[2 * row, 1], m[col, 0], m[col, 1])
+                zl, zh = imul_s(qi[2 * row + 1, 0], qi[2 * row + 1, 1], m[2 + col, 0], m[2 + col, 1])
+                qm[2 * row + col, 0], qm[2 * row + col, 1] = iadd_s(xl, xh, zl, zh)
         rn = np.empty((2, 2))
         for row in range(2):
-            xl, xh = _imul(qm[2 * row, 0], qm[2 * row, 1], r[n, 0, 0], r[n, 0, 1])
-            zl, zh = _imul(qm[2 * row + 1, 0], qm[2 * row + 1, 1], r[n, 1, 0], r[n, 1, 1])
-            al, ah = _iadd(xl, xh, zl, zh)
-            xl, xh = _imul(qi[2 * row, 0], qi[2 * row, 1], dv0l, dv0h)
-            al, ah = _iadd(al, ah, xl, xh)
-            xl, xh = _imul(qi[2 * row + 1, 0], qi[2 * row + 1, 1], dv1l, dv1h)
-            rn[row, 0], rn[row, 1] = _iadd(al, ah, xl, xh)
+            xl, xh = imul_s(qm[2 * row, 0], qm[2 * row, 1], r[n, 0, 0], r[n, 0, 1])
+            zl, zh = imul_s(qm[2 * row + 1, 0], qm[2 * row + 1, 1], r[n, 1, 0], r[n, 1, 1])
+            al, ah = iadd_s(xl, xh, zl, zh)
+            xl, xh = imul_s(qi[2 * row, 0], qi[2 * row, 1], dv0l, dv0h)
+            al, ah = iadd_s(al, ah, xl, xh)
+            xl, xh = imul_s(qi[2 * row + 1, 0], qi[2 * row + 1, 1], dv1l, dv1h)
+            rn[row, 0], rn[row, 1] = iadd_s(al, ah, xl, xh)
         # [y'] = (ŷ' + Q·r') ∩ D
         for row in range(2):
             qa = Q_out[n, row, 0]
             qb = Q_out[n, row, 1]
-            xl, xh = _imul(rn[0, 0], rn[0, 1], qa, qa)
-            zl, zh = _imul(rn[1, 0], rn[1, 1], qb, qb)
-            al, ah = _iadd(xl, xh, zl, zh)
+            xl, xh = imul_s(rn[0, 0], rn[0, 1], qa, qa)
+            zl, zh = imul_s(rn[1, 0], rn[1, 1], qb, qb)
+            al, ah = iadd_s(xl, xh, zl, zh)
             yc = yn0 if row == 0 else yn1
-            al, ah = _iadd(al, ah, yc, yc)
+            al, ah = iadd_s(al, ah, yc, yc)
             dl = d0l if row == 0 else d1l
             dh = d0h if row == 0 else d1h
-            lo = _clip_lo(_nmax(al, dl), big)
-            hi = _clip_hi(_nmin(ah, dh), big)
+            lo = _clip_lo(nmax_s(al, dl), big)
+            hi = _clip_hi(nmin_s(ah, dh), big)
             y_out[n, row, 0] = lo
             y_out[n, row, 1] = hi
             r_out[n, row, 0] = _clip_lo(rn[row, 0], big)
@@ -660,12 +591,12 @@ def _sub_boxes(y, C, sp_, K, rem, hull, out):
             for i in range(2):
                 lo, hi = y[n, i, 0], y[n, i, 1]
                 for k in range(1, K + 1):
-                    ml, mh = _imul(sp_[s, k, 0], sp_[s, k, 1], C[n, k, i, 0], C[n, k, i, 1])
-                    lo, hi = _iadd(lo, hi, ml, mh)
-                ml, mh = _imul(sp_[s, K + 1, 0], sp_[s, K + 1, 1], rem[n, i, 0], rem[n, i, 1])
-                lo, hi = _iadd(lo, hi, ml, mh)
-                out[n, s, i, 0] = _nmax(lo, hull[n, i, 0])
-                out[n, s, i, 1] = _nmin(hi, hull[n, i, 1])
+                    ml, mh = imul_s(sp_[s, k, 0], sp_[s, k, 1], C[n, k, i, 0], C[n, k, i, 1])
+                    lo, hi = iadd_s(lo, hi, ml, mh)
+                ml, mh = imul_s(sp_[s, K + 1, 0], sp_[s, K + 1, 1], rem[n, i, 0], rem[n, i, 1])
+                lo, hi = iadd_s(lo, hi, ml, mh)
+                out[n, s, i, 0] = nmax_s(lo, hull[n, i, 0])
+                out[n, s, i, 1] = nmin_s(hi, hull[n, i, 1])
 
 
 # =============================================================== the integrator

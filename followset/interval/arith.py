@@ -27,6 +27,7 @@ import numpy as np
 import numba
 
 from .rounding import down, down_s, up, up_s, widen_down, widen_up
+from .scalar import imul_s
 
 __all__ = ["Interval", "as_interval", "sqr", "sqrt", "isqrt_pos", "power", "absolute",
            "minimum", "maximum", "sin", "cos", "hull", "intersect", "PI"]
@@ -191,32 +192,13 @@ def as_interval(v, like=None) -> Interval:
 
 
 # ------------------------------------------------------------------ fused kernels
-# The product's bounds and the sum's, element by element in one pass (numpy ufuncs compiled by numba: they
-# broadcast like numpy). Each is the numpy formula it replaces, operation for operation: the same correctly
+# The bounds of a product, sum, difference and square, element by element in one pass (numpy ufuncs compiled by
+# numba: they broadcast like numpy; the product is :func:`.scalar.imul_s`, the validated integrator's too).
+# Each is the numpy formula it replaces, operation for operation: the same correctly
 # rounded IEEE products / sums, then the one-ulp step of :func:`.rounding.down_s` / :func:`.rounding.up_s`
 # (bit for bit np.nextafter), so results are identical to the unfused code, bit for bit
 # (``tests/test_interval_enclosure.py::test_fused_kernels_match_the_numpy_formulas``); they only skip the
 # ~14 temporaries of the numpy version (the interval engine's hot path: 40 % of a tail proof).
-@numba.njit(inline="always")
-def _fmin(a, b):
-    """np.fmin: the smaller, ignoring a NaN operand (NaN only if both are)."""
-    if a != a:
-        return b
-    if b != b:
-        return a
-    return a if a <= b else b
-
-
-@numba.njit(inline="always")
-def _fmax(a, b):
-    """np.fmax: the larger, ignoring a NaN operand (NaN only if both are)."""
-    if a != a:
-        return b
-    if b != b:
-        return a
-    return a if a >= b else b
-
-
 _SIG4 = ["float64(float64, float64, float64, float64)"]
 _SIG2 = ["float64(float64, float64)"]
 _KEEP: list = []
@@ -234,17 +216,12 @@ def _ufunc(signatures):
 
 @_ufunc(_SIG4)
 def _mul_lo(alo, ahi, blo, bhi):
-    # fmin skips NaN: 0 * inf = nan arises only when one factor's bound is 0 and the other's is infinite,
-    # and the exact product set then has its bound among the remaining (non-NaN) products, e.g.
-    # [0, 1] * [1, inf] = [0, inf]; all four NaN only for [0, 0] * [±inf, ±inf]-like operands: {0}
-    m = _fmin(_fmin(alo * blo, alo * bhi), _fmin(ahi * blo, ahi * bhi))
-    return down_s(0.0 if m != m else m)
+    return imul_s(alo, ahi, blo, bhi)[0]
 
 
 @_ufunc(_SIG4)
 def _mul_hi(alo, ahi, blo, bhi):
-    m = _fmax(_fmax(alo * blo, alo * bhi), _fmax(ahi * blo, ahi * bhi))
-    return up_s(0.0 if m != m else m)
+    return imul_s(alo, ahi, blo, bhi)[1]
 
 
 @_ufunc(_SIG2)

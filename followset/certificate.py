@@ -666,8 +666,9 @@ TAIL_REFINE = (2, 2)
 #: the per-cell proofs run cheapest first: a cell is checked at the next level (error splits, y splits, refine)
 #: only while the previous ones did not prove it. Every level's verdict is a proof on its own (A4: the cell's β
 #: range fits; A5: D̄ is an upper bound of sup|D'|), so a cell passes if one level proves it, and its D̄ is the
-#: smallest bound found. The last level is the full one: the cascade proves the same cells as it alone, and
-#: most cells pass at the first level for 1/64 of its work (paper's wide: 4x faster, measured)
+#: smallest bound found. The last level is the full one: the cascade proves every cell it alone proves (but those
+#: TAIL_HOPELESS skips), and most cells pass at the first level for ~1/10 of its time (a sample of 2000 cells of
+#: paper's wide: 78 % pass there; the cascade takes 2.0 s where the full level alone takes 2.85 s, measured)
 TAIL_LEVELS = ((1, 1, ()), (TAIL_SPLITS, TAIL_Y_SPLITS, TAIL_REFINE))
 #: a cell whose first-level ZOH bound exceeds D_max more than this factor is not tried at the later levels: their
 #: finer pieces never brought such a cell under D_max (measured on samples of 3000 cells of paper's wide and

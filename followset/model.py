@@ -91,17 +91,25 @@ def _eq2(x3, x4, x5, u1, u2, hitch):
 
 
 @numba.njit(**_JIT)
-def _feedback(x3, x4, x5, v1, a2, hitch, min_speed):
-    """u = A⁻¹(x)·((v1, a2) − b(x)), eq. (4), for one robot: (u1, u2, singular); u = 0 if |x5| < min_speed."""
-    if abs(x5) < min_speed:
-        return 0.0, 0.0, True
+def _feedback_sin(x3, x4, x5, v1, a2, hitch, min_speed):
+    """u = A⁻¹(x)·((v1, a2) − b(x)), eq. (4), for one robot: (u1, u2, singular, sin(x3 − x4)); u = 0 if
+    |x5| < min_speed. The sine is returned for eq. (2), which needs the same one."""
     d = x3 - x4
     s = math.sin(d)
+    if abs(x5) < min_speed:
+        return 0.0, 0.0, True, s
     c = math.cos(d)
     w1 = v1 - x5**2 * s**2 / hitch                   # v1 − b1
     w2 = a2 + x5**2 * s * c / hitch**2               # a2 − b2
     # A⁻¹ = (ℓ / −x5)·[[s/ℓ, −c], [−x5 c/ℓ, −x5 s]]
-    return (-s * w1 + hitch * c * w2) / x5, c * w1 + hitch * s * w2, False
+    return (-s * w1 + hitch * c * w2) / x5, c * w1 + hitch * s * w2, False, s
+
+
+@numba.njit(**_JIT)
+def _feedback(x3, x4, x5, v1, a2, hitch, min_speed):
+    """u = A⁻¹(x)·((v1, a2) − b(x)), eq. (4), for one robot: (u1, u2, singular); u = 0 if |x5| < min_speed."""
+    u1, u2, sing, _ = _feedback_sin(x3, x4, x5, v1, a2, hitch, min_speed)
+    return u1, u2, sing
 
 
 @numba.njit(**_JIT)
@@ -120,11 +128,12 @@ def _closed_loop(s0, s1, s2, s3, s4, s5, a1, a2, hitch, min_speed, stall_accel):
 
     Singular rows (|x5| < min_speed) get u = (0, stall_accel) (finite, never NaN).
     """
-    u1, u2, sing = _feedback(s2, s3, s4, s5, a2, hitch, min_speed)
+    u1, u2, sing, sd = _feedback_sin(s2, s3, s4, s5, a2, hitch, min_speed)
     if sing:
         u2 = stall_accel
-    d0, d1, d2, d3, d4 = _eq2(s2, s3, s4, u1, u2, hitch)
-    return d0, d1, d2, d3, d4, a1, sing
+    # eq. (2) as _eq2 writes it, with the sin(x3 − x4) the feedback computed (the same float expression, so
+    # the same bits): 4 trigonometric calls per stage instead of 5 in the env's step and the shield's rollouts
+    return s4 * math.cos(s2), s4 * math.sin(s2), u1, (s4 / hitch) * sd, u2, a1, sing
 
 
 @numba.njit("void(float64[:, ::1], float64[:, ::1], float64, float64[:, ::1])", **_JIT)

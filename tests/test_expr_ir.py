@@ -27,7 +27,7 @@ from followset.expr_ir import OPS, constant, translate
 from followset.interval.scalar_codegen import compile_scalar_interval
 from followset.interval.taylor import compile_taylor_tape
 from followset.symbolic import compile_float, compile_interval
-from followset.tape import compile_tape
+from followset.tape import compile_tape, eval_native
 
 #: exp of a large argument overflows to inf in the float backends: not an agreement failure
 pytestmark = pytest.mark.filterwarnings("ignore:overflow encountered:RuntimeWarning")
@@ -214,6 +214,21 @@ def test_float_backends_agree(e1, e2, pts):
         assert np.array_equal(a[ok], b[ok]), (e1, e2, a, b)
     else:   # libm sin/cos/exp and pow may differ in the last bits
         np.testing.assert_allclose(a[ok], b[ok], rtol=1e-9, atol=1e-9)
+
+
+@settings(SETTINGS, max_examples=30)      # each new structure compiles a cfunc (~0.1 s)
+@given(FULL, FULL, st.lists(POINTS, min_size=1, max_size=6))
+@example(sp.sin(X) * sp.exp(-Y) + sp.Abs(X - Y) ** 3, sp.sqrt(X * X + 1) / (Y ** 2 + 2) - sp.cos(X * Y),
+         [(1.0, 2.0), (-1.5, 0.5), (0.0, 0.0)])
+@example(X ** -3 + Y, -X, [(0.0, 1.0), (2.0, -2.0)])              # a division by 0: inf in both
+def test_native_tape_is_the_tape_bit_for_bit(e1, e2, pts):
+    """The shield's kernels evaluate fields through native_tape: the tape's instructions as straight-line
+    machine code, which must give eval_tape's bits (same operations, same order), NaN and inf included."""
+    pts = np.array(pts, dtype=float)
+    tape = compile_tape([e1, e2], [X, Y])
+    a, b = tape(pts), eval_native(tape, pts)
+    assert np.array_equal(a, b, equal_nan=True), (e1, e2, a, b)
+    assert np.array_equal(np.signbit(a), np.signbit(b))               # -0.0 is not 0.0
 
 
 @SETTINGS

@@ -10,6 +10,7 @@ import pytest
 from followset import model
 from followset.fields import VanDerPol
 from followset.mapspec import load_map
+from followset.tape import Tape, _eval_points_native, eval_native, native_address, native_tape
 from trailer_env import kernels, shield_kernels as sk
 from trailer_env.config import ActionLimits, LidarConfig, SimConfig
 from trailer_env.env import TankTrailerEnv
@@ -107,6 +108,72 @@ def test_lidar_geometry_and_field_tape():
     ft = sk.field_tape(tape)
     assert ft.code is tape.code and ft.consts is tape.consts and ft.outs is tape.outs
     assert ft.n_regs == tape.n_regs and isinstance(ft.n_regs, int)
+    assert ft.fn_address == native_tape(tape).address        # one compiled function per tape structure
+    other = VanDerPol(mu=2.0, center=(1.0, -3.0)).tape(("psi", "jacobian", "hessian"))
+    if np.array_equal(other.code, tape.code):                # parameters are constants: the same function
+        assert native_address(other) == ft.fn_address
+    y = np.random.default_rng(0).uniform(-20, 20, (500, 2))
+    assert np.array_equal(eval_native(tape, y), tape(y))     # bit for bit eval_tape's
+
+
+def test_native_tape_refuses_malformed_tapes_and_short_buffers():
+    tape = VanDerPol().tape(("psi",))
+    bad_reg = Tape(np.array([[3, 2, 0, 7]]), np.zeros(0), np.array([2]), 3)       # reads register 7: never written
+    bad_const = Tape(np.array([[0, 2, 1, 0]]), np.zeros(1), np.array([2]), 3)     # constant 1 of 1
+    bad_op = Tape(np.array([[42, 2, 0, 1]]), np.zeros(0), np.array([2]), 3)
+    bad_out = Tape(np.array([[1, 2, 0, 1]]), np.zeros(0), np.array([5]), 3)       # output register 5 unwritten
+    for t, match in ((bad_reg, "unwritten register"), (bad_const, "constant beyond"), (bad_op, "unknown opcode"),
+                     (bad_out, "output 0 reads register 5")):
+        with pytest.raises(ValueError, match=match):
+            native_tape(t)
+    with pytest.raises(ValueError, match="constant beyond"):
+        native_tape(Tape(tape.code, tape.consts[:-1], tape.outs, tape.n_regs))    # fewer constants than it reads
+    # the compiled function checks the buffer sizes it is given (0: nothing read or written)
+    fn, y, out = native_address(tape), np.zeros((1, 2)), np.full((1, len(tape.outs)), 7.0)
+    assert len(tape.consts) > 0
+    assert not _eval_points_native(fn, tape.consts[:-1].copy(), y, out) and np.all(out == 7.0)
+    assert not _eval_points_native(fn, tape.consts, y, np.full((1, len(tape.outs) - 1), 7.0))
+    assert _eval_points_native(fn, tape.consts, y, out) and np.array_equal(out, tape(y))
+
+
+def test_a_field_tape_pickles_as_its_tape_and_takes_the_address_of_its_process():
+    """FieldTape carries a machine address, valid only in its process: a pickle holds the tape, and loading it
+    looks the compiled function up (or compiles it) where it is loaded."""
+    import pickle
+    import subprocess
+    import sys
+    tape = VanDerPol().tape(("psi", "jacobian", "hessian"))
+    ft = sk.field_tape(tape, speed=1.0)
+    blob = pickle.dumps(ft)
+    assert str(ft.fn_address).encode() not in blob
+    again = pickle.loads(blob)
+    assert again.fn_address == ft.fn_address and again.speed == 1.0 and np.array_equal(again.consts, ft.consts)
+    code = ("import pickle, sys, numpy as np; from followset.tape import eval_native, Tape; "
+            "ft = pickle.loads(sys.stdin.buffer.read()); t = Tape(ft.code, ft.consts, ft.outs, ft.n_regs); "
+            "print(ft.fn_address == __import__('followset.tape', fromlist=['x']).native_address(t), "
+            "np.array_equal(eval_native(t, np.array([[1.0, 2.0]])), t(np.array([[1.0, 2.0]]))))")
+    res = subprocess.run([sys.executable, "-c", code], input=blob, capture_output=True, timeout=300)
+    assert res.returncode == 0, res.stderr.decode()[-2000:]
+    assert res.stdout.split() == [b"True", b"True"]
+
+
+def test_bound_check_is_shield_check_on_the_members_tables():
+    from trailer_env.shield import FollowSetShield
+    env = FollowSetShield(TankTrailerEnv(map="paper"))
+    env.reset(seed=2)
+    m = env.members[0]
+    p, sp_, tape, vok, geom = m.check.bound
+    assert p is env.unwrapped.step_params and sp_ is m.params and tape is m.tape and vok is m.viable_ok
+    rng = np.random.default_rng(5)
+    s0 = env.unwrapped.full_state
+    for _ in range(30):
+        s = s0 + np.concatenate([rng.normal(0, 0.5, 2), rng.normal(0, 0.1, 3), rng.normal(0, 0.2, 1)])
+        act = rng.uniform(-1.2, 1.2, 2)
+        o1, o2 = np.empty(sk.OUT_SIZE), np.empty(sk.OUT_SIZE)
+        r1 = m.check(s, act, np.zeros(2), True, o1)
+        r2 = sk.shield_check(s, act, np.zeros(2), True, p, sp_, tape, vok, geom, o2)
+        assert tuple(r1) == tuple(r2) and np.array_equal(o1, o2, equal_nan=True)
+
 
 
 def test_env_accessors_for_the_shield():

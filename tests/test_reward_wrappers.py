@@ -58,6 +58,23 @@ def test_inside_lookup_is_the_shields_test(paper_cert):
         inside_lookup("paper.cert")
 
 
+def test_the_merged_lookup_is_the_union_of_the_rasters_pixel_rule():
+    """InsideLookup merges rasters on one grid into one mask and looks points up in Python: the answer must be
+    shield_kernels.depth_at's on every raster, on pixel edges, outside the grids and for non-finite points."""
+    rng = np.random.default_rng(3)
+    same = [(np.where(rng.random((40, 30)) < 0.4, 0, -1).astype(np.int16), -10.0, -5.0, 0.5, 0.25) for _ in range(3)]
+    other = (np.where(rng.random((16, 16)) < 0.5, 2, -1).astype(np.int16), -3.0, -3.0, 0.375, 0.375)
+    rasters = same + [other]
+    lookup = rw.InsideLookup(rasters)
+    assert len(lookup._masks) == 2
+    pts = [*rng.uniform(-12, 12, size=(3000, 2))]
+    pts += [(-10.0 + 0.5 * i, -5.0 + 0.25 * j) for i in range(-1, 42) for j in range(-1, 32)]    # pixel corners
+    pts += [(np.nan, 0.0), (0.0, np.nan), (np.inf, 0.0), (-np.inf, 1.0), (1e300, 1e300), (9.999999999, 2.5)]
+    for y in pts:
+        want = any(rw.sk.depth_at(float(y[0]), float(y[1]), *r) >= 0 for r in rasters)
+        assert lookup(y) == want, y
+
+
 def test_adds_only_the_penalty_and_never_changes_the_action(paper_cert):
     penalty = 0.3
     spy = ActionSpy(gym.make("TankTrailer-v0", map="paper"))

@@ -387,3 +387,20 @@ def test_a_shielded_env_can_be_deepcopied_and_pickled(shielded):
         out = [twin.step(a) for a in actions]
         assert np.array_equal(np.array([o[0] for o in out]), np.array([r[0] for r in ref]))
         assert [o[4]["shield"]["intervened"] for o in out] == [r[4]["shield"]["intervened"] for r in ref]
+
+
+def test_where_the_base_field_vanishes_the_rollout_reports_it_instead_of_raising(shielded):
+    """paper's backup is Ψ_v = v·Ψ/|Ψ| of a Van der Pol field whose base Ψ is exactly 0 at y = (0, 0): there the
+    kernels divide by zero. IEEE division (error_model="numpy") makes it a status, not a ZeroDivisionError out of
+    the env's step; the chain rule itself gives NaN there."""
+    f = np.zeros(14)
+    sk.constant_speed_row(f, 1.0)
+    assert not np.isfinite(f).any()
+    field = shielded.field
+    assert np.array_equal(field.base(np.array([0.0, 0.0])), [0.0, 0.0])          # the premise
+    hitch = shielded.unwrapped.hitch
+    s = np.array([hitch, 0.0, 0.0, 0.0, 1.0, 0.0])                               # trailer centre y = (0, 0)
+    status, k = shielded.verify_backup(s)
+    assert status == "singular" and k == 0
+    with pytest.raises(ValueError, match=r"not a safe start for the shield.*singular"):
+        shielded.reset(seed=0, options={"state": s[:5]})                        # a clear refusal

@@ -253,6 +253,12 @@ def check_action(action, shape: tuple[int, ...]) -> np.ndarray:
         raise ValueError(f"action must be numbers of shape {shape}, got {action!r}") from None
     if a.shape != shape:
         raise ValueError(f"action must have shape {shape}, got {a.shape}: {action!r}")
+    if shape == (2,):
+        # one robot, on every shielded step: two scalar tests instead of numpy's isfinite/all/clip (~12 µs)
+        a0, a1 = float(a[0]), float(a[1])
+        if not (math.isfinite(a0) and math.isfinite(a1)):
+            raise ValueError(f"action must be finite, got {a.tolist()!r}; the state was not changed")
+        return np.array((min(max(a0, -1.0), 1.0), min(max(a1, -1.0), 1.0)))
     if not np.all(np.isfinite(a)):
         raise ValueError(f"action must be finite, got {a.tolist()!r}; the state was not changed")
     return np.clip(a, -1.0, 1.0)

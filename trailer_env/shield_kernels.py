@@ -3,7 +3,7 @@
 No gymnasium, no pymunk. Everything is composed from kernels written once
 elsewhere: the closed loop :func:`followset.model.advance_row` (the env's own
 RK4), eq. (5) :func:`followset.model.flat_coordinates_row`, the field Ψ, JΨ, HΨ as a
-:class:`followset.tape.Tape` (:func:`followset.tape.eval_tape`), the tracking
+:class:`followset.tape.Tape` compiled by :func:`followset.tape.native_tape`, the tracking
 controller :func:`followset.controller.beta_row`, the flat-mode envelope
 :func:`trailer_env.kernels.envelope_row`, the continuous-time motion bound
 :func:`trailer_env.motion.substep_motion_row` and the geometry
@@ -51,18 +51,20 @@ import numpy as np
 from followset import model
 from followset.controller import beta_row
 from followset.raster import chebyshev_depth   # re-exported: the depth of :func:`followset.raster.depth_raster`
-from followset.tape import Tape, eval_tape
+from followset.tape import Tape, call_native, native_address
 
 from . import geometry, kernels
 from .motion import substep_motion_row
 
 __all__ = ["STATUS", "PHASES", "SHIELD_PARAMS", "shield_params", "FieldTape", "field_tape", "violation_code",
            "clearance_row", "substep_margins", "constant_speed_row", "enveloped_backup", "end_ok", "backup_rollout",
-           "shield_check",
+           "shield_check", "BoundCheck",
            "rollout_states", "depth_at", "chebyshev_depth", "RK_EPS", "RK_EPS_ANGLE", "RK_DT_MAX",
            "MAX_MOTION_MARGIN", "END_SLACK", "OUT_SIZE"]
 
-_JIT = dict(cache=True, nogil=True)
+# IEEE division (numba's error_model="numpy"): where the base field vanishes, Ψ_v = v·Ψ/|Ψ| is inf/NaN and the
+# rollout reports it (status singular / non_finite) instead of raising ZeroDivisionError out of env.step
+_JIT = dict(cache=True, nogil=True, error_model="numpy")
 
 #: status codes of a check, by what they show
 STATUS = ("verified", "collision", "workspace", "hitch", "singular", "no_convergence", "non_finite", "motion_bound")
@@ -131,7 +133,8 @@ def shield_params(**fields) -> np.ndarray:
 
 
 class FieldTape(NamedTuple):
-    """A field's Ψ, JΨ, HΨ tape as :func:`followset.tape.eval_tape` reads it (:func:`field_tape`).
+    """A field's Ψ, JΨ, HΨ tape and its compiled form :func:`followset.tape.native_tape` (build it with
+    :func:`field_tape`; the kernels call it by ``fn_address``, bit for bit :func:`followset.tape.eval_tape`).
 
     ``speed`` > 0: the tape is the base field Ψ's and the kernels evaluate the constant-speed field
     Ψ_v = v·Ψ/|Ψ| from it by the chain rule (:func:`constant_speed_row`); 0: the tape's field as is."""
@@ -141,6 +144,12 @@ class FieldTape(NamedTuple):
     outs: np.ndarray     #: (14,) int64 registers of Ψ (2), JΨ (4), HΨ (8)
     n_regs: int          #: registers the tape needs (regs[0], regs[1] = y)
     speed: float = 0.0   #: [m/s] v of Ψ_v = v·Ψ/|Ψ| applied on top of the tape, or 0
+    fn_address: int = 0  #: :func:`followset.tape.native_address` of the tape: what the kernels call (0: none,
+    #: every β is then singular); a number only :func:`field_tape` may set, valid in its process only
+
+    def __reduce__(self):
+        # the address is this process's: a copy or an unpickled tape takes its own (compiled there if needed)
+        return _field_tape_of, (self.code, self.consts, self.outs, self.n_regs, self.speed)
 
 
 def field_tape(tape: Tape, speed: float = 0.0) -> FieldTape:
@@ -151,7 +160,12 @@ def field_tape(tape: Tape, speed: float = 0.0) -> FieldTape:
     speed = float(speed)
     if not (math.isfinite(speed) and speed >= 0.0):
         raise ValueError(f"field_tape: parameter 'speed' must be a finite number >= 0 [m/s], got {speed!r}")
-    return FieldTape(tape.code, tape.consts, tape.outs, int(tape.n_regs), speed)
+    return FieldTape(tape.code, np.ascontiguousarray(tape.consts, dtype=np.float64), tape.outs, int(tape.n_regs),
+                     speed, native_address(tape))
+
+
+def _field_tape_of(code, consts, outs, n_regs, speed) -> FieldTape:
+    return field_tape(Tape(code, consts, outs, n_regs), speed)
 
 
 @numba.njit(**_JIT, _nrt=False)
@@ -201,13 +215,11 @@ def depth_at(y0, y1, depth, x0, yy0, gx, gy):
     """depth[i, j] at the raster pixel holding (y0, y1) (pixels of clearance inside the set); −1 off the raster."""
     u = (y0 - x0) / gx
     v = (y1 - yy0) / gy
-    if not (u >= 0.0 and v >= 0.0):
+    # compared as floats before the conversion: int() of inf or of a huge u is undefined in compiled code
+    # (it gave a negative index, read outside the raster, for y0 = inf); NaN fails the test too
+    if not (0.0 <= u < depth.shape[0] and 0.0 <= v < depth.shape[1]):
         return -1
-    i = int(math.floor(u))
-    j = int(math.floor(v))
-    if i >= depth.shape[0] or j >= depth.shape[1]:
-        return -1
-    return depth[i, j]
+    return depth[int(u), int(v)]                        # int = floor for u, v >= 0
 
 
 @numba.njit(**_JIT, _nrt=False)
@@ -338,13 +350,13 @@ def enveloped_backup(z3, z4, z6, b1, b2, p):
 
 
 @numba.njit(**_JIT, _nrt=False)
-def _beta(q, p, sp, tape, regs, f, z, b):
-    """b (6,) = β(φ(q)) and the tracking errors for state q; returns True if β is singular or not finite."""
+def _beta(q, p, sp, tape, f, z, b):
+    """b (6,) = β(φ(q)) and the tracking errors for state q; returns True if β is singular or not finite
+    (or if ``f`` is too short for the tape's outputs)."""
     z[0], z[1], z[2], z[3], z[4], z[5] = model.flat_coordinates_row(q[0], q[1], q[2], q[3], q[4], q[5],
                                                                     p.hitch)         # eq. (5)
-    regs[0] = z[0]
-    regs[1] = z[1]
-    eval_tape(tape.code, tape.consts, regs, tape.outs, f)        # Ψ, JΨ, HΨ at y
+    if tape.fn_address == 0 or call_native(tape.fn_address, z[0], z[1], tape.consts, f) == 0:
+        return True                                              # Ψ, JΨ, HΨ at y (native_tape)
     if tape.speed > 0.0:
         constant_speed_row(f, tape.speed)                        # Ψ_v = v·Ψ/|Ψ|
     sing = beta_row(z, f, sp.k1, sp.k0, sp.min_z3, b)
@@ -355,7 +367,6 @@ def _beta(q, p, sp, tape, regs, f, z, b):
 def _backup(q, p, sp, tape, vok, geom, clr):
     """:func:`backup_rollout` on the records p (:data:`~trailer_env.kernels.STEP_PARAMS`), sp (:data:`SHIELD_PARAMS`);
     ``clr``: :func:`clearance_row` of q."""
-    regs = np.zeros(tape.n_regs)
     f = np.empty(tape.outs.shape[0])
     z = np.empty(6)
     b = np.empty(6)
@@ -363,7 +374,7 @@ def _backup(q, p, sp, tape, vok, geom, clr):
     Pn = np.empty((10, 2))
     max_steps, min_steps = sp.max_steps, sp.min_steps
     for k in range(max_steps + 1):
-        if _beta(q, p, sp, tape, regs, f, z, b):
+        if _beta(q, p, sp, tape, f, z, b):
             return SINGULAR, k
         if k >= min_steps and end_ok(z[0], z[1], b[2], b[3], b[4], b[5], vok, sp):
             return OK, k
@@ -411,11 +422,10 @@ def shield_check(s, act, a_in, flat_mode, params, sparams, tape, vok, geom, out)
     """
     p = params[0]
     sp = sparams[0]
-    regs = np.zeros(tape.n_regs)
     f = np.empty(tape.outs.shape[0])
     z = np.empty(6)
     b = np.empty(6)
-    _beta(s, p, sp, tape, regs, f, z, b)                        # z = φ(s) (eq. (5)), b = β(z)
+    _beta(s, p, sp, tape, f, z, b)                        # z = φ(s) (eq. (5)), b = β(z)
     if flat_mode:
         c0 = min(max(act[0], -1.0), 1.0)
         c1 = min(max(act[1], -1.0), 1.0)
@@ -443,20 +453,42 @@ def shield_check(s, act, a_in, flat_mode, params, sparams, tape, vok, geom, out)
     return status, 1, steps
 
 
+class BoundCheck:
+    """:func:`shield_check` with one member's tables bound: ``check(s, act, a_in, flat_mode, out)`` is
+    ``shield_check(s, act, a_in, flat_mode, params, sparams, tape, vok, geom, out)`` (numba's dispatcher checks
+    the argument types; ~5 µs a call once the tape holds no function object, see :class:`FieldTape`)."""
+
+    __slots__ = ("_bound",)
+
+    def __init__(self, params, sparams, tape, vok, geom):
+        self._bound = (params, sparams, tape, vok, geom)
+
+    @property
+    def bound(self) -> tuple:
+        """The bound tables (params, sparams, tape, vok, geom): shield_check's arguments after ``flat_mode``."""
+        return self._bound
+
+    def __call__(self, s, act, a_in, flat_mode, out):
+        p, sp, tape, vok, geom = self._bound
+        return shield_check(s, act, a_in, flat_mode, p, sp, tape, vok, geom, out)
+
+    def __reduce__(self):
+        return BoundCheck, self._bound
+
+
 @numba.njit(**_JIT)
 def rollout_states(s, params, sparams, n_steps, tape, out):
     """out (n_steps + 1, 6): the backup's states every control period from s, its input enveloped as in the
     rollouts (:func:`enveloped_backup`); no checks (for plots and tests)."""
     p = params[0]
     sp = sparams[0]
-    regs = np.zeros(tape.n_regs)
     f = np.empty(tape.outs.shape[0])
     z = np.empty(6)
     b = np.empty(6)
     q = s.copy()
     out[0] = q
     for k in range(n_steps):
-        _beta(q, p, sp, tape, regs, f, z, b)
+        _beta(q, p, sp, tape, f, z, b)
         a1, a2, _, _ = enveloped_backup(z[2], z[3], z[5], b[0], b[1], p)
         model.advance_row(q, a1, a2, p.hitch, p.dt, p.substeps, p.sim_min_speed, p.stall_accel, True)
         out[k + 1] = q

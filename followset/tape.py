@@ -211,9 +211,10 @@ def call_native(typingctx, address, y1, y2, consts, out):
     """In a kernel: ok = call_native(address, y1, y2, consts, out) calls the :func:`native_tape` function at
     ``address`` (:func:`native_address`) on the float64 C arrays ``consts`` (the tape's constants) and
     ``out`` (its outputs), passing their lengths, which the function checks (0: too short, nothing done)."""
-    arr = nbtypes.Array(nbtypes.float64, 1, "C")
-    if not (address == nbtypes.int64 and consts == arr and out == arr):
-        return None
+    def c_float_vector(t):
+        return isinstance(t, nbtypes.Array) and t.dtype == nbtypes.float64 and t.ndim == 1 and t.layout == "C"
+    if not (address == nbtypes.int64 and c_float_vector(consts) and c_float_vector(out)):
+        return None                                      # numba then reports no matching signature
     sig = nbtypes.int64(address, nbtypes.float64, nbtypes.float64, consts, out)
 
     def codegen(context, builder, signature, args):

@@ -23,7 +23,8 @@ def test_fast_down_up_equal_nextafter_bit_for_bit():
                         rng.normal(size=100) * 1e-310])
     with np.errstate(over="ignore"):
         for f, d in ((down, -np.inf), (up, np.inf)):
-            for arr in (x, x[:3000].reshape(30, 100), x[::3], x[:10], np.float64(1.5), 2.0):
+            for arr in (x, x[:3000].reshape(30, 100), x[::3], x[:3000].reshape(30, 100).T,   # strided: copied
+                        np.stack([x, -x], -1)[:, 1], x[:10], np.float64(1.5), 2.0):
                 a, b = f(arr), np.nextafter(arr, d)
                 assert np.shape(a) == np.shape(b) and np.asarray(a).dtype == np.asarray(b).dtype
                 assert np.array_equal(np.asarray(a).view(np.int64), np.asarray(b).view(np.int64))

@@ -55,8 +55,11 @@ def widen_up(x, ulps: int = LIBM_ULPS):
 # ``np.nextafter`` calls libm once per element (~10 ns); on binary64 the next float
 # is the neighbouring bit pattern, so the same results (bit for bit, including
 # ±0, subnormals, ±inf and NaN) come from an integer ±1 on the bits, ~20x faster.
-# :func:`down`/:func:`up` use it for contiguous float64 arrays of some size (the
-# interval engine's hot path); everything else still goes through np.nextafter.
+# :func:`down`/:func:`up` use it for float64 arrays of some size (the interval
+# engine's hot path; a strided view, e.g. a column of a stacked array, is copied
+# to contiguous memory first: ~1 ns an element against nextafter's ~10, and the
+# tail proof's cell checks pass 73 M strided elements per 6000 cells); everything
+# else still goes through np.nextafter.
 # ``tests/test_viability_speed_equivalence.py`` checks the equality with np.nextafter.
 import numba as _numba  # noqa: E402
 from llvmlite import ir as _ir  # noqa: E402
@@ -68,8 +71,7 @@ _TINY = 5e-324            # smallest positive subnormal
 
 
 def _fast(x) -> bool:
-    return (type(x) is np.ndarray and x.dtype == np.float64 and x.size >= _FAST_MIN_SIZE
-            and x.flags.c_contiguous)
+    return type(x) is np.ndarray and x.dtype == np.float64 and x.size >= _FAST_MIN_SIZE
 
 
 @_intrinsic
@@ -127,6 +129,8 @@ def _step_kernel(x, out, direction):
 
 
 def _step_array(x: np.ndarray, direction: int) -> np.ndarray:
-    out = np.empty_like(x)
+    if not x.flags.c_contiguous:
+        x = np.ascontiguousarray(x)
+    out = np.empty(x.shape)                          # C order: reshape(-1) below is a view, never a copy
     _step_kernel(x.reshape(-1), out.reshape(-1), direction)
     return out

@@ -11,7 +11,7 @@ times per step) without compiling anything per field.
 
 :func:`native_tape` compiles a tape's instructions to straight-line machine code (a numba ``cfunc``, one
 per tape *structure*: the constants stay run-time data), the same IEEE operations in the same order as
-:func:`eval_tape`, so the same bits, 10-20x faster (the interpreter pays a branch chain per instruction).
+:func:`eval_tape`, so the same bits, 8-16x faster (the interpreter pays a branch chain per instruction).
 Kernels call it by its address (:func:`native_address`, an int64 through :func:`call_native`), so the
 kernel itself is compiled once for all fields and cached, and a call into the kernel unboxes an integer,
 not a function object (numba's first-class function values cost ~10 µs to unbox on every call).

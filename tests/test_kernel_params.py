@@ -173,6 +173,12 @@ def test_bound_check_is_shield_check_on_the_members_tables():
         r1 = m.check(s, act, np.zeros(2), True, o1)
         r2 = sk.shield_check(s, act, np.zeros(2), True, p, sp_, tape, vok, geom, o2)
         assert tuple(r1) == tuple(r2) and np.array_equal(o1, o2, equal_nan=True)
+    bare = sk.FieldTape(tape.code, tape.consts, tape.outs, tape.n_regs, tape.speed)    # no compiled function
+    assert sk.STATUS[sk.backup_rollout(s0.copy(), p, sp_, bare, vok, geom)[0]] == "singular"
+    out = np.zeros(sk.OUT_SIZE)
+    assert sk.STATUS[sk.shield_check(s0, np.zeros(2), np.zeros(2), True, p, sp_, bare, vok, geom, out)[0]] \
+        == "singular"
+    assert np.isnan(out[2:]).all()                            # the backup input is NaN, never a stale value
 
 
 

@@ -356,7 +356,10 @@ def _beta(q, p, sp, tape, f, z, b):
     z[0], z[1], z[2], z[3], z[4], z[5] = model.flat_coordinates_row(q[0], q[1], q[2], q[3], q[4], q[5],
                                                                     p.hitch)         # eq. (5)
     if tape.fn_address == 0 or call_native(tape.fn_address, z[0], z[1], tape.consts, f) == 0:
-        return True                                              # Ψ, JΨ, HΨ at y (native_tape)
+        for j in range(6):                                       # no field values (a FieldTape not made by
+            b[j] = math.nan                                      # field_tape): nothing downstream may use b
+        return True
+    # Ψ, JΨ, HΨ at y: native_tape's straight-line code, called by address
     if tape.speed > 0.0:
         constant_speed_row(f, tape.speed)                        # Ψ_v = v·Ψ/|Ψ|
     sing = beta_row(z, f, sp.k1, sp.k0, sp.min_z3, b)

@@ -221,8 +221,8 @@ def call_native(typingctx, address, y1, y2, consts, out):
         addr, a, b, c_val, o_val = args
         c_arr = context.make_array(signature.args[3])(context, builder, c_val)
         o_arr = context.make_array(signature.args[4])(context, builder, o_val)
-        i64, f64 = ir.IntType(64), ir.DoubleType()
-        fnty = ir.FunctionType(i64, [f64, f64, f64.as_pointer(), i64, f64.as_pointer(), i64])  # NATIVE_SIGNATURE
+        fnty = ir.FunctionType(context.get_value_type(NATIVE_SIGNATURE.return_type),
+                               [context.get_value_type(t) for t in NATIVE_SIGNATURE.args])
         fn = builder.inttoptr(addr, fnty.as_pointer())
         return builder.call(fn, [a, b, c_arr.data, builder.extract_value(c_arr.shape, 0), o_arr.data,
                                  builder.extract_value(o_arr.shape, 0)])

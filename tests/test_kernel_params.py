@@ -157,29 +157,24 @@ def test_a_field_tape_pickles_as_its_tape_and_takes_the_address_of_its_process()
     assert res.stdout.split() == [b"True", b"True"]
 
 
-def test_bound_check_is_shield_check_on_the_members_tables():
+def test_a_field_tape_without_its_compiled_function_gives_nan_and_singular():
+    """A FieldTape not made by field_tape has fn_address 0: the kernels must report singular and leave NaN,
+    never stale values, in the backup input they return."""
     from trailer_env.shield import FollowSetShield
     env = FollowSetShield(TankTrailerEnv(map="paper"))
     env.reset(seed=2)
     m = env.members[0]
-    p, sp_, tape, vok, geom = m.check.bound
-    assert p is env.unwrapped.step_params and sp_ is m.params and tape is m.tape and vok is m.viable_ok
-    rng = np.random.default_rng(5)
+    p, sp_, tape, vok = env.unwrapped.step_params, m.params, m.tape, m.viable_ok
+    geom = kernels.robot_geometry(MapGeometry(load_map("paper")), collision_margin=sk.MAX_MOTION_MARGIN,
+                                  workspace_margin=0.0)                  # the shield's broad phase
     s0 = env.unwrapped.full_state
-    for _ in range(30):
-        s = s0 + np.concatenate([rng.normal(0, 0.5, 2), rng.normal(0, 0.1, 3), rng.normal(0, 0.2, 1)])
-        act = rng.uniform(-1.2, 1.2, 2)
-        o1, o2 = np.empty(sk.OUT_SIZE), np.empty(sk.OUT_SIZE)
-        r1 = m.check(s, act, np.zeros(2), True, o1)
-        r2 = sk.shield_check(s, act, np.zeros(2), True, p, sp_, tape, vok, geom, o2)
-        assert tuple(r1) == tuple(r2) and np.array_equal(o1, o2, equal_nan=True)
+    assert sk.STATUS[sk.backup_rollout(s0.copy(), p, sp_, tape, vok, geom)[0]] == "verified"   # the premise
     bare = sk.FieldTape(tape.code, tape.consts, tape.outs, tape.n_regs, tape.speed)    # no compiled function
     assert sk.STATUS[sk.backup_rollout(s0.copy(), p, sp_, bare, vok, geom)[0]] == "singular"
     out = np.zeros(sk.OUT_SIZE)
     assert sk.STATUS[sk.shield_check(s0, np.zeros(2), np.zeros(2), True, p, sp_, bare, vok, geom, out)[0]] \
         == "singular"
     assert np.isnan(out[2:]).all()                            # the backup input is NaN, never a stale value
-
 
 
 def test_env_accessors_for_the_shield():

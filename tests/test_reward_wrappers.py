@@ -59,14 +59,14 @@ def test_inside_lookup_is_the_shields_test(paper_cert):
 
 
 def test_the_merged_lookup_is_the_union_of_the_rasters_pixel_rule():
-    """InsideLookup merges rasters on one grid into one mask and looks points up in Python: the answer must be
+    """InsideLookup merges rasters on one grid into one coverage raster: the answer must be the union of
     shield_kernels.depth_at's on every raster, on pixel edges, outside the grids and for non-finite points."""
     rng = np.random.default_rng(3)
     same = [(np.where(rng.random((40, 30)) < 0.4, 0, -1).astype(np.int16), -10.0, -5.0, 0.5, 0.25) for _ in range(3)]
     other = (np.where(rng.random((16, 16)) < 0.5, 2, -1).astype(np.int16), -3.0, -3.0, 0.375, 0.375)
     rasters = same + [other]
     lookup = rw.InsideLookup(rasters)
-    assert len(lookup._masks) == 2
+    assert len(lookup._covered) == 2
     pts = [*rng.uniform(-12, 12, size=(3000, 2))]
     pts += [(-10.0 + 0.5 * i, -5.0 + 0.25 * j) for i in range(-1, 42) for j in range(-1, 32)]    # pixel corners
     pts += [(np.nan, 0.0), (0.0, np.nan), (np.inf, 0.0), (-np.inf, 1.0), (1e300, 1e300), (9.999999999, 2.5)]

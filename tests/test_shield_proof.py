@@ -285,12 +285,13 @@ class _AlwaysOverridden:
     the verified plan is the certificate's claim). Made by making the kernel's verdict a failure."""
 
     def __init__(self, shield, monkeypatch):
-        real = sk.BoundCheck.__call__                # every member's decision goes through it
+        real = sk.shield_check
 
-        def refuse(self, *args):
-            real(self, *args)                        # fills out: agent input, the enveloped backup at s
+        def refuse(*args):
+            real(*args)                              # fills out: agent input, the enveloped backup at s
             return sk.NO_CONVERGENCE, 0, 0
-        monkeypatch.setattr(sk.BoundCheck, "__call__", refuse)
+        import trailer_env.shield as sh
+        monkeypatch.setattr(sh.sk, "shield_check", refuse)
         self.shield = shield
 
 

@@ -62,12 +62,13 @@ class InsideLookup:
         if not self.rasters:
             raise ValueError("InsideLookup: parameter 'rasters' must hold at least one raster, got none")
         # the point test, once per step of a shielded env: rasters on one grid (a family's members share the map's
-        # box and precision) merged into one coverage mask, looked up in plain Python (no numba dispatch per raster)
+        # box and precision) merged into one coverage raster (0 covered, -1 not), one kernel call per grid
         grids: dict = {}
         for d, x0, y0, gx, gy in self.rasters:
             key = (x0, y0, gx, gy, d.shape)
             grids[key] = grids[key] | (d >= 0) if key in grids else d >= 0
-        self._masks = [(m, x0, y0, gx, gy, m.shape[0], m.shape[1]) for (x0, y0, gx, gy, _), m in grids.items()]
+        self._covered = [(np.where(m, 0, -1).astype(np.int16), x0, y0, gx, gy)
+                         for (x0, y0, gx, gy, _), m in grids.items()]
 
     def depth_at(self, y) -> int:
         """Pixels of clearance of y (2,) inside the paving (the largest over the union); −1 outside it."""
@@ -77,12 +78,7 @@ class InsideLookup:
     def __call__(self, y) -> bool:
         """True when y (2,) [m] lies in a raster pixel covered by the INSIDE paving (of some certificate)."""
         y1, y2 = float(y[0]), float(y[1])
-        for mask, x0, y0, gx, gy, nx, ny in self._masks:
-            u = (y1 - x0) / gx                              # the pixel rule of shield_kernels.depth_at
-            v = (y2 - y0) / gy
-            if 0.0 <= u < nx and 0.0 <= v < ny and mask[int(u), int(v)]:     # False for NaN; int = floor here
-                return True
-        return False
+        return any(sk.depth_at(y1, y2, *r) >= 0 for r in self._covered)
 
 
 def inside_lookup(cert: Certificate, *more: Certificate) -> InsideLookup:

@@ -237,7 +237,6 @@ class BackupMemberState:
     params: Any                 #: :func:`trailer_env.shield_kernels.shield_params` of this member
     verified: bool              #: no assumption off and the tail proved for this member
     assumptions_off: tuple      #: messages of the assumptions this member's certificate breaks
-    check: Any = None           #: :class:`trailer_env.shield_kernels.BoundCheck` of this member (the decision)
 
 
 class FollowSetShield(gym.Wrapper):
@@ -371,10 +370,8 @@ class FollowSetShield(gym.Wrapper):
             r_tank=math.hypot(robot.tank[0] / 2, robot.tank[1] / 2), rk_eps=sk.RK_EPS,
             rk_eps_angle=sk.RK_EPS_ANGLE, P11=es.P11, P12=es.P12, P22=es.P22, c=es.c, v_x0=v_x0, v_y0=v_y0,
             v_gx=v_gx, v_gy=v_gy, max_steps=self._max_steps, min_steps=self._min_steps)
-        tape = self._field_tape(pt.field)
-        return BackupMemberState(name, cert, pt, tape, vok, (v_x0, v_y0, v_gx, v_gy), sp,
-                                 not off and pt.tail_proved, tuple(off),
-                                 sk.BoundCheck(self._params, sp, tape, vok, self._geom))
+        return BackupMemberState(name, cert, pt, self._field_tape(pt.field), vok, (v_x0, v_y0, v_gx, v_gy),
+                                 sp, not off and pt.tail_proved, tuple(off))
 
     @property
     def member(self) -> BackupMemberState:
@@ -540,7 +537,9 @@ class FollowSetShield(gym.Wrapper):
             a_in = dynamics.flat_input(s[None], act[None], b.action_mode, b.limits, b.hitch,
                                        z=b.flat_state[None])[0]
         out = self._out
-        st, phase, k = self.members[self._cur].check(s, act, a_in, flat_mode, out)
+        m = self.member
+        st, phase, k = sk.shield_check(s, act, a_in, flat_mode, self._params, m.params, m.tape, m.viable_ok,
+                                       self._geom, out)
         if st != sk.OK and phase == 1 and len(self.members) > 1:
             # hand-over: accept the action if the plan of another certified member verifies from the state it
             # leads to (an unsafe agent step itself, phase 0, fails for every member: not retried); otherwise
@@ -550,7 +549,8 @@ class FollowSetShield(gym.Wrapper):
                 mi = self.members[i]
                 if sk.depth_at(y1, y2, mi.viable_ok, *mi.viable_grid) < 0:
                     continue                                # only members whose V holds y now (cost bound)
-                st_i, ph_i, k_i = mi.check(s, act, a_in, flat_mode, self._out2)
+                st_i, ph_i, k_i = sk.shield_check(s, act, a_in, flat_mode, self._params, mi.params, mi.tape,
+                                                  mi.viable_ok, self._geom, self._out2)
                 if st_i == sk.OK:
                     st, phase, k = st_i, ph_i, k_i
                     out = self._out2

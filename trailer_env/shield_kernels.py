@@ -58,7 +58,7 @@ from .motion import substep_motion_row
 
 __all__ = ["STATUS", "PHASES", "SHIELD_PARAMS", "shield_params", "FieldTape", "field_tape", "violation_code",
            "clearance_row", "substep_margins", "constant_speed_row", "enveloped_backup", "end_ok", "backup_rollout",
-           "shield_check", "BoundCheck",
+           "shield_check",
            "rollout_states", "depth_at", "chebyshev_depth", "RK_EPS", "RK_EPS_ANGLE", "RK_DT_MAX",
            "MAX_MOTION_MARGIN", "END_SLACK", "OUT_SIZE"]
 
@@ -454,29 +454,6 @@ def shield_check(s, act, a_in, flat_mode, params, sparams, tape, vok, geom, out)
         return c, 0, 0
     status, steps = _backup(q, p, sp, tape, vok, geom, clr)
     return status, 1, steps
-
-
-class BoundCheck:
-    """:func:`shield_check` with one member's tables bound: ``check(s, act, a_in, flat_mode, out)`` is
-    ``shield_check(s, act, a_in, flat_mode, params, sparams, tape, vok, geom, out)`` (numba's dispatcher checks
-    the argument types; ~5 µs a call once the tape holds no function object, see :class:`FieldTape`)."""
-
-    __slots__ = ("_bound",)
-
-    def __init__(self, params, sparams, tape, vok, geom):
-        self._bound = (params, sparams, tape, vok, geom)
-
-    @property
-    def bound(self) -> tuple:
-        """The bound tables (params, sparams, tape, vok, geom): shield_check's arguments after ``flat_mode``."""
-        return self._bound
-
-    def __call__(self, s, act, a_in, flat_mode, out):
-        p, sp, tape, vok, geom = self._bound
-        return shield_check(s, act, a_in, flat_mode, p, sp, tape, vok, geom, out)
-
-    def __reduce__(self):
-        return BoundCheck, self._bound
 
 
 @numba.njit(**_JIT)

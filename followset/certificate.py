@@ -670,6 +670,13 @@ TAIL_REFINE = (2, 2)
 #: TAIL_HOPELESS skips), and most cells pass at the first level for ~1/10 of its time (a sample of 2000 cells of
 #: paper's wide: 78 % pass there; the cascade takes 2.0 s where the full level alone takes 2.85 s, measured)
 TAIL_LEVELS = ((1, 1, ()), (TAIL_SPLITS, TAIL_Y_SPLITS, TAIL_REFINE))
+#: the levels (error splits, y splits) of the A4 proof per cell, cheapest first, the same rule: a cell goes to the
+#: next level only while the previous ones did not prove it, and passes if one does (each level's verdict is a
+#: proof on its own: every piece of the cell × E fits). A4's looseness is the dependency of β on ξ and y, not a
+#: lack of authority: on paper's Van der Pol (v = 1 m/s, |e| ≤ 0.1 m/s) the cells of the limit cycle that fail
+#: are 252/252 at (1, 1), 51 at (2, 1) (the former cascade's last level), 26 at (2, 2) and 0 at (4, 4); harbor's
+#: members all pass at (2, 2) (measured; the finer levels run on those few cells only: +0.1 s there)
+ACTUATOR_LEVELS = ((1, 1), (TAIL_SPLITS, 1), (TAIL_SPLITS, TAIL_Y_SPLITS), (2 * TAIL_SPLITS, 2 * TAIL_Y_SPLITS))
 #: a cell whose first-level ZOH bound exceeds D_max more than this factor is not tried at the later levels: their
 #: finer pieces never brought such a cell under D_max (measured on samples of 3000 cells of paper's wide and
 #: harbor's outer-basin-north-cw: of 407 such cells none passed, while 3 of 29 with a factor in [8, 12) did), and
@@ -739,16 +746,16 @@ def _cell_intervals(cells: np.ndarray):
 
 def _actuator_checks(tp: dict, cells: np.ndarray) -> np.ndarray:
     """A4 per cell: β over the cell × the error region inside the interior of the agent's input set, proved at
-    one of the error-split levels of :data:`TAIL_LEVELS` (cheapest first)."""
+    one of the levels (error splits, y splits) of :data:`ACTUATOR_LEVELS` (cheapest first)."""
     from .error_set import actuator_feasible
     ok = np.zeros(len(cells), bool)
-    for splits in dict.fromkeys(level[0] for level in TAIL_LEVELS):
+    for splits, y_splits in ACTUATOR_LEVELS:
         todo = np.nonzero(~ok)[0]
         if len(todo) == 0:
             break
         y1, y2 = _cell_intervals(cells[todo])
         ok[todo] = np.asarray(actuator_feasible(tp["field"], y1, y2, tp["error_set"].region, tp["envelope"],
-                                                splits), bool)
+                                                splits, y_splits), bool)
     return ok
 
 

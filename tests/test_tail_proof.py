@@ -157,3 +157,28 @@ def test_paper_tail_is_not_proved_and_says_where_and_why():
     assert cert.manifest["viable"]["time"] == "rescaled"
     json.dumps(cert.manifest)                                      # the reason is plain JSON text
     assert verify_certificate(cert, spec)["valid"]
+
+
+def test_the_actuator_cascade_proves_the_union_of_its_levels_and_a4_does_not_bind_on_paper():
+    """A4 per cell runs ACTUATOR_LEVELS cheapest first: a cell passes iff one level proves it (each level's verdict
+    is a proof on its own). On paper's limit cycle, the former last level (2 error splits, no y split) fails cells
+    that the finer levels prove: there A4 is the enclosure's looseness, not a lack of authority, and the tail proof
+    then stops at the ZOH bound (A5), which the certificate's reason names."""
+    from followset.certificate import ACTUATOR_LEVELS, _actuator_checks, _cell_intervals, _cycle_cells
+    from followset.error_set import actuator_feasible
+    spec = load_map("paper")
+    cert = cached_certificate(spec)
+    tp = tail_problem(spec, cert.backup_speed)
+    cells = split_cells(cert.paving.inside, cert.manifest["viable"]["cell_size"])
+    cyc = cells[_cycle_cells(spec.field, cells)]
+    assert len(cyc) > 100
+    y1, y2 = _cell_intervals(cyc)
+    own = [np.asarray(actuator_feasible(tp["field"], y1, y2, tp["error_set"].region, tp["envelope"], s, ys), bool)
+           for s, ys in ACTUATOR_LEVELS]
+    chk = _actuator_checks(tp, cyc)
+    assert np.array_equal(chk, np.any(own, axis=0))
+    former = own[0] | own[1]                            # levels (1, 1) and (2, 1): the cascade before
+    assert ACTUATOR_LEVELS[:2] == ((1, 1), (TAIL_SPLITS, 1))
+    assert (~former).sum() > 0 and chk.all()
+    fresh = tail_cell_checks(tp, cyc[:8])               # A4 holds there, the ZOH bound decides
+    assert fresh["actuator"].all() and np.all(np.isfinite(fresh["zoh"]))

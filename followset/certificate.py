@@ -677,6 +677,11 @@ TAIL_LEVELS = ((1, 1, ()), (TAIL_SPLITS, TAIL_Y_SPLITS, TAIL_REFINE))
 #: are 252/252 at (1, 1), 51 at (2, 1) (the former cascade's last level), 26 at (2, 2) and 0 at (4, 4); harbor's
 #: members all pass at (2, 2) (measured; the finer levels run on those few cells only: +0.1 s there)
 ACTUATOR_LEVELS = ((1, 1), (TAIL_SPLITS, 1), (TAIL_SPLITS, TAIL_Y_SPLITS), (2 * TAIL_SPLITS, 2 * TAIL_Y_SPLITS))
+#: the levels certify tries on the cells off the limit cycle (the cycle's cells, which decide whether the proof can
+#: close, get all of ACTUATOR_LEVELS): the finer ones proved A4 on 592 more cells of paper's wide and 973 of
+#: islands:3, every one of which then failed the ZOH bound (R unchanged), for +1 s of certify and more on the members
+#: whose tail does not close. A cell left out of R never costs safety; verify re-proves R's cells with every level
+BULK_ACTUATOR_LEVELS = ACTUATOR_LEVELS[:2]
 #: a cell whose first-level ZOH bound exceeds D_max more than this factor is not tried at the later levels: their
 #: finer pieces never brought such a cell under D_max (measured on samples of 3000 cells of paper's wide and
 #: harbor's outer-basin-north-cw: of 407 such cells none passed, while 3 of 29 with a factor in [8, 12) did), and
@@ -744,12 +749,12 @@ def _cell_intervals(cells: np.ndarray):
             ia.Interval(cells[:, 1, 0].copy(), cells[:, 1, 1].copy()))
 
 
-def _actuator_checks(tp: dict, cells: np.ndarray) -> np.ndarray:
+def _actuator_checks(tp: dict, cells: np.ndarray, levels: tuple = ACTUATOR_LEVELS) -> np.ndarray:
     """A4 per cell: β over the cell × the error region inside the interior of the agent's input set, proved at
-    one of the levels (error splits, y splits) of :data:`ACTUATOR_LEVELS` (cheapest first)."""
+    one of the ``levels`` (error splits, y splits; default :data:`ACTUATOR_LEVELS`), cheapest first."""
     from .error_set import actuator_feasible
     ok = np.zeros(len(cells), bool)
-    for splits, y_splits in ACTUATOR_LEVELS:
+    for splits, y_splits in levels:
         todo = np.nonzero(~ok)[0]
         if len(todo) == 0:
             break
@@ -833,8 +838,9 @@ def _prove_tail(tp: dict, paving: Paving, cell_size: float, progress) -> dict:
         probe = np.unique(np.linspace(0, len(cells) - 1, min(PROBE_CELLS, len(cells))).astype(int))
         parts = [(False, probe), (False, np.setdiff1d(np.arange(len(cells)), probe))]
     for k, (on_cycle, part) in enumerate(parts):
-        act = None
-        if on_cycle:     # cheap refusal: a cycle cell failing A4 cannot be in R, whatever its ZOH bound
+        if not on_cycle:
+            act = _actuator_checks(tp, cells[part], BULK_ACTUATOR_LEVELS)
+        else:            # cheap refusal: a cycle cell failing A4 cannot be in R, whatever its ZOH bound
             act = _actuator_checks(tp, cells[part])
             if not act.all():
                 out["checked_cells"] = int(len(part))

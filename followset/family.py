@@ -54,7 +54,7 @@ from .npzfile import NpyHeaderError, read_checked_member
 from .parallel import run_tasks
 
 __all__ = ["FAMILY_FORMAT", "Family", "FamilyMember", "certify_family", "trusted_family", "verify_family",
-           "family_coverage", "is_family_file", "candidate_loiters", "design_family"]
+           "family_coverage", "is_family_file", "candidate_loiters", "design_family", "FREE_LOITER_RADII"]
 
 log = logging.getLogger(__name__)
 
@@ -399,7 +399,16 @@ def family_coverage(viable_cells: "list[np.ndarray]", map_spec: MapSpec, resolut
 
 
 # ------------------------------------------------------------------ designing a family
-def candidate_loiters(map_spec: MapSpec, goal_radii=(4.0, 5.0, 6.0, 8.0), free_radii=(6.0, 9.0, 13.0, 18.0),
+#: [m] radii of the free-space loiters :func:`candidate_loiters` proposes (largest first where they fit). 15 m is
+#: there because the tail proof closes from it on: on paper (1 m/s, |e| ≤ 0.03 m/s), 15 m loiters at (6, −2) and
+#: (−10, −10) and 18 m at (6, −2) prove their tails (certify 12-19 s), while 13 m at (6, −2) and (−10, −10) do
+#: not, nor do the three 13 m loiters of the benchmark's padded paper family (the robust viable set comes out empty
+#: on both routes: ~30 s each, the costliest outcome), and 11 m at (6, −2) stops at the ZOH bound (measured
+#: 2026-12-18). Smaller radii stay for maps where nothing larger fits.
+FREE_LOITER_RADII = (6.0, 9.0, 13.0, 15.0, 18.0)
+
+
+def candidate_loiters(map_spec: MapSpec, goal_radii=(4.0, 5.0, 6.0, 8.0), free_radii=FREE_LOITER_RADII,
                       spacing: float = 8.0, directions: int = 12, clearance: float = 3.0,
                       goal_clearance: float = 1.5, speed: float = 1.0,
                       error_radius: float = 0.03, per_goal: int = 4, free: int = 12) -> list:
@@ -408,9 +417,10 @@ def candidate_loiters(map_spec: MapSpec, goal_radii=(4.0, 5.0, 6.0, 8.0), free_r
     * per goal disc, the ``per_goal`` circles through its centre (radius in ``goal_radii``, centre in one of
       ``directions`` directions from it) with the largest clearance ≥ ``goal_clearance`` [m], alternating
       counter-clockwise and clockwise, so that the goal disc lies in the band around the limit cycle;
-    * across the free space, the ``free`` largest circles (radius in ``free_radii``, centres on a grid of
-      ``spacing`` [m]) with clearance ≥ ``clearance``, preferring large radii (wide, slowly curving
-      backups: the tail proof closes there, design note of issue #12).
+    * across the free space, the ``free`` largest circles (radius in ``free_radii``, default
+      :data:`FREE_LOITER_RADII`, centres on a grid of ``spacing`` [m]) with clearance ≥ ``clearance``,
+      preferring large radii (wide, slowly curving backups: the tail proof closes there, design note of
+      issue #12).
 
     Every member drives at ``speed`` [m/s] with tracking-error radius ``error_radius`` [m/s].
     """

@@ -7,7 +7,8 @@
 Per map it prints, side by side for the map's own backup alone ("one field") and its whole family:
 
 * coverage: the area of the union of the members' viable sets over the free area, and the share of every
-  goal disc inside it (sampled on a 0.25 m grid: a figure, not a proof);
+  goal disc inside it (sampled on a 0.25 m grid: a figure, not a proof); also the union over the members whose
+  tail is proved (``tail proved``: where the shield's guarantee holds for all time, ``info["shield"]["verified"]``);
 * certify time of the family on ``--jobs`` processes (cold: a fresh cache folder) and with the family cached;
 * the scripted goal seeker (trailer_env.policies.GoalSeekerPolicy, flat mode), ``--episodes`` episodes:
   success, violations, mean episode length, unshielded, shielded by member 0 alone and by the family, the
@@ -133,16 +134,19 @@ def main(argv=None) -> None:
         cached = time.perf_counter() - t
         one = family_coverage([fam.members[0].certificate.viable_cells] if fam.members[0].certified else [], spec)
         allc = family_coverage([m.certificate.viable_cells for m in fam.certified], spec)
+        ver = family_coverage([m.certificate.viable_cells for m in fam.certified
+                               if m.certificate.manifest["tail"]["proved"]], spec)
         print(f"\n{name}: {len(fam.members)} members, {len(fam.certified)} certified "
               f"({', '.join(m.name for m in fam.members if not m.certified) or 'none'} refused); tail proved: "
               f"{', '.join(m.name for m in fam.certified if m.certificate.manifest['tail']['proved']) or 'none'}")
         print(f"  certify on {args.jobs} processes: cold {cold:.1f} s, first use of the default cache {t_fill:.1f} s, "
               f"cached {cached:.2f} s")
-        print(f"  {'':14s} {'one field':>10s} {'family':>10s}")
-        print(f"  {'coverage':14s} {one['coverage']:10.1%} {allc['coverage']:10.1%}   (free area {allc['free_area']:.0f} m²)")
+        print(f"  {'':14s} {'one field':>10s} {'family':>10s} {'tail proved':>12s}")
+        print(f"  {'coverage':14s} {one['coverage']:10.1%} {allc['coverage']:10.1%} {ver['coverage']:12.1%}   "
+              f"(free area {allc['free_area']:.0f} m²)")
         for g in allc["goals"]:
-            print(f"  {'goal ' + g:14s} {one['goals'][g]:10.1%} {allc['goals'][g]:10.1%}")
-        summary.append((name, len(fam.certified), len(fam.members), allc["free_area"], one, allc, cold))
+            print(f"  {'goal ' + g:14s} {one['goals'][g]:10.1%} {allc['goals'][g]:10.1%} {ver['goals'][g]:12.1%}")
+        summary.append((name, len(fam.certified), len(fam.members), allc["free_area"], one, allc, ver, cold))
         if not args.episodes:
             continue
         rows = {"unshielded": _episodes(TankTrailerEnv(map=spec), args.episodes, False)}
@@ -157,14 +161,15 @@ def main(argv=None) -> None:
             extra = (f"{r['interventions']:8.1%} {r['switches']:7d} {r['decide_us']:10.0f} {r['decide_ok_us']:10.0f}"
                      if "interventions" in r else "")
             print(f"  {k:24s} {r['success']:8.0%} {r['violations']:6d} {r['length']:7.0f} {extra}")
-    print("\ncoverage of the union of V: share of the free area, and of the least covered goal disc")
+    print("\ncoverage of the union of V: share of the free area, and of the least covered goal disc; tail proved: "
+          "the area share of the union over the members whose tail is proved")
     print(f"  {'map':12s} {'members':>8s} {'free m²':>8s} {'area, one field':>16s} {'family':>8s} "
-          f"{'goal, one field':>16s} {'family':>8s} {'cold certify s':>15s}")
+          f"{'goal, one field':>16s} {'family':>8s} {'tail proved':>12s} {'cold certify s':>15s}")
     def least(c):
         return f"{min(c['goals'].values()):.1%}" if c["goals"] else "-"
-    for name, n_ok, n, free, one, allc, cold in summary:
+    for name, n_ok, n, free, one, allc, ver, cold in summary:
         print(f"  {name:12s} {f'{n_ok}/{n}':>8s} {free:8.0f} {one['coverage']:16.1%} {allc['coverage']:8.1%} "
-              f"{least(one):>16s} {least(allc):>8s} {cold:15.1f}")
+              f"{least(one):>16s} {least(allc):>8s} {ver['coverage']:12.1%} {cold:15.1f}")
 
 
 if __name__ == "__main__":

@@ -73,6 +73,14 @@ class VectorField:
     _param_values = param_values
     _key = structure_key
 
+    @property
+    def param_intervals(self) -> tuple:
+        """The parameter values as degenerate intervals (:class:`~followset.interval.Interval`): what the
+        compiled interval functions take. An operation between two parameters (mu·speed, scale²) is then rounded
+        outward like every other one; given floats, it would be rounded to nearest, and the result would enclose
+        the field of parameters half an ulp off (a parameter-only output, e.g. a constant component, not at all)."""
+        return tuple(ia.Interval(np.float64(v)) for v in self._param_values)
+
     def _structure_key(self):
         return None
 
@@ -159,7 +167,7 @@ class VectorField:
     def interval(self, name: str, y1: ia.Interval, y2: ia.Interval, *extra) -> tuple[ia.Interval, ...]:
         """Natural interval extension of the named quantity over boxes (y1, y2)."""
         fn = _compiled(self, name, "interval")
-        return fn(y1, y2, *self._param_values, *extra)
+        return fn(y1, y2, *self.param_intervals, *extra)
 
     def interval_centered(self, name: str, y1: ia.Interval, y2: ia.Interval, *extra):
         """Mean-value form f(m) + ∇f(Y)·(Y - m), intersected with the natural form.

@@ -181,7 +181,7 @@ class SymbolicCoefficients(TaylorCoefficients):
     def __init__(self, field: VectorField, order: int):
         self.order = order
         self.coef_fn, self.jac_fn, self.top_fn = _batched_symbolic(field.structure_key, order, field)
-        self.pv = field.param_values
+        self.pv = field.param_intervals          # intervals: products of parameters rounded outward
 
     def series(self, lo, hi, jacobian=True, top=False):
         y1, y2 = _iv_columns(lo, hi)

@@ -134,11 +134,11 @@ def main(argv=None) -> None:
         cached = time.perf_counter() - t
         one = family_coverage([fam.members[0].certificate.viable_cells] if fam.members[0].certified else [], spec)
         allc = family_coverage([m.certificate.viable_cells for m in fam.certified], spec)
-        ver = family_coverage([m.certificate.viable_cells for m in fam.certified
-                               if m.certificate.manifest["tail"]["proved"]], spec)
+        proved = [m for m in fam.certified if m.certificate.manifest["tail"]["proved"]]
+        ver = family_coverage([m.certificate.viable_cells for m in proved], spec)
         print(f"\n{name}: {len(fam.members)} members, {len(fam.certified)} certified "
               f"({', '.join(m.name for m in fam.members if not m.certified) or 'none'} refused); tail proved: "
-              f"{', '.join(m.name for m in fam.certified if m.certificate.manifest['tail']['proved']) or 'none'}")
+              f"{', '.join(m.name for m in proved) or 'none'}")
         print(f"  certify on {args.jobs} processes: cold {cold:.1f} s, first use of the default cache {t_fill:.1f} s, "
               f"cached {cached:.2f} s")
         print(f"  {'':14s} {'one field':>10s} {'family':>10s} {'tail proved':>12s}")

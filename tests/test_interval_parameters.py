@@ -6,7 +6,6 @@ import dataclasses
 from fractions import Fraction
 
 import numpy as np
-import pytest
 from hypothesis import given, settings, strategies as st
 
 from followset import interval as ia
@@ -69,8 +68,11 @@ def test_constant_speed_fields_take_their_parameters_as_intervals_too():
         assert np.all(out[k].lo[0] <= v[:, k]) and np.all(v[:, k] <= out[k].hi[0])
 
 
-@pytest.mark.parametrize("field", [VanDerPol(), _Drift()])
-def test_float_evaluation_is_unchanged(field):
-    """The float backend still takes the parameters as floats (the simulator's code)."""
+def test_float_evaluation_still_takes_the_parameters_as_floats():
+    """The float backend (the simulator's code) is unchanged: a·b is the float product, VdP its float formula."""
     y = np.array([[0.5, -0.25]])
-    assert np.all(np.isfinite(field(y)))
+    assert _Drift(a=0.1, b=0.3)(y)[0].tolist() == [0.1 * 0.3, 0.1 * 0.3 * -0.25]
+    f = VanDerPol(mu=1.3, scale=0.1, center=(0.2, -0.1), speed=0.05)
+    q1, q2 = 0.5 - 0.2, -0.25 + 0.1
+    want = [0.05 * q2, 0.05 * (-1.3 * (0.1 ** 2 * q1 ** 2 - 1) * q2 - q1)]
+    np.testing.assert_allclose(f(y)[0], want, rtol=1e-15, atol=0)

@@ -404,3 +404,62 @@ def test_where_the_base_field_vanishes_the_rollout_reports_it_instead_of_raising
     assert status == "singular" and k == 0
     with pytest.raises(ValueError, match=r"not a safe start for the shield.*singular"):
         shielded.reset(seed=0, options={"state": s[:5]})                        # a clear refusal
+
+
+def test_compiled_entry_computes_what_the_dispatcher_computes():
+    """sk.compiled_entry: the kernel compiled for the given argument types, called without numba's per-call
+    typing, returns the dispatcher's result on the same arguments (here backup rollouts of paper's backup
+    from random states, with the shield's NamedTuple arguments)."""
+    env = TankTrailerEnv(map="paper")
+    env.reset(seed=0)
+    cert = cached_certificate(load_map("paper"))
+    sh = FollowSetShield(env, certificate=cert)
+    m = sh.members[0]
+    rng = np.random.default_rng(5)
+    s0 = env.full_state
+    out_a, out_b = np.empty(sk.OUT_SIZE), np.empty(sk.OUT_SIZE)
+    entry = sk.compiled_entry(sk.shield_check, s0, np.zeros(2), np.zeros(2), True, env.step_params, m.params,
+                              m.tape, m.viable_ok, sh.geometry, out_a)
+    assert callable(entry)
+    statuses = set()
+    for _ in range(60):
+        s = s0 + np.r_[rng.normal(0, 2.0, 2), rng.normal(0, 0.3, 2), rng.normal(0, 0.3), rng.normal(0, 0.5)]
+        act = rng.uniform(-1.5, 1.5, 2)
+        a = entry(s.copy(), act, np.zeros(2), True, env.step_params, m.params, m.tape, m.viable_ok, sh.geometry,
+                  out_a)
+        b = sk.shield_check(s.copy(), act, np.zeros(2), True, env.step_params, m.params, m.tape, m.viable_ok,
+                            sh.geometry, out_b)
+        assert a == b
+        np.testing.assert_array_equal(out_a, out_b)
+        statuses.add(a[0])
+    assert len(statuses) >= 2          # both accepted and refused decisions were compared
+
+
+@pytest.mark.parametrize("mode", ["flat", "velocity"])
+def test_the_shield_decides_the_same_through_its_compiled_entries_and_numba_dispatch(mode, monkeypatch):
+    """FollowSetShield.step calls each member's compiled entry (no typing per call); with the module's kernel
+    replaced by a plain Python pass-through it falls back to numba's dispatcher. Both take the same decisions,
+    hand-overs and plans, bit for bit, over a family (paper's 3 members) under the adversary."""
+    import trailer_env.shield as sh_mod
+
+    def run():
+        env = gym.make("TankTrailer-v0", map="paper", shield=True, action_mode=mode, terminate_on_violation=False)
+        adv = AdversarialPolicy("paper", seed=1)
+        env.reset(seed=1)
+        adv.reset(1)
+        rec = []
+        for _ in range(400):
+            _, r, term, trunc, info = env.step(adv(env))
+            s = info["shield"]
+            rec.append((r, s["intervened"], s["backup"], s["plan_steps"], tuple(s["applied_action"])))
+            if term or trunc:
+                break
+        return rec
+
+    fast = run()
+    real = sk.shield_check
+    monkeypatch.setattr(sh_mod.sk, "shield_check", lambda *a: real(*a))
+    slow = run()
+    assert fast == slow
+    assert sum(r[1] for r in fast) >= 10                                    # refusals were compared
+    assert sum(a[2] != b[2] for a, b in zip(fast, fast[1:])) >= 1            # and hand-overs

@@ -78,6 +78,9 @@ class InsideLookup:
     def __call__(self, y) -> bool:
         """True when y (2,) [m] lies in a raster pixel covered by the INSIDE paving (of some certificate)."""
         y1, y2 = float(y[0]), float(y[1])
+        if len(self._covered) == 1:                    # one grid (a map's family): one call, no generator
+            d, x0, y0, gx, gy = self._covered[0]
+            return sk.depth_at(y1, y2, d, x0, y0, gx, gy) >= 0
         return any(sk.depth_at(y1, y2, *r) >= 0 for r in self._covered)
 
 

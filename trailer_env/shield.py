@@ -161,6 +161,9 @@ MEMBER_COLORS = ((31, 79, 255, 60), (255, 127, 14, 60), (148, 103, 189, 60), (23
 
 logger = logging.getLogger(__name__)
 
+#: the decision kernel as the module defines it (each member holds it compiled for its argument types)
+_SHIELD_CHECK = sk.shield_check
+
 #: the reward terms the shield adds to ``info["rewards"]`` (weights in :class:`ShieldConfig`)
 SHIELD_REWARD_TERMS = ("intervention", "follow_set")
 
@@ -312,6 +315,7 @@ class FollowSetShield(gym.Wrapper):
                                "model but is not a proof; info['shield']['verified'] is False while it is in use",
                                spec.name, f" member {m.name!r}" if len(members) > 1 else "", m.proof.tail_reason)
         self.members: tuple[BackupMemberState, ...] = tuple(members)
+        self._checks = self._compiled_checks()
         # the follow_set term's test: the union of the members' INSIDE pavings (one implementation with the
         # reward-only wrapper, trailer_env.reward_wrappers)
         self._inside = inside_lookup(*(m.certificate for m in members))
@@ -320,6 +324,7 @@ class FollowSetShield(gym.Wrapper):
         self._out = np.empty(sk.OUT_SIZE)
         self._out2 = np.empty(sk.OUT_SIZE)
         self._zero2 = np.zeros(2)
+        self._a_in = np.zeros(2)
         self._plan_left = 0
         self._n_steps = 0
         self._n_interventions = 0
@@ -373,10 +378,34 @@ class FollowSetShield(gym.Wrapper):
         return BackupMemberState(name, cert, pt, self._field_tape(pt.field), vok, (v_x0, v_y0, v_gx, v_gy),
                                  sp, not off and pt.tail_proved, tuple(off))
 
+    def _compiled_checks(self) -> list:
+        """Per member, the decision kernel compiled for its argument types (:func:`~trailer_env.shield_kernels.
+        compiled_entry`: no numba typing per call). step() makes every argument itself, with these types: a
+        (6,) state copy, (2,) float64 arrays, a bool, the two records, the member's tables, a (8,) out array.
+        Not pickled (compiled code): rebuilt on unpickling."""
+        return [sk.compiled_entry(_SHIELD_CHECK, np.zeros(6), np.zeros(2), np.zeros(2), True, self._params,
+                                  m.params, m.tape, m.viable_ok, self._geom, np.empty(sk.OUT_SIZE))
+                for m in self.members]
+
+    def __getstate__(self) -> dict:
+        state = self.__dict__.copy()
+        state.pop("_checks", None)
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._checks = self._compiled_checks()
+
     @property
     def member(self) -> BackupMemberState:
         """The member whose verified plan the shield follows now (the backup in use)."""
         return self.members[self._cur]
+
+    @property
+    def geometry(self):
+        """The map as the decision kernels read it (:class:`trailer_env.kernels.RobotGeometry`; its broad phase is
+        sized for the largest per-substep margin, its workspace is the map's box)."""
+        return self._geom
 
     @property
     def certificate(self) -> Certificate:
@@ -534,12 +563,17 @@ class FollowSetShield(gym.Wrapper):
         if flat_mode:
             a_in = self._zero2
         else:
-            a_in = dynamics.flat_input(s[None], act[None], b.action_mode, b.limits, b.hitch,
-                                       z=b.flat_state[None])[0]
+            a_in = self._a_in                              # a (2,) float64 buffer: the type `check` was made for
+            a_in[:] = dynamics.flat_input(s[None], act[None], b.action_mode, b.limits, b.hitch,
+                                          z=b.flat_state[None])[0]
         out = self._out
         m = self.member
-        st, phase, k = sk.shield_check(s, act, a_in, flat_mode, self._params, m.params, m.tape, m.viable_ok,
-                                       self._geom, out)
+        # the member's compiled entry (no per-call typing); the module's function if it was replaced (tests)
+        check = sk.shield_check
+        patched = check is not _SHIELD_CHECK
+        if not patched:
+            check = self._checks[self._cur]
+        st, phase, k = check(s, act, a_in, flat_mode, self._params, m.params, m.tape, m.viable_ok, self._geom, out)
         if st != sk.OK and phase == 1 and len(self.members) > 1:
             # hand-over: accept the action if the plan of another certified member verifies from the state it
             # leads to (an unsafe agent step itself, phase 0, fails for every member: not retried); otherwise
@@ -549,8 +583,9 @@ class FollowSetShield(gym.Wrapper):
                 mi = self.members[i]
                 if sk.depth_at(y1, y2, mi.viable_ok, *mi.viable_grid) < 0:
                     continue                                # only members whose V holds y now (cost bound)
-                st_i, ph_i, k_i = sk.shield_check(s, act, a_in, flat_mode, self._params, mi.params, mi.tape,
-                                                  mi.viable_ok, self._geom, self._out2)
+                check_i = check if patched else self._checks[i]
+                st_i, ph_i, k_i = check_i(s, act, a_in, flat_mode, self._params, mi.params, mi.tape, mi.viable_ok,
+                                          self._geom, self._out2)
                 if st_i == sk.OK:
                     st, phase, k = st_i, ph_i, k_i
                     out = self._out2

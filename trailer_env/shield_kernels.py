@@ -59,7 +59,8 @@ from .motion import substep_motion_row
 __all__ = ["STATUS", "PHASES", "SHIELD_PARAMS", "shield_params", "FieldTape", "field_tape", "violation_code",
            "clearance_row", "substep_margins", "constant_speed_row", "enveloped_backup", "end_ok", "backup_rollout",
            "shield_check",
-           "rollout_states", "depth_at", "chebyshev_depth", "RK_EPS", "RK_EPS_ANGLE", "RK_DT_MAX",
+           "rollout_states", "depth_at", "chebyshev_depth", "compiled_entry", "RK_EPS", "RK_EPS_ANGLE",
+           "RK_DT_MAX",
            "MAX_MOTION_MARGIN", "END_SLACK", "OUT_SIZE"]
 
 # IEEE division (numba's error_model="numpy"): where the base field vanishes, Ψ_v = v·Ψ/|Ψ| is inf/NaN and the
@@ -454,6 +455,20 @@ def shield_check(s, act, a_in, flat_mode, params, sparams, tape, vok, geom, out)
         return c, 0, 0
     status, steps = _backup(q, p, sp, tape, vok, geom, clr)
     return status, 1, steps
+
+
+def compiled_entry(dispatcher, *args):
+    """``dispatcher`` (a numba function) compiled for the numba types of ``args`` (``numba.typeof`` of each;
+    loaded from numba's disk cache when there), as a callable that skips numba's type dispatch on each call.
+
+    Why: dispatch types every argument on every call, and typing the shield's NamedTuple arguments
+    (:class:`FieldTape`, :class:`~trailer_env.kernels.RobotGeometry`) costs ~2-3 µs, ~1/15 of a decision.
+    Contract: later calls pass arguments of exactly these types (arrays of the same dtype, dimension, layout
+    and writability, records of the same dtype); nothing checks it, so use it only where the caller makes
+    every argument itself (:meth:`trailer_env.shield.FollowSetShield.step`). Where numba's ``compile`` does
+    not return a callable, the dispatcher itself (always correct)."""
+    entry = dispatcher.compile(tuple(numba.typeof(a) for a in args))
+    return entry if callable(entry) else dispatcher
 
 
 @numba.njit(**_JIT)

@@ -101,7 +101,7 @@ from .npzfile import NpyHeaderError, read_checked_member
 from .paving import Paving, arrays_digest
 
 __all__ = ["Certificate", "CertificateError", "certify", "verify", "verify_certificate", "cached_certificate",
-           "default_cache_dir", "built_in_this_process", "check_cycle_in_viable", "CERT_FORMAT", "ARRAY_NAMES",
+           "default_cache_dir", "built_in_this_process", "check_cycle_in_viable", "cycle_tube", "CERT_FORMAT", "ARRAY_NAMES",
            "MAX_BOXES", "MAX_GRID", "MIN_ORDER", "MAX_ORDER", "MAX_HORIZON", "MAX_STEPS", "MAX_FLOW_WORK",
            "MAX_SPLIT_CELLS"]
 
@@ -157,14 +157,24 @@ def _canonical_json(man: dict) -> str:
     return json.dumps(body, sort_keys=True, separators=(",", ":"), allow_nan=True)
 
 
-def check_cycle_in_viable(field, viable, robot=None, constraints=()) -> dict:
-    """Validated tube of one period of Ψ's limit cycle; every tube box must be covered by V."""
-    from .raster import Raster
+def cycle_tube(field):
+    """(y0, validated tube of one period of Ψ's limit cycle from y0), or None when the field has no known cycle:
+    the tube every certificate's V must cover (:func:`check_cycle_in_viable`)."""
     from .validated import TaylorIntegrator
     y0 = field.cycle_point()   # the one limit-cycle finder (followset.cycles)
     if y0 is None:
+        return None
+    return y0, TaylorIntegrator(field, order=8, dt=field.period / 130, tube_width=0.2).integrate(y0, field.period)
+
+
+def check_cycle_in_viable(field, viable, robot=None, constraints=(), tube=None) -> dict:
+    """Validated tube of one period of Ψ's limit cycle; every tube box must be covered by V.
+    ``tube``: :func:`cycle_tube` of ``field`` when the caller has it (computed here otherwise)."""
+    from .raster import Raster
+    tube = cycle_tube(field) if tube is None else tube
+    if tube is None:
         return {"checked": False, "reason": f"no known limit cycle for field type {type(field).__name__}"}
-    tube = TaylorIntegrator(field, order=8, dt=field.period / 130, tube_width=0.2).integrate(y0, field.period)
+    y0, tube = tube
     cells = viable.cells
     if len(cells) == 0:
         return {"checked": True, "inside_V": False, "first_bad_time": 0.0, "reason": "V is empty"}
@@ -882,16 +892,24 @@ def _prove_tail(tp: dict, paving: Paving, cell_size: float, progress) -> dict:
                undecided=np.zeros((0, 2, 2)), outside=np.zeros((0, 2, 2)), field=paving.field,
                robot=paving.robot, constraints=tuple(paving.constraints))
     # A7 by either sound route (followset.viability): the field's own time with the relative disturbance ε/v
-    # (cheaper; the larger V at small ε/v), then real time with the absolute ε (the larger V at large ε/v)
+    # (cheaper; the larger V at small ε/v), then real time with the absolute ε (the larger V at large ε/v).
+    # V must cover the cycle's tube: each route first decides that on the forward closure of the tube's cells
+    # (must_cover), and stops there, at a fraction of the cost, when it cannot
+    tube = cycle_tube(paving.field)
+    must = None if tube is None else tube[1].boxes
     why = []
     for mode in ("rescaled", "real"):
         extra = _abstraction_horizon(R, cell_size) if mode == "rescaled" else {}
         V = viable_set(R, field=paving.field, cell_size=cell_size, progress=progress, disturbance=float(err.e_max),
-                       speed=tp["speed"], time=mode, **extra)
+                       speed=tp["speed"], time=mode, must_cover=must, **extra)
+        if "stopped" in V.stats:
+            why.append(f"{mode} time: cannot hold the cycle (decided on the {V.stats['explored_cells']} of "
+                       f"{V.stats['candidate_cells']} cells nearest to its tube)")
+            continue
         if len(V.cells) == 0:
             why.append(f"{mode} time: empty")
             continue
-        cycle = check_cycle_in_viable(paving.field, V)
+        cycle = check_cycle_in_viable(paving.field, V, tube=tube)
         if cycle.get("checked") and not cycle.get("inside_V"):
             why.append(f"{mode} time: the limit cycle is not inside it ({V.area:.0f} m²)")
             continue

@@ -79,6 +79,15 @@ time), the sweeps of :meth:`FlowEnclosures.sweep_queries` on [jh, (j+1)h] and in
 Coverage "polygon ⊆ ∪ cells" is tested on a raster of the search box, row by row
 (:meth:`followset.raster.Raster.covered_sweeps`, numba): exact for cells (they sit on the raster),
 conservative for the polygons (their row ranges are rounded outward).
+
+**Early refutation** (``must_cover``, :func:`_refute_cover`). A caller that can use V only if it covers
+given boxes (the certificate's tail proof: the limit cycle's tube) learns that it cannot on a few cells:
+enclose the cells meeting the boxes, then, layer by layer, the cells their images may touch, and run the
+fixed point over the enclosed cells K with every other cell counted as kept. That optimistic fixed point
+contains V ∩ K (V ∩ K is a post-fixed point of it), and every cell meeting the boxes is in K, so if it
+does not cover the boxes, V does not. Measured on paper's 13 m loiter (R 17 299 cells, both routes
+empty): refuted on 1 160-1 530 cells, 1.6 s and 1.9 s instead of 6.1 s and 14.3 s; when V does cover
+the boxes (the 18 m loiter) the same V, +0.1-0.8 s (three small batches of enclosures).
 """
 
 from __future__ import annotations
@@ -391,10 +400,133 @@ class ViableSet:
         return ax
 
 
+#: closure layers :func:`_refute_cover` explores before it hands the remaining cells to the full computation
+#: (each layer is a batch of enclosures with a fixed cost of ~0.1 s; measured on paper's loiters: the layers
+#: after the third add < 2 % of the cells)
+REFUTE_LAYERS = 3
+
+
+def _place(parts, n: int) -> FlowEnclosures:
+    """One :class:`FlowEnclosures` of ``n`` cells from ``parts`` [(cell indices, enclosures of those cells)]
+    that together hold every index once (each cell's enclosure is computed from that cell alone)."""
+    first = parts[0][1]
+    out = {}
+    for f in dataclasses.fields(FlowEnclosures):
+        v = getattr(first, f.name)
+        if not isinstance(v, np.ndarray):
+            out[f.name] = v
+            continue
+        a = np.empty((n,) + v.shape[1:], dtype=v.dtype)
+        for idx, fe in parts:
+            a[idx] = getattr(fe, f.name)
+        out[f.name] = a
+    return FlowEnclosures(**out)
+
+
+def _gfp(raster: Raster, ranges, keep, owner, img_q, C0, C1, QQ, EE, max_iter: int) -> int:
+    """The greatest fixed point, in place on ``keep``: drop every kept cell whose image (sweep queries ``img_q``)
+    is not covered by the kept cells, until none is dropped. The raster must hold exactly ``keep``'s cells.
+    Returns the iterations."""
+    it = 0
+    while it < max_iter:
+        check_time("viable_set", f"fixed point iteration {it}, {int(keep.sum())} of {len(keep)} cells kept")
+        it += 1
+        idx = img_q[keep[owner[img_q]]]
+        bad = ~raster.covered_sweeps(C0[idx], C1[idx], QQ[idx], EE[idx])
+        drop = np.unique(owner[idx[bad]])
+        log.debug("viable_set iteration %d: removing %d of %d cells", it, drop.size, int(keep.sum()))
+        if drop.size == 0:
+            return it
+        keep[drop] = False
+        raster.remove(ranges[drop])
+    raise RuntimeError(f"viable_set: no fixed point after max_iter={max_iter} iterations")
+
+
+def _static_ok(raster: Raster, fe: FlowEnclosures, sweeps) -> np.ndarray:
+    """Cells whose enclosures are verified and whose swept sets (not the image) stay in the good pixels of
+    ``raster`` (all candidate cells): the static half of the viability test."""
+    owner, C0, C1, QQ, EE = sweeps
+    J1 = C0.shape[0] // max(len(fe.ok), 1)
+    is_image = (np.arange(len(owner)) % J1) == J1 - 1
+    tube_q = np.nonzero(~is_image & fe.ok[owner])[0]
+    tube_bad = ~raster.covered_sweeps(C0[tube_q], C1[tube_q], QQ[tube_q], EE[tube_q])
+    keep = fe.ok.copy()
+    keep[np.unique(owner[tube_q[tube_bad]])] = False
+    return keep
+
+
+def _refute_cover(cells, ranges, raster: Raster, must_cover, enclose, max_iter: int):
+    """Decide early that :func:`viable_set`'s V cannot cover the boxes ``must_cover``: (True if it cannot,
+    the enclosures computed as [(cell indices, enclosures, static test of those cells)]).
+
+    Layer 0 holds the cells meeting a ``must_cover`` box; layer k + 1 the cells that the images of layer k's
+    cells passing the static test may touch (meeting the image rectangle's bounding box grown by one pixel:
+    :func:`followset.raster.covered_sweeps` reads no pixel outside it), up to :data:`REFUTE_LAYERS` layers.
+    After each layer, with K the cells enclosed so far and O the others, the fixed point runs over K's
+    cells with every cell of O counted as kept (an upper bound: O is never dropped).
+    **Claim**: that optimistic fixed point U contains V ∩ K. (V ∩ K is a post-fixed point of it: a cell of
+    V has its image covered by cells of V, each in V ∩ K or in O.) Every cell meeting ``must_cover`` is in
+    K, so if U does not cover ``must_cover``, V does not either: the answer True is exact. False only means
+    "not refuted here"."""
+    n = len(cells)
+    lo, hi = must_cover[:, :, 0], must_cover[:, :, 1]
+    raster.build(ranges, np.ones(n, dtype=bool))
+    if not raster.covered(lo, hi).all():
+        return True, []                                # the candidate cells themselves do not cover it
+    pix = np.full(tuple(int(v) for v in raster.n), -1, dtype=np.int64)
+    for i, ((i0, i1), (j0, j1)) in enumerate(ranges):
+        pix[i0:i1, j0:j1] = i
+
+    def meeting(blo, bhi):
+        a = np.clip(np.floor((blo - raster.root[:, 0]) / raster.g).astype(np.int64) - 1, 0, raster.n)
+        b = np.clip(np.floor((bhi - raster.root[:, 0]) / raster.g).astype(np.int64) + 2, 0, raster.n)
+        found = [pix[a[k, 0]:b[k, 0], a[k, 1]:b[k, 1]].ravel() for k in range(len(a))]
+        ids = np.unique(np.concatenate(found)) if found else np.zeros(0, np.int64)
+        return ids[ids >= 0]
+
+    in_k = np.zeros(n, dtype=bool)
+    static = np.zeros(n, dtype=bool)
+    frontier = meeting(lo, hi)
+    parts = []
+    for layer in range(REFUTE_LAYERS):
+        if not len(frontier):
+            break
+        in_k[frontier] = True
+        fe = enclose(cells[frontier])
+        sw = fe.sweep_queries()
+        raster.build(ranges, np.ones(n, dtype=bool))         # the static test reads every candidate cell
+        ok = _static_ok(raster, fe, sw)
+        static[frontier] = ok
+        parts.append((frontier, fe, ok))
+        # the optimistic fixed point over K (O kept), from the enclosures so far
+        idx = np.nonzero(in_k)[0]
+        fk = _place([(np.searchsorted(idx, i), f) for i, f, _ in parts], len(idx))
+        owner, C0, C1, QQ, EE = fk.sweep_queries()
+        J1 = C0.shape[0] // len(idx)
+        img_q = np.nonzero((np.arange(len(owner)) % J1) == J1 - 1)[0]
+        keep = static[idx].copy()
+        good = ~in_k
+        good[idx] = keep
+        raster.build(ranges, good)
+        _gfp(raster, ranges[idx], keep, owner, img_q, C0, C1, QQ, EE, max_iter)
+        if not raster.covered(lo, hi).all():
+            log.debug("viable_set: must_cover refuted at layer %d (%d of %d cells enclosed)", layer, len(idx), n)
+            return True, parts
+        J1 = sw[1].shape[0] // len(frontier)
+        img = np.arange(len(frontier)) * J1 + J1 - 1            # each cell's image row
+        c, Q, e = sw[1][img], sw[3][img], sw[4][img]
+        half = np.einsum("nij,nj->ni", np.abs(Q), e)
+        fin = ok & np.all(np.isfinite(c), axis=1) & np.all(np.isfinite(half), axis=1)
+        succ = meeting((c - half)[fin], (c + half)[fin])
+        frontier = succ[~in_k[succ]]
+        check_time("viable_set", f"cells to cover: layer {layer}, {len(idx)} of {n} cells enclosed")
+    return False, parts
+
+
 def viable_set(paving: Paving, field: VectorField | None = None, cell_size: float | None = None,
                horizon: float | None = None, dt: float | None = None, order: int = 4, n_sub: int = 2,
                progress: bool | None = None, max_iter: int = 100_000, disturbance: float = 0.0,
-               speed: float | None = None, time: str = "rescaled") -> ViableSet:
+               speed: float | None = None, time: str = "rescaled", must_cover=None) -> ViableSet:
     """Largest union of INSIDE cells (at this resolution) from which the Ψ-flow provably stays in it.
 
     Parameters
@@ -424,6 +556,12 @@ def viable_set(paving: Paving, field: VectorField | None = None, cell_size: floa
         real time of Ψ_v, inclusion (D) with the absolute ε (``speed`` required); ``horizon`` and ``dt``
         are then real seconds (defaults :func:`real_time_horizon` (rule "cells") and horizon /
         REAL_TIME_STEPS). Recorded on the result and in ``stats``.
+    must_cover : array (M, 2, 2), optional
+        Boxes the caller needs V to cover (e.g. the validated tube of the field's limit cycle). The fixed point
+        is first bounded from above on the cells nearest to them (:func:`_refute_cover`); when that bound does
+        not cover them, no viable set does, and the result is empty (trivially sound) with
+        ``stats["stopped"]`` saying so, at the cost of those cells' enclosures only. Otherwise the full V, the
+        same cells as without the parameter (the enclosures computed are reused).
     """
     field = paving.field if field is None else field
     if field is None:
@@ -460,45 +598,62 @@ def viable_set(paving: Paving, field: VectorField | None = None, cell_size: floa
     if progress or (progress is None and len(cells) > 20_000):
         from tqdm.auto import tqdm
         bar = tqdm(total=2, desc="viable set (flow enclosures, fixed point)", leave=False)
-    fe = flow_enclosures(field, cells, horizon, dt, order, n_sub, tubes=False, disturbance=disturbance,
-                         speed=speed, time=time)
+    n = len(cells)
+
+    def enclose(c):
+        return flow_enclosures(field, c, horizon, dt, order, n_sub, tubes=False, disturbance=disturbance,
+                               speed=speed, time=time)
+
+    base_stats = {"cell_size": cell_size, "horizon": horizon, "dt": dt, "order": order,
+                  "raster": [int(v) for v in raster.n], "disturbance": disturbance, "speed": speed,
+                  "disturbance_ratio": eta, "time": time}
+    parts = []
+    if must_cover is not None:
+        must_cover = np.asarray(must_cover, dtype=float).reshape(-1, 2, 2)
+        refuted, parts = _refute_cover(cells, ranges, raster, must_cover, enclose, max_iter)
+        if refuted:
+            explored = int(sum(len(p[0]) for p in parts))
+            stats = base_stats | {"iterations": 0, "candidate_cells": int(n), "kept_cells": 0,
+                                  "explored_cells": explored, "seconds": perf_counter() - t0,
+                                  "stopped": f"no viable set covers must_cover: an upper bound of it over the "
+                                             f"{explored} of {n} cells nearest to must_cover does not"}
+            log.info("viable_set: stopped early, %s (%.2f s)", stats["stopped"], stats["seconds"])
+            if bar is not None:
+                bar.close()
+            return ViableSet(cells[:0], root, field, horizon, stats, disturbance, speed, time)
+    # (a) the tube must stay in the follow set's INSIDE cells (static: all candidate cells); the cells
+    # _refute_cover enclosed come with their enclosures and this test done
+    raster.build(ranges, np.ones(n, dtype=bool))
+    done = np.zeros(n, dtype=bool)
+    for i, _, _ in parts:
+        done[i] = True
+    rest = np.nonzero(~done)[0]
+    sweeps = None
+    if len(rest):
+        fe_rest = enclose(cells[rest])
+        sweeps = fe_rest.sweep_queries()
+        parts = parts + [(rest, fe_rest, _static_ok(raster, fe_rest, sweeps))]
+    if len(parts) == 1:                        # every cell in one batch (no must_cover, or nothing reused)
+        fe = parts[0][1]
+    else:
+        fe = _place([p[:2] for p in parts], n)
+        sweeps = fe.sweep_queries()
+    keep = np.empty(n, dtype=bool)
+    for i, _, ok in parts:
+        keep[i] = ok
     if bar is not None:
         bar.update(1)
-    n = len(cells)
-    owner, C0, C1, QQ, EE = fe.sweep_queries()
+    owner, C0, C1, QQ, EE = sweeps
     J1 = C0.shape[0] // n                      # J sweeps + 1 image per cell
-    is_image = (np.arange(len(owner)) % J1) == J1 - 1
-    # (a) the tube must stay in the follow set's INSIDE cells (static: all candidate cells)
-    raster.build(ranges, np.ones(n, dtype=bool))
-    tube_q = np.nonzero(~is_image & fe.ok[owner])[0]
-    tube_bad = ~raster.covered_sweeps(C0[tube_q], C1[tube_q], QQ[tube_q], EE[tube_q])
-    keep = fe.ok.copy()
-    keep[np.unique(owner[tube_q[tube_bad]])] = False
     # (b) the image at the horizon must land in kept cells: greatest fixed point
-    img_q = np.nonzero(is_image)[0]
+    img_q = np.nonzero((np.arange(len(owner)) % J1) == J1 - 1)[0]
     raster.build(ranges, keep)
-    it = 0
-    while it < max_iter:
-        check_time("viable_set", f"fixed point iteration {it}, {int(keep.sum())} of {n} cells kept")
-        it += 1
-        idx = img_q[keep[owner[img_q]]]
-        bad = ~raster.covered_sweeps(C0[idx], C1[idx], QQ[idx], EE[idx])
-        drop = np.unique(owner[idx[bad]])
-        log.debug("viable_set iteration %d: removing %d of %d cells", it, drop.size, int(keep.sum()))
-        if drop.size == 0:
-            break
-        keep[drop] = False
-        raster.remove(ranges[drop])
-    else:
-        raise RuntimeError(f"viable_set: no fixed point after max_iter={max_iter} iterations")
+    it = _gfp(raster, ranges, keep, owner, img_q, C0, C1, QQ, EE, max_iter)
     if bar is not None:
         bar.update(1)
         bar.close()
-    stats = {"iterations": it, "candidate_cells": int(n), "kept_cells": int(keep.sum()),
-             "enclosure_failures": int((~fe.ok).sum()), "cell_size": cell_size, "horizon": horizon,
-             "dt": dt, "order": order, "raster": [int(v) for v in raster.n],
-             "seconds": perf_counter() - t0, "disturbance": disturbance, "speed": speed,
-             "disturbance_ratio": eta, "time": time}
+    stats = base_stats | {"iterations": it, "candidate_cells": int(n), "kept_cells": int(keep.sum()),
+                          "enclosure_failures": int((~fe.ok).sum()), "seconds": perf_counter() - t0}
     log.info("viable_set: %d of %d cells kept after %d iterations (%.2f s; disturbance %g m/s, speed %s m/s)",
              stats["kept_cells"], n, it, stats["seconds"], disturbance, speed)
     return ViableSet(cells[keep], root, field, horizon, stats, disturbance, speed, time)

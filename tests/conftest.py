@@ -48,6 +48,7 @@ SLOW_MODULES = {
     "test_certificate_trust.py",    # builds certificates in separate processes, forgeries
     "test_paper_cli.py",            # the paper end to end (--fast)
     "test_soundness.py",            # dense float checks of INSIDE/OUTSIDE boxes through Φ
+    "test_viability_refute.py",     # viable sets with and without must_cover, 3 time modes (~30 s)
     "test_cli_hostile.py",          # ~45 CLI runs in subprocesses (one-line errors, exit codes, atomic writes)
     "test_viability_enclosures.py", # viable sets of the paper map against RK4
     "test_family.py",               # certifies a three-member family in worker processes, shielded episodes
@@ -93,7 +94,7 @@ HEAVY_FIRST = (
     "test_shield_campaign.py", "test_family.py", "test_lohner.py", "test_benchmark.py", "test_shield_proof.py",
     "test_shield.py", "test_tail_proof.py", "test_validated.py", "test_certificate_trust.py", "test_cli_hostile.py",
     "test_certificate.py", "test_training.py", "test_training_untrusted.py", "test_env_continuous.py",
-    "test_paper_cli.py", "test_model.py", "test_viability_enclosures.py", "test_soundness.py",
+    "test_paper_cli.py", "test_model.py", "test_viability_enclosures.py", "test_soundness.py", "test_viability_refute.py",
 )
 _RANK = {name: k for k, name in enumerate(HEAVY_FIRST)}
 _FILE_SECONDS: dict[str, float] = {}

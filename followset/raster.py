@@ -29,7 +29,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-__all__ = ["Raster", "BoxIndex", "depth_raster", "chebyshev_depth", "covered_sweeps", "MAX_RASTER"]
+__all__ = ["Raster", "BoxIndex", "depth_raster", "chebyshev_depth", "covered_sweeps", "cells_meeting", "MAX_RASTER"]
 
 #: most pixels per axis of a :meth:`Raster.fitting` raster (cells finer than side / MAX_RASTER are dropped)
 MAX_RASTER = 2048
@@ -82,12 +82,13 @@ class Raster:
 
     def build(self, ranges: np.ndarray, keep: np.ndarray) -> None:
         """Mark good exactly the pixels of the cells ``ranges[keep]`` (pixel ranges from :meth:`placed`)."""
-        diff = np.zeros((self.n[0] + 1, self.n[1] + 1), dtype=np.int64)
+        m0, m1 = int(self.n[0]) + 1, int(self.n[1]) + 1
         r = ranges[keep]
-        np.add.at(diff, (r[:, 0, 0], r[:, 1, 0]), 1)
-        np.add.at(diff, (r[:, 0, 1], r[:, 1, 0]), -1)
-        np.add.at(diff, (r[:, 0, 0], r[:, 1, 1]), -1)
-        np.add.at(diff, (r[:, 0, 1], r[:, 1, 1]), 1)
+        # the corners' +1/−1 of a 2-D difference array, counted with bincount (np.add.at is ~10× slower)
+        corners = np.concatenate([r[:, 0, 0] * m1 + r[:, 1, 0], r[:, 0, 1] * m1 + r[:, 1, 1],
+                                  r[:, 0, 1] * m1 + r[:, 1, 0], r[:, 0, 0] * m1 + r[:, 1, 1]])
+        weights = np.repeat(np.array([1, 1, -1, -1], dtype=np.int64), len(r))
+        diff = np.bincount(corners, weights=weights, minlength=m0 * m1).astype(np.int64).reshape(m0, m1)
         cover = diff.cumsum(0).cumsum(1)[:-1, :-1]
         self.bad = (cover <= 0).astype(np.int64)
         self._refresh()
@@ -277,6 +278,20 @@ def covered_sweeps(c0, c1, Q, e, cumx, root, g, n):
                 break
         out[q] = good
     return out
+
+
+@numba.njit("void(int64[:, ::1], int64[:, ::1], int64[:, ::1], boolean[::1])", cache=True, nogil=True)
+def cells_meeting(owner, a, b, out):
+    """out[c] = True for every cell c that owns a pixel of some block [a[k, 0], b[k, 0]) × [a[k, 1], b[k, 1])
+    (pixel index ranges, clipped to ``owner``'s shape); ``owner`` (n₀, n₁): the cell index of each pixel,
+    −1 where none."""
+    n0, n1 = owner.shape
+    for k in range(a.shape[0]):
+        for i in range(max(a[k, 0], 0), min(b[k, 0], n0)):
+            for j in range(max(a[k, 1], 0), min(b[k, 1], n1)):
+                c = owner[i, j]
+                if c >= 0:
+                    out[c] = True
 
 
 class BoxIndex:

@@ -104,7 +104,7 @@ from .budget import check_boxes, check_time
 from .fields import ConstantSpeed, VectorField
 from .interval.rounding import up
 from .paving import Paving
-from .raster import BoxIndex, Raster
+from .raster import BoxIndex, Raster, cells_meeting
 from .sivia import bisect
 from .validated import LohnerState, QRLohner, taylor_coefficients
 
@@ -470,19 +470,20 @@ def _refute_cover(cells, ranges, raster: Raster, must_cover, enclose, max_iter: 
     "not refuted here"."""
     n = len(cells)
     lo, hi = must_cover[:, :, 0], must_cover[:, :, 1]
-    raster.build(ranges, np.ones(n, dtype=bool))
+    raster.build(ranges, np.ones(n, dtype=bool))       # every candidate cell: the static test reads it
     if not raster.covered(lo, hi).all():
         return True, []                                # the candidate cells themselves do not cover it
+    optimistic = Raster(raster.root, raster.g)
     pix = np.full(tuple(int(v) for v in raster.n), -1, dtype=np.int64)
     for i, ((i0, i1), (j0, j1)) in enumerate(ranges):
         pix[i0:i1, j0:j1] = i
 
     def meeting(blo, bhi):
-        a = np.clip(np.floor((blo - raster.root[:, 0]) / raster.g).astype(np.int64) - 1, 0, raster.n)
-        b = np.clip(np.floor((bhi - raster.root[:, 0]) / raster.g).astype(np.int64) + 2, 0, raster.n)
-        found = [pix[a[k, 0]:b[k, 0], a[k, 1]:b[k, 1]].ravel() for k in range(len(a))]
-        ids = np.unique(np.concatenate(found)) if found else np.zeros(0, np.int64)
-        return ids[ids >= 0]
+        a = np.floor((blo - raster.root[:, 0]) / raster.g).astype(np.int64) - 1
+        b = np.floor((bhi - raster.root[:, 0]) / raster.g).astype(np.int64) + 2
+        hit = np.zeros(n, dtype=bool)
+        cells_meeting(pix, np.ascontiguousarray(a), np.ascontiguousarray(b), hit)
+        return np.nonzero(hit)[0]
 
     in_k = np.zeros(n, dtype=bool)
     static = np.zeros(n, dtype=bool)
@@ -494,7 +495,6 @@ def _refute_cover(cells, ranges, raster: Raster, must_cover, enclose, max_iter: 
         in_k[frontier] = True
         fe = enclose(cells[frontier])
         sw = fe.sweep_queries()
-        raster.build(ranges, np.ones(n, dtype=bool))         # the static test reads every candidate cell
         ok = _static_ok(raster, fe, sw)
         static[frontier] = ok
         parts.append((frontier, fe, ok))
@@ -507,9 +507,9 @@ def _refute_cover(cells, ranges, raster: Raster, must_cover, enclose, max_iter: 
         keep = static[idx].copy()
         good = ~in_k
         good[idx] = keep
-        raster.build(ranges, good)
-        _gfp(raster, ranges[idx], keep, owner, img_q, C0, C1, QQ, EE, max_iter)
-        if not raster.covered(lo, hi).all():
+        optimistic.build(ranges, good)
+        _gfp(optimistic, ranges[idx], keep, owner, img_q, C0, C1, QQ, EE, max_iter)
+        if not optimistic.covered(lo, hi).all():
             log.debug("viable_set: must_cover refuted at layer %d (%d of %d cells enclosed)", layer, len(idx), n)
             return True, parts
         J1 = sw[1].shape[0] // len(frontier)

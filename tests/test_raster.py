@@ -140,3 +140,20 @@ def test_box_index_cache_follows_the_owner_attribute():
     assert BoxIndex.of(o, "cells") is a and a.contains(np.array([[0.0, 0.0]]))[0]
     o.cells = np.zeros((0, 2, 2))
     assert not BoxIndex.of(o, "cells").contains(np.array([[0.0, 0.0]]))[0]
+
+
+def test_cells_meeting_matches_brute_force():
+    """cells_meeting marks exactly the cells owning a pixel of some (clipped) block."""
+    from followset.raster import cells_meeting
+    rng = np.random.default_rng(2)
+    owner = rng.integers(-1, 30, (17, 23)).astype(np.int64)
+    a = rng.integers(-3, 20, (12, 2)).astype(np.int64)
+    b = a + rng.integers(0, 6, (12, 2)).astype(np.int64)
+    hit = np.zeros(30, dtype=bool)
+    cells_meeting(owner, a, b, hit)
+    want = np.zeros(30, dtype=bool)
+    for (a0, a1), (b0, b1) in zip(a, b):
+        block = owner[max(a0, 0):max(min(b0, 17), 0), max(a1, 0):max(min(b1, 23), 0)].ravel()
+        want[block[block >= 0]] = True
+    np.testing.assert_array_equal(hit, want)
+    assert want.any() and not want.all()

@@ -434,6 +434,10 @@ def test_compiled_entry_computes_what_the_dispatcher_computes():
         statuses.add(a[0])
     assert len(statuses) >= 2          # both accepted and refused decisions were compared
 
+    def plain(x):                      # what NUMBA_DISABLE_JIT=1 makes of a kernel: no compile(), used as is
+        return x + 1
+    assert sk.compiled_entry(plain, 1.0) is plain
+
 
 @pytest.mark.parametrize("mode", ["flat", "velocity"])
 def test_the_shield_decides_the_same_through_its_compiled_entries_and_numba_dispatch(mode, monkeypatch):

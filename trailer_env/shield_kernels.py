@@ -465,9 +465,13 @@ def compiled_entry(dispatcher, *args):
     (:class:`FieldTape`, :class:`~trailer_env.kernels.RobotGeometry`) costs ~2-3 µs, ~1/15 of a decision.
     Contract: later calls pass arguments of exactly these types (arrays of the same dtype, dimension, layout
     and writability, records of the same dtype); nothing checks it, so use it only where the caller makes
-    every argument itself (:meth:`trailer_env.shield.FollowSetShield.step`). Where numba's ``compile`` does
-    not return a callable, the dispatcher itself (always correct)."""
-    entry = dispatcher.compile(tuple(numba.typeof(a) for a in args))
+    every argument itself (:meth:`trailer_env.shield.FollowSetShield.step`). Where ``dispatcher`` is not a
+    numba dispatcher (``NUMBA_DISABLE_JIT=1`` makes it a plain function) or numba's ``compile`` does not
+    return a callable, the dispatcher itself (always correct)."""
+    compile_ = getattr(dispatcher, "compile", None)
+    if compile_ is None:
+        return dispatcher
+    entry = compile_(tuple(numba.typeof(a) for a in args))
     return entry if callable(entry) else dispatcher
 
 

@@ -9,7 +9,9 @@ Per map it prints, side by side for the map's own backup alone ("one field") and
 * coverage: the area of the union of the members' viable sets over the free area, and the share of every
   goal disc inside it (sampled on a 0.25 m grid: a figure, not a proof); also the union over the members whose
   tail is proved (``tail proved``: where the shield's guarantee holds for all time, ``info["shield"]["verified"]``);
-* certify time of the family on ``--jobs`` processes (cold: a fresh cache folder) and with the family cached;
+* certify time of the family on ``--jobs`` processes (cold: a fresh cache folder) and with the family cached,
+  and each certified member's own certify time (its manifest's ``seconds``), their sum and the best wall time
+  that much work allows on ``--jobs`` processes (the rest is the schedule and the workers' start);
 * the scripted goal seeker (trailer_env.policies.GoalSeekerPolicy, flat mode), ``--episodes`` episodes:
   success, violations, mean episode length, unshielded, shielded by member 0 alone and by the family, the
   intervention rate, hand-overs and the shield's mean decide time per step (and per step where the plan in
@@ -121,11 +123,19 @@ def main(argv=None) -> None:
         if args.members is not None:
             spec = _padded(spec, args.members)
         cold = float("nan")
+        per_member = ""
         if not args.no_cold:
             with tempfile.TemporaryDirectory() as tmp:
                 t = time.perf_counter()
-                certify_family(spec, workers=args.jobs, cache_dir=tmp, use_cache=True, progress=False)
+                cold_fam = certify_family(spec, workers=args.jobs, cache_dir=tmp, use_cache=True, progress=False)
                 cold = time.perf_counter() - t
+            # each certified member's own certify time (its manifest); where the cold wall time goes
+            secs = [(m.name, float(m.certificate.manifest["seconds"])) for m in cold_fam.certified]
+            if secs:
+                work = sum(s for _, s in secs)
+                per_member = ("  cold certify per certified member: " + ", ".join(f"{n} {s:.1f}" for n, s in secs)
+                              + f" s; {work:.1f} s of work, at best {max(work / args.jobs, max(s for _, s in secs)):.1f}"
+                              f" s on {args.jobs} processes")
         t = time.perf_counter()
         certify_family(spec, workers=args.jobs, use_cache=True, progress=False)    # the default cache
         t_fill = time.perf_counter() - t
@@ -141,6 +151,8 @@ def main(argv=None) -> None:
               f"{', '.join(m.name for m in proved) or 'none'}")
         print(f"  certify on {args.jobs} processes: cold {cold:.1f} s, first use of the default cache {t_fill:.1f} s, "
               f"cached {cached:.2f} s")
+        if per_member:
+            print(per_member)
         print(f"  {'':14s} {'one field':>10s} {'family':>10s} {'tail proved':>12s}")
         print(f"  {'coverage':14s} {one['coverage']:10.1%} {allc['coverage']:10.1%} {ver['coverage']:12.1%}   "
               f"(free area {allc['free_area']:.0f} m²)")

@@ -893,8 +893,8 @@ def _prove_tail(tp: dict, paving: Paving, cell_size: float, progress) -> dict:
                robot=paving.robot, constraints=tuple(paving.constraints))
     # A7 by either sound route (followset.viability): the field's own time with the relative disturbance ε/v
     # (cheaper; the larger V at small ε/v), then real time with the absolute ε (the larger V at large ε/v).
-    # V must cover the cycle's tube: each route first decides that on the forward closure of the tube's cells
-    # (must_cover), and stops there, at a fraction of the cost, when it cannot
+    # V must cover the cycle's tube (must_cover): each route first bounds V from above on the cells nearest to
+    # the tube, and stops there, at a fraction of the cost, when even that bound does not cover it
     tube = cycle_tube(paving.field)
     must = None if tube is None else tube[1].boxes
     why = []

@@ -87,7 +87,8 @@ fixed point over the enclosed cells K with every other cell counted as kept. Tha
 contains V ∩ K (V ∩ K is a post-fixed point of it), and every cell meeting the boxes is in K, so if it
 does not cover the boxes, V does not. Measured on paper's 13 m loiter (R 17 299 cells, both routes
 empty): refuted on 1 160-1 530 cells, 1.6 s and 1.9 s instead of 6.1 s and 14.3 s; when V does cover
-the boxes (the 18 m loiter) the same V, +0.1-0.8 s (three small batches of enclosures).
+the boxes (the 18 m loiter) the same V, at a cost within the machine's noise (±1 s of ~7 s): the enclosures
+of the explored cells are reused, only the three batches' fixed costs and the optimistic fixed points are added.
 """
 
 from __future__ import annotations
@@ -423,6 +424,12 @@ def _place(parts, n: int) -> FlowEnclosures:
     return FlowEnclosures(**out)
 
 
+def _image_queries(n_cells: int, J1: int) -> np.ndarray:
+    """Indices of the image rows among :meth:`FlowEnclosures.sweep_queries`' rows of ``n_cells`` cells (J1 rows per
+    cell, cell by cell: J sweeps, then the image)."""
+    return np.arange(n_cells) * J1 + (J1 - 1)
+
+
 def _gfp(raster: Raster, ranges, keep, owner, img_q, C0, C1, QQ, EE, max_iter: int) -> int:
     """The greatest fixed point, in place on ``keep``: drop every kept cell whose image (sweep queries ``img_q``)
     is not covered by the kept cells, until none is dropped. The raster must hold exactly ``keep``'s cells.
@@ -446,8 +453,9 @@ def _static_ok(raster: Raster, fe: FlowEnclosures, sweeps) -> np.ndarray:
     """Cells whose enclosures are verified and whose swept sets (not the image) stay in the good pixels of
     ``raster`` (all candidate cells): the static half of the viability test."""
     owner, C0, C1, QQ, EE = sweeps
-    J1 = C0.shape[0] // max(len(fe.ok), 1)
-    is_image = (np.arange(len(owner)) % J1) == J1 - 1
+    n = len(fe.ok)
+    is_image = np.zeros(len(owner), dtype=bool)
+    is_image[_image_queries(n, C0.shape[0] // max(n, 1))] = True
     tube_q = np.nonzero(~is_image & fe.ok[owner])[0]
     tube_bad = ~raster.covered_sweeps(C0[tube_q], C1[tube_q], QQ[tube_q], EE[tube_q])
     keep = fe.ok.copy()
@@ -502,8 +510,7 @@ def _refute_cover(cells, ranges, raster: Raster, must_cover, enclose, max_iter: 
         idx = np.nonzero(in_k)[0]
         fk = _place([(np.searchsorted(idx, i), f) for i, f, _ in parts], len(idx))
         owner, C0, C1, QQ, EE = fk.sweep_queries()
-        J1 = C0.shape[0] // len(idx)
-        img_q = np.nonzero((np.arange(len(owner)) % J1) == J1 - 1)[0]
+        img_q = _image_queries(len(idx), C0.shape[0] // len(idx))
         keep = static[idx].copy()
         good = ~in_k
         good[idx] = keep
@@ -512,8 +519,7 @@ def _refute_cover(cells, ranges, raster: Raster, must_cover, enclose, max_iter: 
         if not optimistic.covered(lo, hi).all():
             log.debug("viable_set: must_cover refuted at layer %d (%d of %d cells enclosed)", layer, len(idx), n)
             return True, parts
-        J1 = sw[1].shape[0] // len(frontier)
-        img = np.arange(len(frontier)) * J1 + J1 - 1            # each cell's image row
+        img = _image_queries(len(frontier), sw[1].shape[0] // len(frontier))     # each cell's image row
         c, Q, e = sw[1][img], sw[3][img], sw[4][img]
         half = np.einsum("nij,nj->ni", np.abs(Q), e)
         fin = ok & np.all(np.isfinite(c), axis=1) & np.all(np.isfinite(half), axis=1)
@@ -644,9 +650,8 @@ def viable_set(paving: Paving, field: VectorField | None = None, cell_size: floa
     if bar is not None:
         bar.update(1)
     owner, C0, C1, QQ, EE = sweeps
-    J1 = C0.shape[0] // n                      # J sweeps + 1 image per cell
     # (b) the image at the horizon must land in kept cells: greatest fixed point
-    img_q = np.nonzero((np.arange(len(owner)) % J1) == J1 - 1)[0]
+    img_q = _image_queries(n, C0.shape[0] // n)          # J sweeps + 1 image per cell
     raster.build(ranges, keep)
     it = _gfp(raster, ranges, keep, owner, img_q, C0, C1, QQ, EE, max_iter)
     if bar is not None:

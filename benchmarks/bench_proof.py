@@ -14,8 +14,9 @@ Side by side, with the same code and resolution (eps 0.1, cells 0.5 m):
 
 Prints INSIDE and V areas [m²], their ratio, the backup speed, the tail verdict and the times; then, on the
 cells of the limit cycle (the ones any proved tail must keep), the share that passes the ZOH proof by the
-continuous-time bound of S5' (W_cell ≤ W_max) and by the sampled-data bound of S6 (D̄ ≤ D_max), same cells,
-same error radius, same run (``followset.error_set``).
+continuous-time bound of S5' (W_cell ≤ W_max), by the sampled-data bound of S6 (D̄ ≤ D_max) and, for a
+rotation-equivariant field, by its radial form S6-R, same cells, same error radius, same run
+(``followset.error_set``).
 """
 
 from __future__ import annotations
@@ -51,7 +52,7 @@ def zoh_routes(spec, cert, cell_size: float = 0.5) -> dict:
     import numpy as np
     from followset import interval as ia
     from followset.certificate import TAIL_REFINE, TAIL_SPLITS, TAIL_Y_SPLITS, _cycle_cells, tail_problem
-    from followset.error_set import sampled_zoh_bound, zoh_terms
+    from followset.error_set import cell_radii, radial_zoh_bound, sampled_zoh_bound, zoh_terms
     from followset.viability import split_cells
     tp = tail_problem(spec, cert.backup_speed)
     ses = tp["error_set"]
@@ -64,8 +65,13 @@ def zoh_routes(spec, cert, cell_size: float = 0.5) -> dict:
     W = zoh_terms(tp["field"], y1, y2, ses.region, tp["envelope"], float(ses.h), TAIL_SPLITS,
                   y_splits=TAIL_Y_SPLITS)["W"]
     D = sampled_zoh_bound(tp["field"], y1, y2, ses, tp["envelope"], TAIL_SPLITS, TAIL_Y_SPLITS, refine=TAIL_REFINE)
+    center = tp["field"].rotation_center()
+    s6r = None
+    if center is not None:          # S6-R, from the cells' radii (rotation-equivariant fields)
+        Dr = radial_zoh_bound(tp["field"], *cell_radii(center, y1, y2), ses, tp["envelope"], TAIL_SPLITS)
+        s6r = float(np.mean(Dr <= ses.D_max))
     return {"cells": len(cells), "s5": float(np.mean(W <= ses.region.W_max)), "s6": float(np.mean(D <= ses.D_max)),
-            "W_max": ses.region.W_max, "D_max": ses.D_max, "r": float(ses.r)}
+            "s6r": s6r, "W_max": ses.region.W_max, "D_max": ses.D_max, "r": float(ses.r)}
 
 
 def main(argv=None) -> None:
@@ -87,13 +93,15 @@ def main(argv=None) -> None:
               f"{'yes' if r['tail_proved'] else 'no'} ({zoh}) | {r['s_before']:.1f}, {r['s_after']:.1f} |",
               flush=True)
     print()
-    print("| map | error radius r [m/s] | limit-cycle cells | pass S5' (W ≤ W_max) | pass S6 (D̄ ≤ D_max) |")
-    print("|---|---|---|---|---|")
+    print("| map | error radius r [m/s] | limit-cycle cells | pass S5' (W ≤ W_max) | pass S6 (D̄ ≤ D_max) | "
+          "pass S6-R (radial, D̄ ≤ D_max) |")
+    print("|---|---|---|---|---|---|")
     for r in rows:
         z = zoh_routes(r["spec"], r["cert"])
         if z["cells"]:
+            s6r = "— (no rotation centre)" if z["s6r"] is None else f"{100 * z['s6r']:.0f}%"
             print(f"| {r['map']} | {z['r']:.3g} | {z['cells']} | {100 * z['s5']:.0f}% (W_max {z['W_max']:.3g} m/s²) | "
-                  f"{100 * z['s6']:.0f}% (D_max {z['D_max']:.3g} m/s³) |", flush=True)
+                  f"{100 * z['s6']:.0f}% (D_max {z['D_max']:.3g} m/s³) | {s6r} |", flush=True)
 
 
 if __name__ == "__main__":

@@ -19,7 +19,8 @@ and clipped to the agent's actuator envelope (the map's ``envelope``, =
   rate and flat inputs fit the envelope minus the reserve);
 * R (``robust``): the INSIDE cells where, for every error in E, β lies in the interior
   of the agent's input set (A4: the envelope leaves it unchanged) and the enclosure D̄ of
-  the held-input mismatch over a control period is ≤ D_max (A5: E stays invariant, S6);
+  the held-input mismatch over a control period is ≤ D_max (A5: E stays invariant, S6; for a
+  rotation-equivariant field also S6-R, from the cell's radii about the centre, the smaller bound);
 * V ⊂ R (``viable``): cells from which every solution of ẏ = Ψ_v(y) + e, |e| ≤ e_max,
   stays in R forever (A7, :func:`followset.viability.viable_set` with a disturbance);
 * a validated check that Ψ's limit cycle lies in V (a validated tube of one
@@ -778,18 +779,30 @@ def tail_cell_checks(tp: dict, cells: np.ndarray, actuator=None) -> dict:
     """Per cell (K, 2, 2): ``actuator`` (A4: β over the cell × the error region inside the interior of the agent's
     set) and ``zoh`` (D̄ [m/s³] ≥ sup|D'| over a held period from the cell, +inf where A4 fails; A5 by S6 of
     :mod:`followset.error_set`: E(c) is invariant at the samples, and the region between them, while
-    D̄ ≤ D_max). Both by the levels of :data:`TAIL_LEVELS`, cheapest first (a cell beyond :data:`TAIL_HOPELESS`
-    after the first stops there). ``actuator``: the A4 verdicts of these cells when already computed."""
-    from .error_set import sampled_zoh_bound
+    D̄ ≤ D_max). For a field with a rotation centre, S6-R first (:func:`~followset.error_set.radial_zoh_bound`,
+    from the cell's radii: the same radial pieces for every cell, so any set of cells gets the same verdicts);
+    then the box levels of :data:`TAIL_LEVELS` on the cells where it does not apply (and, for other fields, on
+    every cell), cheapest first (a cell beyond :data:`TAIL_HOPELESS` after the first stops there); each bound is
+    valid, the smallest is kept; a cell left above D_max is out of R, which never costs safety. ``actuator``: the A4 verdicts of these cells when already computed."""
+    from .error_set import cell_radii, radial_zoh_bound, sampled_zoh_bound
     if len(cells) == 0:
         return {"actuator": np.zeros(0, bool), "zoh": np.zeros(0)}
     err, env = tp["error_set"], tp["envelope"]
     act = _actuator_checks(tp, cells) if actuator is None else np.asarray(actuator, bool)
     D = np.full(len(cells), np.inf)        # a cell failing A4 is out of R whatever its ZOH bound: not computed
     D_max = float(err.D_max)
+    center = tp["field"].rotation_center()
+    boxed = act.copy()                     # the cells the box levels may try
+    if center is not None and act.any():   # S6-R first: a cell's bound from its range of radii alone
+        on = np.nonzero(act)[0]
+        y1, y2 = _cell_intervals(cells[on])
+        D[on] = radial_zoh_bound(tp["field"], *cell_radii(center, y1, y2), err, env, TAIL_SPLITS)
+        # the box levels only where S6-R does not apply (its band reaches the centre): where it gives a finite
+        # bound above D_max they almost never prove the cell (paper's 9 m loiter: 2 of 411, for 1.4 s)
+        boxed &= ~np.isfinite(D)
     for k, (splits, y_splits, refine) in enumerate(TAIL_LEVELS):
         hopeless = (D > TAIL_HOPELESS * D_max) if k > 0 else np.zeros(len(D), bool)
-        todo = np.nonzero(act & ~(D <= D_max) & ~hopeless)[0]
+        todo = np.nonzero(boxed & ~(D <= D_max) & ~hopeless)[0]
         if len(todo) == 0:
             break
         y1, y2 = _cell_intervals(cells[todo])
@@ -809,6 +822,17 @@ def _cycle_cells(field, cells: np.ndarray) -> np.ndarray:
     inside = ((pts[:, None, 0] >= cells[None, :, 0, 0]) & (pts[:, None, 0] <= cells[None, :, 0, 1])
               & (pts[:, None, 1] >= cells[None, :, 1, 0]) & (pts[:, None, 1] <= cells[None, :, 1, 1]))
     return np.nonzero(inside.any(axis=0))[0]
+
+
+def _tube_cells(cells: np.ndarray, boxes: np.ndarray) -> np.ndarray:
+    """Indices of the cells (K, 2, 2) whose interior meets a box of ``boxes`` (M, 2, 2): cells never overlap, so
+    a V covering the boxes holds every one of them (the cells a proved tail must keep, beyond the float cycle's)."""
+    hit = np.zeros(len(cells), bool)
+    for i in range(0, len(boxes), 64):
+        b = boxes[i:i + 64]
+        hit |= np.any((cells[None, :, 0, 0] < b[:, None, 0, 1]) & (cells[None, :, 0, 1] > b[:, None, 0, 0])
+                      & (cells[None, :, 1, 0] < b[:, None, 1, 1]) & (cells[None, :, 1, 1] > b[:, None, 1, 0]), axis=0)
+    return np.nonzero(hit)[0]
 
 
 def _abstraction_horizon(paving: Paving, cell_size: float) -> dict:
@@ -841,7 +865,12 @@ def _prove_tail(tp: dict, paving: Paving, cell_size: float, progress) -> dict:
            "dropped_actuator": 0, "dropped_zoh": 0, "zoh_min": None, "zoh_sup": None, "D_max": D_max,
            "disturbance": float(err.e_max)}
     robust = np.zeros((0, 2, 2))
+    # the cells V_r must keep: those of the float cycle and those meeting its validated tube (every tube box must
+    # be covered), checked first, with every A4 level, so that a tail that cannot close is refused cheaply
+    tube = cycle_tube(paving.field)
     first = _cycle_cells(paving.field, cells)
+    if tube is not None and len(cells):
+        first = np.union1d(first, _tube_cells(cells, tube[1].boxes))
     if len(first):
         parts = [(True, first), (False, np.setdiff1d(np.arange(len(cells)), first))]
     else:        # no known cycle: a deterministic probe of at most PROBE_CELLS cells first, then the rest
@@ -855,7 +884,8 @@ def _prove_tail(tp: dict, paving: Paving, cell_size: float, progress) -> dict:
             if not act.all():
                 out["checked_cells"] = int(len(part))
                 out["dropped_actuator"] = int((~act).sum())
-                out["reason"] = (f"the tail proof does not close on the limit cycle's cells: {int((~act).sum())} of "
+                out["reason"] = (f"the tail proof does not close on the limit cycle's cells (the float cycle's "
+                                 f"and its tube's): {int((~act).sum())} of "
                                  f"{len(part)} fail actuator feasibility (A4: β for some error of E leaves the "
                                  f"interior of the agent's input set; ZOH bound not evaluated, D_max {D_max:.3g} "
                                  f"m/s³)")
@@ -879,7 +909,8 @@ def _prove_tail(tp: dict, paving: Paving, cell_size: float, progress) -> dict:
             return {"tail": out, "robust": np.zeros((0, 2, 2)), "V": None}
         if on_cycle and not keep.all():
             zmin = out["zoh_min"] if out["zoh_min"] is not None else math.inf
-            out["reason"] = (f"the tail proof does not close on the limit cycle's cells: {int((~keep).sum())} of "
+            out["reason"] = (f"the tail proof does not close on the limit cycle's cells (the float cycle's and "
+                             f"its tube's): {int((~keep).sum())} of "
                              f"{len(part)} fail (actuator feasibility {int((~chk['actuator']).sum())}, ZOH bound "
                              f"{int((chk['actuator'] & ~ok_zoh).sum())}; smallest ZOH bound {zmin:.3g} vs "
                              f"D_max {D_max:.3g} m/s³ at control period {tp['control_period']} s)")
@@ -895,7 +926,6 @@ def _prove_tail(tp: dict, paving: Paving, cell_size: float, progress) -> dict:
     # (cheaper; the larger V at small ε/v), then real time with the absolute ε (the larger V at large ε/v).
     # V must cover the cycle's tube (must_cover): each route first bounds V from above on the cells nearest to
     # the tube, and stops there, at a fraction of the cost, when even that bound does not cover it
-    tube = cycle_tube(paving.field)
     must = None if tube is None else tube[1].boxes
     why = []
     for mode in ("rescaled", "real"):

@@ -126,8 +126,20 @@ stays in R (A7, driven by |e| ≤ r at every time): ξ ∈ E(c) at every sample 
 budget D_max is linear in r and ~1/h: 6.9·r m/s³ at h = 0.1 s and gains (2, 1), against the ≈ 2.7·r left by
 S5' after the stale-feedback term (measured on the built-in maps: ``benchmarks/bench_proof.py``).
 
+**S6-R (rotation-equivariant fields, :func:`radial_zoh_bound`).** Same statement as S6, with D̄ of a cell taken from
+its range of radii [r_lo, r_hi] about the field's rotation centre c (:meth:`~followset.fields.VectorField.
+rotation_center`; Loiter and ConstantSpeed of a Loiter): if Ψ(c + Rp) = RΨ(c + p) for every rotation R, rotating a
+held period about c gives a held period with the same held input (a is in the heading frame) and |D'| unchanged,
+and E(c⁺) is rotation invariant, so the sup of |D'| over the cell's period region is at most the sup over the
+radial segment at angle 0, for the radii [r_lo − ρ_r, r_hi + ρ_r] (ρ_r > h·sup|d|y − c|/dt|, the radial speed
+only), the held inputs of the segment [r_lo, r_hi], and ξ ∈ E(c_i⁺). Proof: the first-exit argument of S6 with
+"y leaves the inflated cell" replaced by "|y − c| leaves [r_lo − ρ_r, r_hi + ρ_r]", at each instant applied to
+the motion rotated so that y(t) is at angle 0. The tangential extent of the cell and the tangential motion over
+the period cost nothing: on harbor's and paper's 9 m loiters at 1 m/s the bound is ~2.4× smaller than the box
+route's (every cell of the cycle passes at r = 0.03 m/s, 5 % of them by the box route).
+
 The certificate keeps a cell in the robust set R only if :func:`actuator_feasible` (over the region E(c_i⁺),
-which holds E(c)) and D̄ ≤ D_max (:func:`sampled_zoh_bound`, S6). Not covered here: the RK4 and float error of
+which holds E(c)) and D̄ ≤ D_max (:func:`sampled_zoh_bound`, S6, or :func:`radial_zoh_bound`, S6-R, the smaller). Not covered here: the RK4 and float error of
 the env (A2, its ε_RK; the applied β's float error enters as ``beta_error``, 0 by default); R's invariance (A7).
 """
 
@@ -148,7 +160,8 @@ from .interval.rounding import down, up, widen_up
 
 __all__ = ["Ellipsoid", "EllipsoidError", "design_ellipsoid", "check_ellipsoid", "ErrorSet", "error_set",
            "flat_box", "beta_box", "actuator_feasible", "zoh_bound", "zoh_terms", "ell_feedback_sup", "E_MARGIN",
-           "FORMAT", "SampledErrorSet", "sampled_error_set", "sampled_matrix", "sampled_zoh_bound", "SAMPLED_FORMAT"]
+           "FORMAT", "SampledErrorSet", "sampled_error_set", "sampled_matrix", "sampled_zoh_bound", "SAMPLED_FORMAT",
+           "radial_zoh_bound", "cell_radii", "RADIAL_PIECE", "RADIAL_REFINE"]
 
 log = logging.getLogger(__name__)
 
@@ -1246,6 +1259,33 @@ def _joint_bound(field, c1, c2, err: ErrorSet, k1, k0, splits, w_try):
         out_G[sl] = val
     return out_G
 
+def _held_dprime(field, c1, c2, A1, A2, err: ErrorSet, k1, k0, splits, w_try=None):
+    """sup|D'| (S5') over y ∈ box i of (c1, c2), ξ ∈ E(c⁺) (``splits``⁴ sub-boxes, pruned) and the held input
+    a_k ∈ (A1[i], A2[i]): (D_a, D_w), each (M,) [m/s³] (+inf where undefined). D_a is valid unconditionally,
+    D_w (the second form of :func:`_feedforward`) while |w| ≤ ``w_try`` (+inf when ``w_try`` is None)."""
+    Es, EDs = _err_box(err, c1.shape[0])
+    S = splits ** 4
+    parts = []
+    for sl in _batches(c1.shape[0], S):
+        terms = _field_terms(field, c1[sl], c2[sl], True)
+        sub = _error_subboxes([Es[0][sl], Es[1][sl]], [EDs[0][sl], EDs[1][sl]], splits)
+        keep = _keep(err, sub[:2], sub[2:])
+        with np.errstate(all="ignore"):
+            out = _core(terms, sub[:2], sub[2:], k1, k0, False)
+            A1s, A2s = _ymat(A1[sl]), _ymat(A2[sl])
+            ms = []
+            for wt in (None, w_try):
+                if wt is None and ms:
+                    ms.append(np.full(len(ms[0]), np.inf))
+                    continue
+                D1, D2 = _feedforward(terms, out, A1s, A2s, wt)
+                m = ia.sqrt(ia.sqr(D1) + ia.sqr(D2)).hi
+                ms.append(np.where(keep, np.where(np.isnan(m), np.inf, m), 0.0).max(axis=1))
+        parts.append(ms)
+    return (np.concatenate([p[0] for p in parts]) if parts else np.zeros(0),
+            np.concatenate([p[1] for p in parts]) if parts else np.zeros(0))
+
+
 def zoh_terms(field, y1, y2, err: ErrorSet, envelope, h: float, splits: int = 2, y_splits: int = 1,
               held: str = "beta", beta_error: float = 0.0, w_try: float | None = None, joint: bool = False) -> dict:
     """The pieces of the structured bound (S5') for N cells: dict of (N,) float arrays
@@ -1295,22 +1335,7 @@ def zoh_terms(field, y1, y2, err: ErrorSet, envelope, h: float, splits: int = 2,
     rep = ys * ys
     A1r = ia.Interval(np.repeat(A1.lo, rep), np.repeat(A1.hi, rep))
     A2r = ia.Interval(np.repeat(A2.lo, rep), np.repeat(A2.hi, rep))
-    Es, EDs = _err_box(err, c1.shape[0])
-    S = splits ** 4
-    Dmax = []
-    for sl in _batches(c1.shape[0], S):
-        terms = _field_terms(field, c1[sl], c2[sl], True)
-        sub = _error_subboxes([Es[0][sl], Es[1][sl]], [EDs[0][sl], EDs[1][sl]], splits)
-        keep = _keep(err, sub[:2], sub[2:])
-        with np.errstate(all="ignore"):
-            out = _core(terms, sub[:2], sub[2:], k1, k0, False)
-            A1s, A2s = _ymat(A1r[sl]), _ymat(A2r[sl])
-            ms = []
-            for wt in (None, w_try):
-                D1, D2 = _feedforward(terms, out, A1s, A2s, wt)
-                m = ia.sqrt(ia.sqr(D1) + ia.sqr(D2)).hi
-                ms.append(np.where(keep, np.where(np.isnan(m), np.inf, m), 0.0).max(axis=1))
-        Dmax.append(ms)
+    D_a, D_w = _held_dprime(field, c1, c2, A1r, A2r, err, k1, k0, splits, w_try)
     S_l = ell_feedback_sup(err)
     # Grönwall (S5'): |w(t)| ≤ |w0|·e^{k1 t} + (D̄ + S_ℓ)(e^{k1 t} − 1)/k1, t ≤ h
     x = up(k1 * h)
@@ -1320,8 +1345,8 @@ def zoh_terms(field, y1, y2, err: ErrorSet, envelope, h: float, splits: int = 2,
     def gronwall(D):
         with np.errstate(all="ignore"):
             return up(up(up(D + S_l) * phi) + up(w0 * growth))
-    D_a = np.concatenate([p[0] for p in Dmax]).reshape(n, rep).max(axis=1)      # valid unconditionally
-    D_w = np.concatenate([p[1] for p in Dmax]).reshape(n, rep).max(axis=1)      # valid while |w| ≤ w_try
+    D_a = D_a.reshape(n, rep).max(axis=1)      # valid unconditionally
+    D_w = D_w.reshape(n, rep).max(axis=1)      # valid while |w| ≤ w_try
     W_a, W_w = gronwall(D_a), gronwall(D_w)
     closed = W_w < w_try            # continuity: then |w| ≤ W_w < w_try on the whole period
     W = np.where(closed, np.minimum(W_w, W_a), W_a)
@@ -1624,3 +1649,148 @@ def sampled_zoh_bound(field, y1, y2, ses: SampledErrorSet, envelope, splits: int
         np.maximum.at(box, own, Dp)
         D = np.minimum(D, box)
     return D
+
+
+# ---------------------------------------------------------------------------- S6-R: rotation-equivariant fields
+#: [m] width of the radial pieces of :func:`radial_zoh_bound` (a power of two: piece k is exactly [k·δ, (k+1)·δ])
+RADIAL_PIECE = 1.0 / 16.0
+#: halvings of a radial piece whose bound exceeds D_max (each half with its own a-priori band and held input)
+RADIAL_REFINE = 2
+
+
+def cell_radii(center, y1, y2) -> tuple[np.ndarray, np.ndarray]:
+    """The range [r_lo, r_hi] of |y − c| over each box (N,) (outward rounded: r_lo ≤ the true minimum, r_hi ≥
+    the true maximum; r_lo = 0 when the box holds c). Domain: finite boxes, ``center`` a finite 2-tuple."""
+    y1, y2 = _check_boxes(y1, y2)
+    cx, cy = (float(v) for v in center)
+    with np.errstate(all="ignore"):
+        d2 = ia.sqr(y1 - cx) + ia.sqr(y2 - cy)
+        r = ia.sqrt(ia.Interval(np.maximum(d2.lo, 0.0), d2.hi))
+    return np.maximum(r.lo, 0.0), r.hi
+
+
+def _segment(cx, cy, lo, hi):
+    """The boxes c + ([lo, hi] × {0}) (outward rounded): the radial segment at angle 0 of the radii [lo, hi]."""
+    n = len(lo)
+    return ia.Interval(cx) + ia.Interval(lo, hi), ia.Interval(np.full(n, cy), np.full(n, cy))
+
+
+def _radial_rho(field, cx, cy, a, b, err: ErrorSet, h):
+    """ρ (n,) [m] with h·S_r < ρ, S_r ≥ sup |d|y − c|/dt| over the annulus a − ρ ≤ |y − c| ≤ b + ρ and ξ ∈ E(c⁺),
+    and the rows where one was found with a − ρ > 0. By equivariance, S_r is the sup of |Ψ1 + e1| on the
+    segment at angle 0 (there u = (y − c)/|y − c| = (1, 0) and d|y − c|/dt = u·ẏ = Ψ1 + e1), |e1| ≤ e_box."""
+    def speed(lo, hi):
+        s1, s2 = _segment(cx, cy, lo, hi)
+        with np.errstate(all="ignore"):
+            p1 = field.interval_centered("psi", s1, s2)[0]
+            return up(np.maximum(np.abs(p1.lo), np.abs(p1.hi)) + err.e_box)
+    rho = up(up(h * speed(a, b)) * 1.25)
+    ok = np.isfinite(rho)
+    rho = np.where(ok, rho, 0.0)
+    good = np.zeros(len(a), bool)
+    for _ in range(4):
+        hs = up(h * speed(down(a - rho), up(b + rho)))
+        good = np.isfinite(hs) & (hs < rho)
+        if np.all(good | ~ok):
+            break
+        rho = np.where(good | ~ok, rho, up(hs * 1.25))
+        rho = np.where(np.isfinite(rho), rho, 0.0)
+    return rho, ok & good & (down(a - rho) > 0)
+
+
+def _radial_pieces(field, cx, cy, a, b, ses: SampledErrorSet, k1, k0, splits, beta_error):
+    """D̄ (n,) of the radial pieces [a, b] (S6-R): sup|D'| for y(t_k) with |y(t_k) − c| ∈ [a, b]; +inf where
+    anything is undefined or the a-priori band reaches the centre."""
+    err, h = ses.region, float(ses.h)
+    n = len(a)
+    if n == 0:
+        return np.zeros(0)
+    rho, ok = _radial_rho(field, cx, cy, a, b, err, h)
+    s1, s2 = _segment(cx, cy, a, b)
+    E0, ED0 = _err_box(err, n)
+    with np.errstate(all="ignore"):
+        bk = beta_box(field, s1, s2, (E0[0], E0[1]), (ED0[0], ED0[1]), k1, k0, splits=splits, prune=err)
+    db = ia.Interval(-beta_error, beta_error)
+    A1, A2 = bk[0] + db, bk[1] + db
+    r1, r2 = _segment(cx, cy, down(a - rho), up(b + rho))
+    D, _ = _held_dprime(field, r1, r2, A1, A2, err, k1, k0, splits)
+    fin = ok & np.isfinite(A1.lo) & np.isfinite(A1.hi) & np.isfinite(A2.lo) & np.isfinite(A2.hi)
+    return np.where(fin & np.isfinite(D), D, np.inf)
+
+
+def radial_zoh_bound(field, r_lo, r_hi, ses: SampledErrorSet, envelope, splits: int = 2, beta_error: float = 0.0,
+                     piece: float = RADIAL_PIECE, refine: int = RADIAL_REFINE) -> np.ndarray:
+    """D̄ (N,) [m/s³] of S6 for the cells whose radii |y − c| about the field's rotation centre c span
+    [r_lo[i], r_hi[i]] (:func:`cell_radii`), +inf where not applicable. Same claim as :func:`sampled_zoh_bound`
+    (D̄ ≥ sup|D'| over a held period from the cell), by **S6-R**:
+
+    Let Ψ be equivariant about c (:meth:`followset.fields.VectorField.rotation_center`: Ψ(c + Rp) = RΨ(c + p)
+    for every rotation R). Rotating a held period's motion about c (y ↦ c + R(y − c), ξ ↦ Rξ, the heading
+    z5 ↦ z5 + angle) gives a held period of the same field with the same held input a_k (a1, a2 are
+    components in the heading frame, the same in every rotated frame) and D' ↦ R·D', so |D'| depends on y only
+    through |y − c|. E(c⁺) is rotation invariant (V(Rξ) = V(ξ) by the ⊗I₂ structure), hence so is the set of held
+    inputs β({|y − c| ∈ [a, b]} × E(c⁺)), which therefore equals β over the radial segment at angle 0. So for
+    y(t_k) with |y(t_k) − c| ∈ [a, b] (a radial piece) and t in the period: rotating the motion so that y(t)
+    lies at angle 0, |D'(t)| ≤ sup|D'| over the segment {c + (ρ, 0) : ρ ∈ [a − ρ_r, b + ρ_r]} × E(c⁺) × the held
+    inputs of the segment [a, b], as long as |y(t) − c| stays in [a − ρ_r, b + ρ_r]. It does (first exit): the
+    radius moves at |d|y − c|/dt| ≤ S_r, the sup of |Ψ1 + e1| on that segment (:func:`_radial_rho`), and
+    h·S_r < ρ_r; a − ρ_r > 0 is required (the motion stays off the centre). A cell's D̄ is the max over the
+    pieces of the fixed grid [k·piece, (k+1)·piece] that meet [r_lo, r_hi] (every start radius is in one), so
+    the same piece always gets the same bound (certify and verify agree whatever cells they ask about).
+
+    The gain over the box route: a cell's bound no longer pays for its tangential extent nor for the
+    tangential motion over the period (both are free by symmetry), only for the radial ones. ``refine``:
+    pieces whose bound exceeds ``ses.D_max`` are halved (each half with its own band and held input, the
+    smaller of the two valid bounds kept), ``refine`` times. ``piece``: a power of two [m]."""
+    if not isinstance(ses, SampledErrorSet):
+        raise ValueError(f"radial_zoh_bound: parameter 'ses' must be a SampledErrorSet, got {type(ses).__name__}")
+    center = field.rotation_center()
+    if center is None:
+        raise ValueError(f"radial_zoh_bound: parameter 'field' ({type(field).__name__}) is not rotation-equivariant "
+                         f"(rotation_center() is None); use sampled_zoh_bound")
+    if isinstance(piece, bool) or not isinstance(piece, float) or not (piece > 0 and math.frexp(piece)[0] == 0.5):
+        raise ValueError(f"radial_zoh_bound: parameter 'piece' must be a power of two [m], got {piece!r}")
+    if isinstance(refine, bool) or not isinstance(refine, (int, np.integer)) or not 0 <= refine <= 6:
+        raise ValueError(f"radial_zoh_bound: parameter 'refine' must be an int in [0, 6], got {refine!r}")
+    r_lo, r_hi = np.asarray(r_lo, float), np.asarray(r_hi, float)
+    if r_lo.shape != r_hi.shape or r_lo.ndim != 1:
+        raise ValueError(f"radial_zoh_bound: parameters 'r_lo', 'r_hi' must be 1-D of one shape, got {r_lo.shape}, "
+                         f"{r_hi.shape}")
+    if not (np.all(np.isfinite(r_lo)) and np.all(np.isfinite(r_hi)) and np.all((0 <= r_lo) & (r_lo <= r_hi))):
+        raise ValueError("radial_zoh_bound: parameters 'r_lo', 'r_hi' must be finite with 0 <= r_lo <= r_hi")
+    splits = _check_splits(splits)
+    beta_error = _check_beta_error(beta_error)
+    _envelope_values(envelope)                       # checks it
+    k1, k0 = _gains_of(ses.region, envelope)
+    cx, cy = (float(v) for v in center)
+    if len(r_lo) == 0:
+        return np.zeros(0)
+    k_lo = np.floor(r_lo / piece).astype(np.int64)
+    k_hi = np.floor(r_hi / piece).astype(np.int64)
+    n0 = k_hi - k_lo + 1
+    o0 = np.concatenate([[0], np.cumsum(n0)[:-1]])
+    keys = np.unique(np.repeat(k_lo - o0, n0) + np.arange(int(n0.sum())))
+    a = keys * piece
+    b = (keys + 1) * piece
+    D = _radial_pieces(field, cx, cy, a, b, ses, k1, k0, splits, beta_error)
+    # halve the pieces that fail: the owner's bound is the max over its parts, and the smaller valid bound is kept
+    own, pa, pb, pd = np.arange(len(keys)), a, b, D.copy()
+    for _ in range(refine):
+        fail = pd > ses.D_max
+        if not fail.any():
+            break
+        m = 0.5 * (pa[fail] + pb[fail])               # exact: the ends are multiples of a power of two
+        ca, cb = np.concatenate([pa[fail], m]), np.concatenate([m, pb[fail]])
+        cd = _radial_pieces(field, cx, cy, ca, cb, ses, k1, k0, splits, beta_error)
+        own = np.concatenate([own[~fail], np.tile(own[fail], 2)])
+        pa, pb = np.concatenate([pa[~fail], ca]), np.concatenate([pb[~fail], cb])
+        pd = np.concatenate([pd[~fail], cd])
+        box = np.full(len(keys), -np.inf)
+        np.maximum.at(box, own, pd)
+        D = np.minimum(D, box)
+    # each cell: the max over its own run of pieces keys[start:stop] (runs of cells overlap, so gather them)
+    start = np.searchsorted(keys, k_lo)
+    count = np.searchsorted(keys, k_hi) + 1 - start
+    offsets = np.concatenate([[0], np.cumsum(count)[:-1]])
+    idx = np.repeat(start - offsets, count) + np.arange(int(count.sum()))
+    return np.maximum.reduceat(D[idx], offsets)

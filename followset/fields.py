@@ -230,6 +230,14 @@ class VectorField:
         """The same field with unit speed (time scaling only)."""
         return dataclasses.replace(self, speed=1.0)
 
+    def rotation_center(self) -> tuple[float, float] | None:
+        """A point c [m] about which Ψ is equivariant under every rotation R, Ψ(c + R·p) = R·Ψ(c + p) for all p,
+        or None (the default: no symmetry claimed). A claim of the field's class, from its formula (never read
+        from a file); the tail proof uses it to bound a cell by its range of radii |y − c| alone
+        (:func:`followset.error_set.radial_zoh_bound`). Each class returning a centre is tested for
+        equivariance of Ψ, JΨ, HΨ and ∂³Ψ (``tests/test_fields.py``)."""
+        return None
+
     # -- limit cycle: the one finder (followset.cycles) ----------------------------
     def cycle_point(self) -> np.ndarray | None:
         """A point (2,) of Ψ's attracting limit cycle, or None when none is known
@@ -628,6 +636,11 @@ class Loiter(VectorField):
     def period(self) -> float:
         return 2 * math.pi * self.radius / self.speed
 
+    def rotation_center(self) -> tuple[float, float]:
+        """``center``: Ψ = k·[±J·p + g(|p|²)·p] with J the quarter turn, which commutes with every rotation,
+        and a radial gain g of |p|² only, so Ψ(c + R·p) = R·Ψ(c + p)."""
+        return self.center
+
     def _symbolic(self, p):
         q1, q2 = Y1 - p["cx"], Y2 - p["cy"]
         r2 = q1**2 + q2**2
@@ -752,6 +765,10 @@ class ConstantSpeed(VectorField):
             raise AttributeError(f"ConstantSpeed: no period: the base field type {type(self.base).__name__} has "
                                  f"no known limit cycle (known: Loiter, VanDerPol)")
         return self.cycle_length / self.speed
+
+    def rotation_center(self) -> tuple[float, float] | None:
+        """The base's: v·Ψ/|Ψ| is equivariant wherever Ψ is (|R·Ψ| = |Ψ|)."""
+        return self.base.rotation_center()
 
     def cycle_point(self) -> np.ndarray | None:
         """The base's cycle point (same streamlines, so the same cycle), or None."""

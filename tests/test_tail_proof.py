@@ -58,14 +58,19 @@ def test_islands_tail_is_proved_and_every_claim_holds(islands):
         assert np.all(~chk["actuator"] | (chk["zoh"] > es.D_max))
 
 
-def test_the_cheap_first_levels_prove_exactly_what_the_full_level_and_the_cheap_ones_prove(islands):
+def test_the_cheap_first_levels_prove_exactly_what_the_full_level_and_the_cheap_ones_prove(islands, monkeypatch):
     """TAIL_LEVELS runs a cell's next level only while the previous ones did not prove it (and its first bound is
     within TAIL_HOPELESS × D_max): its verdicts are the union of each level's own verdicts on those cells, and its
-    D̄ is the smallest bound of the levels it ran (each a valid bound)."""
+    D̄ is the smallest bound of the levels it ran (each a valid bound). The box levels alone here: the islands'
+    loiter is rotation-equivariant, and with its centre S6-R comes first (the last part of this test)."""
     from followset.certificate import TAIL_HOPELESS, TAIL_LEVELS, _cell_intervals
-    from followset.error_set import sampled_zoh_bound
+    from followset.error_set import cell_radii, radial_zoh_bound, sampled_zoh_bound
+    from followset.fields import Loiter
     spec, cert, _ = islands
     tp = tail_problem(spec, cert.backup_speed)
+    center = tp["field"].rotation_center()
+    assert center is not None
+    monkeypatch.setattr(Loiter, "rotation_center", lambda self: None)
     cells = split_cells(cert.paving.inside, cert.manifest["viable"]["cell_size"])
     cells = cells[np.linspace(0, len(cells) - 1, 120).astype(int)]
     D_max = float(tp["error_set"].D_max)
@@ -80,6 +85,16 @@ def test_the_cheap_first_levels_prove_exactly_what_the_full_level_and_the_cheap_
     assert np.array_equal(chk["zoh"] <= D_max, proved)
     assert np.all(chk["zoh"][act] >= np.min(own, axis=0)[act])
     assert (own[0] <= D_max).sum() < (own[-1] <= D_max).sum() <= proved.sum()   # the levels differ here
+    # with the centre: S6-R's bound wherever it applies (finite), the box cascade only where it does not
+    monkeypatch.undo()
+    radial = radial_zoh_bound(tp["field"], *cell_radii(center, y1, y2), tp["error_set"], tp["envelope"], TAIL_SPLITS)
+    both = tail_cell_checks(tp, cells)
+    fin = act & np.isfinite(radial)
+    assert fin.sum() > 0.9 * act.sum()
+    assert np.array_equal(both["zoh"][fin], radial[fin])
+    assert np.array_equal(both["zoh"][act & ~fin], chk["zoh"][act & ~fin])
+    assert (both["zoh"] <= D_max).sum() >= proved.sum()
+    assert np.median(both["zoh"][fin]) < 0.8 * np.median(chk["zoh"][fin])         # and its bounds are tighter
 
 
 def test_islands_certificate_verifies_from_scratch(islands):
@@ -182,3 +197,64 @@ def test_the_actuator_cascade_proves_the_union_of_its_levels_and_a4_does_not_bin
     assert (~former).sum() > 0 and chk.all()
     fresh = tail_cell_checks(tp, cyc[:8])               # A4 holds there, the ZOH bound decides
     assert fresh["actuator"].all() and np.all(np.isfinite(fresh["zoh"]))
+
+
+@pytest.fixture(scope="module")
+def harbor_tight():
+    """harbor's west-south loiter with |e| ≤ 0.02 m/s (the map's member ``west-south-tight``), certified."""
+    spec = dict(load_map("harbor").members())["west-south-tight"]
+    return spec, cached_certificate(spec)
+
+
+def test_harbor_tight_loiter_proves_its_tail_by_the_radial_bound(harbor_tight, monkeypatch):
+    """The rotation-equivariant route (S6-R) closes A5 where the box route does not: the member's tail is proved,
+    verify re-proves it from scratch, and without the symmetry (rotation_center → None) the same certificate's
+    cycle cells fail the ZOH bound."""
+    from followset.certificate import _cycle_cells, certify
+    from followset.fields import Loiter
+    spec, cert = harbor_tight
+    tail = cert.manifest["tail"]
+    assert tail["proved"] is True and cert.manifest["viable"]["time"] in ("rescaled", "real")
+    assert 0 < tail["zoh_sup"] <= tail["D_max"]
+    assert verify_certificate(cert, spec)["tail_proved"] is True
+    tp = tail_problem(spec, cert.backup_speed)
+    cells = split_cells(cert.paving.inside, cert.manifest["viable"]["cell_size"])
+    cyc = cells[_cycle_cells(spec.field, cells)]
+    radial = tail_cell_checks(tp, cyc)["zoh"]
+    assert np.all(radial <= tp["error_set"].D_max)
+    monkeypatch.setattr(Loiter, "rotation_center", lambda self: None)
+    boxed = tail_cell_checks(tp, cyc)["zoh"]
+    assert np.all(radial <= boxed) and np.mean(boxed > tp["error_set"].D_max) > 0.5
+    plain = certify(spec, progress=False)
+    assert plain.manifest["tail"]["proved"] is False and "ZOH bound" in plain.manifest["tail"]["reason"]
+
+
+def test_proved_only_shield_uses_proved_members_and_refuses_without_one(harbor_tight):
+    """ShieldConfig.proved_only: the harbor member with a proved tail drives, every step verified, no violation;
+    the map's own backup alone (tail unproved) is refused, naming the parameter and why."""
+    from followset.family import Family, FamilyMember
+    from trailer_env import TankTrailerEnv
+    from trailer_env.config import ShieldConfig
+    from trailer_env.policies import RandomPolicy
+    from trailer_env.shield import FollowSetShield
+    spec, cert = harbor_tight
+    harbor = load_map("harbor")
+    fam = Family(harbor.name, harbor.content_hash(), (FamilyMember("west-south-tight", spec, cert),))
+    env = FollowSetShield(TankTrailerEnv(map="harbor"), certificate=fam, config={"proved_only": True})
+    assert [m.name for m in env.members] == ["west-south-tight"] and env.verified
+    pol = RandomPolicy(4)
+    obs, info = env.reset(seed=11)
+    steps = cost = 0
+    for _ in range(200):
+        obs, r, term, trunc, info = env.step(pol(env))
+        steps += 1
+        cost += info["cost"]
+        assert info["shield"]["verified"] is True and info["shield"]["backup"] == "west-south-tight"
+        if term or trunc:
+            break
+    assert steps > 20 and cost == 0
+    with pytest.raises(ValueError, match="'proved_only'.*main: the tail proof"):
+        FollowSetShield(TankTrailerEnv(map="harbor"), certificate=cached_certificate(harbor),
+                        config={"proved_only": True})
+    with pytest.raises(ValueError, match="proved_only"):
+        ShieldConfig(proved_only=1)

@@ -198,6 +198,9 @@ class ShieldConfig:
                                             #     certificate is given; False: member 0 (the map's own field) only
     family_workers: int = 1                 # [-] processes certifying missing family members (1: in this process;
                                             #     more spawns workers: only from a guarded __main__ or a notebook)
+    proved_only: bool = False               # [-] use only the members whose certificate proves the tail (then
+                                            #     info["shield"]["verified"] is True at every step, unless an
+                                            #     assumption is off); refused when no member proves it
     # removed in certificate format 2: refused when given (None = not given)
     tracking_tolerance: None = dataclasses.field(default=None, repr=False, compare=False)
     tracking_rate_tolerance: None = dataclasses.field(default=None, repr=False, compare=False)
@@ -224,6 +227,7 @@ class ShieldConfig:
                              f"got {self.max_start_tries!r}")
         check_flag("ShieldConfig.unverified", self.unverified)
         check_flag("ShieldConfig.family", self.family)
+        check_flag("ShieldConfig.proved_only", self.proved_only)
         if isinstance(self.family_workers, bool) or not isinstance(self.family_workers, int) \
                 or self.family_workers < 1:
             raise ValueError(f"ShieldConfig: parameter 'family_workers' must be an int >= 1, "

@@ -114,7 +114,8 @@ defect over many substeps (A2 is per substep; the tests measure the global devia
 what failed and where, e.g. ``"backup_rollout: collision at t=+3.2 s"``), ``time`` (seconds spent
 deciding), ``plan_steps`` (control periods of the verified backup plan from the new state),
 ``verified`` (False under ``unverified=True`` or when the certificate of the member in use does not prove
-the tail), ``backup`` (the name of the family member whose plan is in use, ``main`` for the map's own field).
+the tail; ``ShieldConfig.proved_only=True`` keeps only the members that prove it, so it is then True at every
+step unless an assumption is off), ``backup`` (the name of the family member whose plan is in use, ``main`` for the map's own field).
 
 Reward terms (:class:`~trailer_env.config.ShieldConfig` weights), added to the reward and to
 ``info["rewards"]``: ``intervention`` = −intervention_penalty on a step the shield overrides;
@@ -290,6 +291,8 @@ class FollowSetShield(gym.Wrapper):
         # the one way to a certificate: verified from scratch on first use, then by its local trust record
         # (a file's own hashes prove nothing); an object is copied, so later changes to it cannot reach us
         certs = self._trusted_members(certificate, spec, cfg, cache_dir)
+        if cfg.proved_only:
+            certs = self._proved_members(certs, spec)
         self._base = base
         self._params = base.step_params                     # the env's own integrator and flat input
         geo = MapGeometry(spec)
@@ -357,6 +360,21 @@ class FollowSetShield(gym.Wrapper):
             raise CertificateError(f"FollowSetShield: the certificate of map {spec.name!r} has an empty viable "
                                    f"set: no backup is verified anywhere", 5)
         return certs
+
+    @staticmethod
+    def _proved_members(certs, spec) -> list[tuple[str, Certificate]]:
+        """``ShieldConfig.proved_only``: the members whose certificate proves the tail (A4, A5, A7), in the same
+        order; a ValueError naming each member's reason when none does."""
+        proved = [(n, c) for n, c in certs if proof_terms(c).tail_proved]
+        if not proved:
+            raise ValueError(f"FollowSetShield: parameter 'proved_only' is True but no backup of map {spec.name!r} "
+                             f"proves its tail: " + "; ".join(f"{n}: {proof_terms(c).tail_reason[:200]}"
+                                                              for n, c in certs))
+        left = [n for n, c in certs if not proof_terms(c).tail_proved]
+        if left:
+            logger.info("FollowSetShield: proved_only: members %s of map %r left out (tail not proved)", left,
+                        spec.name)
+        return proved
 
     def _member_state(self, name: str, cert: Certificate, geo: MapGeometry, max_margin: float) -> BackupMemberState:
         """The compiled tables of one member: its field tape, the rasters of V and INSIDE, its kernel parameters."""

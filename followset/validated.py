@@ -105,7 +105,8 @@ class TaylorCoefficients:
       ``jacobian`` also ``J`` (N, K+1, 4, 2) with
       ``J[:, k, e]`` ∋ ∂f^[k]_i/∂y_j, e = 2i + j (``J[:, 0]`` unused);
     * :meth:`remainder`: (N, 2, 2) ∋ f^[K+1]([y]);
-    * :meth:`second`: (N, 2, 2) ∋ f^[2]([y]) = ÿ/2 along the flow.
+    * :meth:`second`: (N, 2, 2) ∋ f^[2]([y]) = ÿ/2 along the flow;
+    * :meth:`first_order`: f^[1] = Ψ and its Jacobian (N, 2, 2), (N, 4, 2) alone.
 
     :meth:`coefs_jac`, :meth:`coefs` and :meth:`top` are the same on
     :class:`~followset.interval.Interval` pairs (lists of intervals, f^[k]_i at index 2(k−1)+i).
@@ -121,6 +122,12 @@ class TaylorCoefficients:
 
     def second(self, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
         raise NotImplementedError
+
+    def first_order(self, lo: np.ndarray, hi: np.ndarray):
+        """(f^[1] = Ψ (N, 2, 2), ∂f^[1]/∂y = JΨ (N, 4, 2)) enclosed over the boxes: :meth:`series`'s k = 1
+        (subclasses that can stop at order 1 do)."""
+        C, J = self.series(lo, hi, jacobian=True)
+        return C[:, 1], J[:, 1]
 
     # -- the same on Interval pairs -------------------------------------------------------
     @staticmethod
@@ -287,6 +294,12 @@ class TaylorADCoefficients(TaylorCoefficients):
 
     def remainder(self, lo, hi):
         return self.tape.jets(lo, hi, self.order + 1, False)[:, self.order + 1, :, 0]
+
+    def first_order(self, lo, hi):
+        """(Ψ, JΨ) over the boxes from the jets of order ≤ 1 only: Taylor-mode AD computes coefficient k from
+        those below it, so these are the numbers :meth:`series` gives for k = 1, at a fraction of its cost."""
+        T = self.tape.jets(lo, hi, 1, True)                    # (N, 2, 2, 3, 2)
+        return T[:, 1, :, 0], T[:, 1, :, 1:].reshape(len(lo), 4, 2)
 
     def second(self, lo, hi):
         return self.tape.jets(lo, hi, 2, False)[:, 2, :, 0]
@@ -925,13 +938,12 @@ def gronwall_deviation(coefficients: TaylorCoefficients, regions: np.ndarray, h:
     """
     N, P = regions.shape[:2]
     flat = regions.reshape(N * P, 2, 2)
-    C, J = coefficients.series(np.ascontiguousarray(flat[:, :, 0]), np.ascontiguousarray(flat[:, :, 1]),
-                               jacobian=True)
-    p1 = ia.Interval(C[:, 1, 0, 0], C[:, 1, 0, 1])
-    p2 = ia.Interval(C[:, 1, 1, 0], C[:, 1, 1, 1])
+    C1, J1 = coefficients.first_order(np.ascontiguousarray(flat[:, :, 0]), np.ascontiguousarray(flat[:, :, 1]))
+    p1 = ia.Interval(C1[:, 0, 0], C1[:, 0, 1])
+    p2 = ia.Interval(C1[:, 1, 0], C1[:, 1, 1])
     speed = ia.sqrt(ia.sqr(ia.Interval(p1.mag)) + ia.sqr(ia.Interval(p2.mag))).hi      # ≥ sup_R |Ψ|₂
     eps = (ia.Interval(absolute) + ia.Interval(relative) * ia.Interval(speed)).hi.reshape(N, P)
-    mu = np.maximum(lognorm_upper(J[:, 1]), 0.0).reshape(N, P)
+    mu = np.maximum(lognorm_upper(J1), 0.0).reshape(N, P)
     delta = ia.Interval(np.zeros(N))
     for i, (lo, hi) in enumerate(sub_intervals(float(h), P)):
         hi_i = float((ia.Interval(hi) - ia.Interval(lo)).hi)

@@ -80,6 +80,12 @@ def test_evaluators_enclose_the_same_coefficients(order):
     cf = SymbolicCoefficients(VDP, order)
     assert np.array_equal(cf.remainder(lo, hi), out[0][0][:, order + 1])
     assert np.array_equal(cf.second(lo, hi), out[0][0][:, 2])
+    # first_order (Ψ and JΨ, the disturbance bound's inputs) is each evaluator's own k = 1 entry, bit for bit: the
+    # AD class stops its jets at order 1
+    for cf, (C, J) in zip((SymbolicCoefficients(VDP, order), ScalarSymbolicCoefficients(VDP, order),
+                           TaylorADCoefficients(VDP, order)), out):
+        C1, J1 = cf.first_order(lo, hi)
+        assert np.array_equal(C1, C[:, 1]) and np.array_equal(J1, J[:, 1])
 
 
 @pytest.mark.parametrize("field", [VDP, Loiter(center=(1.0, 2.0), radius=6.0, speed=1.5)])

@@ -783,7 +783,8 @@ def tail_cell_checks(tp: dict, cells: np.ndarray, actuator=None) -> dict:
     from the cell's radii: the same radial pieces for every cell, so any set of cells gets the same verdicts);
     then the box levels of :data:`TAIL_LEVELS` on the cells where it does not apply (and, for other fields, on
     every cell), cheapest first (a cell beyond :data:`TAIL_HOPELESS` after the first stops there); each bound is
-    valid, the smallest is kept; a cell left above D_max is out of R, which never costs safety. ``actuator``: the A4 verdicts of these cells when already computed."""
+    valid, the smallest is kept; a cell left above D_max is out of R, which never costs safety.
+    ``actuator``: the A4 verdicts of these cells when already computed."""
     from .error_set import cell_radii, radial_zoh_bound, sampled_zoh_bound
     if len(cells) == 0:
         return {"actuator": np.zeros(0, bool), "zoh": np.zeros(0)}
@@ -854,9 +855,10 @@ def _abstraction_horizon(paving: Paving, cell_size: float) -> dict:
     return {"horizon": horizon, "dt": horizon / 20}
 
 
-def _prove_tail(tp: dict, paving: Paving, cell_size: float, progress) -> dict:
+def _prove_tail(tp: dict, paving: Paving, cell_size: float, progress, tube=None) -> dict:
     """Try the tail proof (A4, A5 per cell, then A7): R and V_r, or why not. Cheap refusal first: the cycle's
-    cells must pass the per-cell checks (V_r must hold the cycle), so they are checked before all the others."""
+    cells must pass the per-cell checks (V_r must hold the cycle), so they are checked before all the others.
+    ``tube``: :func:`cycle_tube` of ``paving.field`` when the caller has it (computed here otherwise)."""
     from .viability import split_cells, viable_set
     err = tp["error_set"]
     D_max = float(err.D_max)
@@ -867,7 +869,7 @@ def _prove_tail(tp: dict, paving: Paving, cell_size: float, progress) -> dict:
     robust = np.zeros((0, 2, 2))
     # the cells V_r must keep: those of the float cycle and those meeting its validated tube (every tube box must
     # be covered), checked first, with every A4 level, so that a tail that cannot close is refused cheaply
-    tube = cycle_tube(paving.field)
+    tube = cycle_tube(paving.field) if tube is None else tube
     first = _cycle_cells(paving.field, cells)
     if tube is not None and len(cells):
         first = np.union1d(first, _tube_cells(cells, tube[1].boxes))
@@ -984,7 +986,8 @@ def certify(map_spec, eps: float = 0.1, cell_size: float = 0.5, progress: bool |
                         eps=eps, progress=progress, error=error)
     paving.field = prob["field"]      # the map's Ψ (streamlines); the enclosure above used Ψ_v and E
     paving.error = None
-    attempt = _prove_tail(tp, paving, cell_size, progress)
+    tube = cycle_tube(prob["field"])      # one validated period of the cycle: the tail proof's and the cycle check's
+    attempt = _prove_tail(tp, paving, cell_size, progress, tube)
     tail, robust = attempt["tail"], attempt["robust"]
     V = attempt["V"]
     if V is None:
@@ -995,7 +998,7 @@ def certify(map_spec, eps: float = 0.1, cell_size: float = 0.5, progress: bool |
         raise CertificateError(f"map {map_spec.name!r}: the viable set V is empty (robust follow set "
                                f"{paving.inside_area:.1f} m² at eps = {eps}, cell_size = {cell_size}, backup at "
                                f"{speed} m/s): no backup can be verified anywhere; try a finer eps", 5)
-    cycle = check_cycle_in_viable(prob["field"], V)
+    cycle = check_cycle_in_viable(prob["field"], V, tube=tube)
     if require_cycle and cycle.get("checked") and not cycle["inside_V"]:
         where = (f"its validated tube leaves V at t = {cycle['first_bad_time']:.3f} s in box "
                  f"{cycle['first_bad_box']} ({100 * cycle['bad_fraction']:.1f}% of the tube)"

@@ -22,7 +22,9 @@ and clipped to the agent's actuator envelope (the map's ``envelope``, =
   the held-input mismatch over a control period is ≤ D_max (A5: E stays invariant, S6; for a
   rotation-equivariant field also S6-R, from the cell's radii about the centre, the smaller bound);
 * V ⊂ R (``viable``): cells from which every solution of ẏ = Ψ_v(y) + e, |e| ≤ e_max,
-  stays in R forever (A7, :func:`followset.viability.viable_set` with a disturbance);
+  stays in R forever (A7, :func:`followset.viability.viable_set` with a disturbance); when only
+  A7 fails, R and V are tried once more on cells :data:`TAIL_FINE` times finer (``viable.cell_size``
+  says which); a backup with ``prove_tail`` false skips the tail proof (V: the exact flow's);
 * a validated check that Ψ's limit cycle lies in V (a validated tube of one
   period, every tube box covered by V's cells), or a clear failure saying which
   part of the cycle is not.
@@ -681,6 +683,12 @@ TAIL_REFINE = (2, 2)
 #: TAIL_HOPELESS skips), and most cells pass at the first level for ~1/10 of its time (a sample of 2000 cells of
 #: paper's wide: 78 % pass there; the cascade takes 2.0 s where the full level alone takes 2.85 s, measured)
 TAIL_LEVELS = ((1, 1, ()), (TAIL_SPLITS, TAIL_Y_SPLITS, TAIL_REFINE))
+#: when only A7 fails (every per-cell check of the cycle's cells passed), the tail proof is tried once more on cells
+#: this many times finer: the robust viable set of a small loiter needs them (harbor's 6 m `berth-north`,
+#: measured: its robust V at |e| <= 0.01 m/s, v = 0.8 m/s is empty at 0.5 m cells, 482 m² holding the cycle at 0.25 m:
+#: a 0.5 m cell spans 0.7 m of radius on a 6 m circle, so the images of the cells next to the cycle meet the dropped
+#: cells). The certificate records the cell size its V has (``viable.cell_size``)
+TAIL_FINE = 2
 #: the levels (error splits, y splits) of the A4 proof per cell, cheapest first, the same rule: a cell goes to the
 #: next level only while the previous ones did not prove it, and passes if one does (each level's verdict is a
 #: proof on its own: every piece of the cell × E fits). A4's looseness is the dependency of β on ξ and y, not a
@@ -855,21 +863,50 @@ def _abstraction_horizon(paving: Paving, cell_size: float) -> dict:
     return {"horizon": horizon, "dt": horizon / 20}
 
 
+def certified_cell_sizes(cell_size: float) -> tuple[float, ...]:
+    """The cell sizes [m] a certificate asked for at ``cell_size`` may hold (its ``viable.cell_size``): that one,
+    or the finer one of the tail proof's second attempt (:data:`TAIL_FINE`)."""
+    return (float(cell_size), float(cell_size) / TAIL_FINE)
+
+
 def _prove_tail(tp: dict, paving: Paving, cell_size: float, progress, tube=None) -> dict:
-    """Try the tail proof (A4, A5 per cell, then A7): R and V_r, or why not. Cheap refusal first: the cycle's
-    cells must pass the per-cell checks (V_r must hold the cycle), so they are checked before all the others.
-    ``tube``: :func:`cycle_tube` of ``paving.field`` when the caller has it (computed here otherwise)."""
+    """Try the tail proof at ``cell_size`` and, when only A7 fails there (every per-cell check of the cycle's
+    cells passed, the robust viable set cannot hold the cycle), once more at ``cell_size`` / :data:`TAIL_FINE`:
+    R and V_r, or why not (the reasons of both attempts). ``tube``: :func:`cycle_tube` of ``paving.field``."""
+    tube = cycle_tube(paving.field) if tube is None else tube
+    first = _prove_tail_at(tp, paving, cell_size, progress, tube)
+    if first["V"] is not None or first["stage"] != "A7":
+        return first
+    fine = _prove_tail_at(tp, paving, cell_size / TAIL_FINE, progress, tube)
+    if fine["V"] is not None:
+        return fine
+    # not proved either way: the first attempt's record (its R, at the certificate's cell size), both reasons
+    first["tail"]["reason"] = (f"at {cell_size:g} m cells: {first['tail']['reason']}; at {cell_size / TAIL_FINE:g} m "
+                               f"cells: {fine['tail']['reason']}")
+    return first
+
+
+def _tail_record(tp: dict, reason: str = "") -> dict:
+    """The manifest's ``tail`` before any check: not proved, no cell checked."""
+    err = tp["error_set"]
+    return {"proved": False, "reason": reason, "splits": TAIL_SPLITS, "checked_cells": 0, "robust_cells": 0,
+            "dropped_actuator": 0, "dropped_zoh": 0, "zoh_min": None, "zoh_sup": None, "D_max": float(err.D_max),
+            "disturbance": float(err.e_max)}
+
+
+def _prove_tail_at(tp: dict, paving: Paving, cell_size: float, progress, tube) -> dict:
+    """One attempt of the tail proof (A4, A5 per cell, then A7) on the INSIDE boxes split at ``cell_size``: R and
+    V_r, or why not, and ``stage`` ("cells": a per-cell check stopped it, "A7": the robust viable set). Cheap
+    refusal first: the cycle's cells must pass the per-cell checks (V_r must hold the cycle), so they are
+    checked before all the others."""
     from .viability import split_cells, viable_set
     err = tp["error_set"]
     D_max = float(err.D_max)
     cells = split_cells(paving.inside, cell_size)
-    out = {"proved": False, "reason": "", "splits": TAIL_SPLITS, "checked_cells": 0, "robust_cells": 0,
-           "dropped_actuator": 0, "dropped_zoh": 0, "zoh_min": None, "zoh_sup": None, "D_max": D_max,
-           "disturbance": float(err.e_max)}
+    out = _tail_record(tp)
     robust = np.zeros((0, 2, 2))
     # the cells V_r must keep: those of the float cycle and those meeting its validated tube (every tube box must
     # be covered), checked first, with every A4 level, so that a tail that cannot close is refused cheaply
-    tube = cycle_tube(paving.field) if tube is None else tube
     first = _cycle_cells(paving.field, cells)
     if tube is not None and len(cells):
         first = np.union1d(first, _tube_cells(cells, tube[1].boxes))
@@ -891,7 +928,7 @@ def _prove_tail(tp: dict, paving: Paving, cell_size: float, progress, tube=None)
                                  f"{len(part)} fail actuator feasibility (A4: β for some error of E leaves the "
                                  f"interior of the agent's input set; ZOH bound not evaluated, D_max {D_max:.3g} "
                                  f"m/s³)")
-                return {"tail": out, "robust": np.zeros((0, 2, 2)), "V": None}
+                return {"tail": out, "robust": np.zeros((0, 2, 2)), "V": None, "stage": "cells"}
         chk = tail_cell_checks(tp, cells[part], actuator=act)
         ok_zoh = chk["zoh"] <= D_max
         keep = chk["actuator"] & ok_zoh
@@ -908,7 +945,7 @@ def _prove_tail(tp: dict, paving: Paving, cell_size: float, progress, tube=None)
             out["reason"] = (f"no cell of a probe of {len(part)} passes the tail proof (actuator feasibility "
                              f"{int((~chk['actuator']).sum())} fail, ZOH bound "
                              f"{int((chk['actuator'] & ~ok_zoh).sum())})")
-            return {"tail": out, "robust": np.zeros((0, 2, 2)), "V": None}
+            return {"tail": out, "robust": np.zeros((0, 2, 2)), "V": None, "stage": "cells"}
         if on_cycle and not keep.all():
             zmin = out["zoh_min"] if out["zoh_min"] is not None else math.inf
             out["reason"] = (f"the tail proof does not close on the limit cycle's cells (the float cycle's and "
@@ -916,11 +953,11 @@ def _prove_tail(tp: dict, paving: Paving, cell_size: float, progress, tube=None)
                              f"{len(part)} fail (actuator feasibility {int((~chk['actuator']).sum())}, ZOH bound "
                              f"{int((chk['actuator'] & ~ok_zoh).sum())}; smallest ZOH bound {zmin:.3g} vs "
                              f"D_max {D_max:.3g} m/s³ at control period {tp['control_period']} s)")
-            return {"tail": out, "robust": np.zeros((0, 2, 2)), "V": None}
+            return {"tail": out, "robust": np.zeros((0, 2, 2)), "V": None, "stage": "cells"}
     out["robust_cells"] = int(len(robust))
     if len(robust) == 0:
         out["reason"] = "no cell passes the tail proof (actuator feasibility and ZOH bound)"
-        return {"tail": out, "robust": robust, "V": None}
+        return {"tail": out, "robust": robust, "V": None, "stage": "cells"}
     R = Paving(box=np.asarray(paving.box, float), eps=float(paving.eps), inside=robust,
                undecided=np.zeros((0, 2, 2)), outside=np.zeros((0, 2, 2)), field=paving.field,
                robot=paving.robot, constraints=tuple(paving.constraints))
@@ -946,9 +983,9 @@ def _prove_tail(tp: dict, paving: Paving, cell_size: float, progress, tube=None)
             why.append(f"{mode} time: the limit cycle is not inside it ({V.area:.0f} m²)")
             continue
         out["proved"] = True
-        return {"tail": out, "robust": robust, "V": V}
+        return {"tail": out, "robust": robust, "V": V, "stage": "A7"}
     out["reason"] = f"the robust viable set in R ({len(robust)} cells) does not hold the cycle: " + "; ".join(why)
-    return {"tail": out, "robust": robust, "V": None}
+    return {"tail": out, "robust": robust, "V": None, "stage": "A7"}
 
 
 def certify(map_spec, eps: float = 0.1, cell_size: float = 0.5, progress: bool | None = None,
@@ -987,7 +1024,11 @@ def certify(map_spec, eps: float = 0.1, cell_size: float = 0.5, progress: bool |
     paving.field = prob["field"]      # the map's Ψ (streamlines); the enclosure above used Ψ_v and E
     paving.error = None
     tube = cycle_tube(prob["field"])      # one validated period of the cycle: the tail proof's and the cycle check's
-    attempt = _prove_tail(tp, paving, cell_size, progress, tube)
+    if map_spec.backup.prove_tail:
+        attempt = _prove_tail(tp, paving, cell_size, progress, tube)
+    else:                                # the permissive twin: the exact flow's V, the tail reported unproved
+        attempt = {"tail": _tail_record(tp, "not tried: the map's backup asks for the exact flow's viable set "
+                                            "(backup.prove_tail is false)"), "robust": np.zeros((0, 2, 2)), "V": None}
     tail, robust = attempt["tail"], attempt["robust"]
     V = attempt["V"]
     if V is None:

@@ -124,13 +124,16 @@ class Backup:
     largest v on a 0.05 m/s grid that fits, :func:`pick_speed`); ``reserve`` ρ [-] in [0, 1): the share of each
     envelope bound held back for the error feedback; ``error_radius`` r [m/s], finite > 0: the |e| radius of the
     tracking-error set E the certificate proves; ``control_period`` h [s], finite > 0: the env's period the tail
-    is proved for.
+    is proved for; ``prove_tail`` (bool): try the tail proof (A4, A5, A7; then V is the robust viable set, smaller
+    than the exact flow's), or not (false: V is the exact flow's viable set and the tail is reported unproved, the
+    permissive twin of a member whose tail is proved).
     """
 
     speed: float | str = "auto"   # [m/s] or "auto"
     reserve: float = 0.25         # [-]
     error_radius: float = 0.1     # [m/s]
     control_period: float = 0.1   # [s]
+    prove_tail: bool = True       # [-]
 
     def __post_init__(self):
         if isinstance(self.speed, str):
@@ -146,11 +149,18 @@ class Backup:
         object.__setattr__(self, "reserve", float(r))
         object.__setattr__(self, "error_radius", _positive("Backup", "error_radius", self.error_radius))
         object.__setattr__(self, "control_period", _positive("Backup", "control_period", self.control_period))
+        if not isinstance(self.prove_tail, (bool, np.bool_)):
+            raise ValueError(f"Backup: parameter 'prove_tail' must be true or false, got {_brief(self.prove_tail)}")
+        object.__setattr__(self, "prove_tail", bool(self.prove_tail))
 
     def to_dict(self) -> dict:
-        return {"speed": self.speed if isinstance(self.speed, str) else float(self.speed),
-                "reserve": float(self.reserve), "error_radius": float(self.error_radius),
-                "control_period": float(self.control_period)}
+        """JSON-safe dict; ``prove_tail`` only when false (the default leaves the maps' content hashes as they were)."""
+        d = {"speed": self.speed if isinstance(self.speed, str) else float(self.speed),
+             "reserve": float(self.reserve), "error_radius": float(self.error_radius),
+             "control_period": float(self.control_period)}
+        if not self.prove_tail:
+            d["prove_tail"] = False
+        return d
 
     @classmethod
     def from_dict(cls, d: Mapping) -> "Backup":

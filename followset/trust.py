@@ -346,7 +346,7 @@ def cached_trusted(map_spec, cache_dir=None, eps: float = 0.1, cell_size: float 
     except CertificateError as exc:
         log.warning("cached certificate %s rejected (%s); it will be rebuilt", path, exc)
         return None
-    if cert.manifest["eps"] != eps or cert.manifest["viable"]["cell_size"] != cell_size:
+    if cert.manifest["eps"] != eps or cert.manifest["viable"]["cell_size"] not in _cert.certified_cell_sizes(cell_size):
         return None
     return cert if store.is_trusted(cert.content_digest(), map_spec.certificate_hash()) else None
 
@@ -436,7 +436,8 @@ def _from_cache(map_spec, store: TrustStore, eps: float, cell_size: float, progr
         if path.exists():
             try:
                 cert = Certificate.load(path, map_spec)
-                if cert.manifest["eps"] == eps and cert.manifest["viable"]["cell_size"] == cell_size:
+                if cert.manifest["eps"] == eps and \
+                        cert.manifest["viable"]["cell_size"] in _cert.certified_cell_sizes(cell_size):
                     return _establish(cert, map_spec, store, str(path), warn=True)
                 log.warning("cached certificate %s has other parameters; rebuilding", path)
             except CertificateError as exc:

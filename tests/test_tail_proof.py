@@ -258,3 +258,39 @@ def test_proved_only_shield_uses_proved_members_and_refuses_without_one(harbor_t
                         config={"proved_only": True})
     with pytest.raises(ValueError, match="proved_only"):
         ShieldConfig(proved_only=1)
+
+
+def test_small_loiter_proves_its_tail_on_finer_cells_and_the_cache_keeps_it():
+    """harbor's 6 m ``berth-north-tight`` (0.8 m/s, |e| <= 0.01 m/s): at 0.5 m cells only A7 fails (its robust V
+    cannot hold the cycle), so the tail proof is tried once more on 0.25 m cells, where it closes; verify re-proves
+    it from the manifest's cell size, and the cache (asked for 0.5 m) keeps the certificate."""
+    from followset.certificate import certified_cell_sizes
+    from followset.trust import cached_trusted
+    spec = dict(load_map("harbor").members())["berth-north-tight"]
+    cert = cached_certificate(spec)
+    tail, vm = cert.manifest["tail"], cert.manifest["viable"]
+    assert tail["proved"] is True and vm["cell_size"] == 0.25 and certified_cell_sizes(0.5) == (0.5, 0.25)
+    R = cert.robust_cells
+    assert np.all(R[:, :, 1] - R[:, :, 0] <= 0.25 + 1e-12)
+    assert verify_certificate(cert, spec)["tail_proved"] is True
+    again = cached_trusted(spec)
+    assert again is not None and again.content_digest() == cert.content_digest()
+
+
+def test_prove_tail_false_keeps_the_exact_flow_V_and_says_why():
+    """``backup.prove_tail: false`` (the permissive twin of a proved member): no tail proof is tried, V is the exact
+    flow's viable set (larger than the proved twin's), the reason names the parameter; the key is in the member's
+    hash only when false, and a non-boolean is refused naming it."""
+    from followset.envelope import Backup
+    fam = dict(load_map("paper").members())
+    west, tight = fam["west"], fam["west-tight"]
+    assert west.backup.prove_tail is False and tight.backup.prove_tail is True
+    cert = cached_certificate(west)
+    tail = cert.manifest["tail"]
+    assert tail["proved"] is False and "prove_tail" in tail["reason"] and tail["checked_cells"] == 0
+    assert cert.manifest["viable"]["area"] > 2 * cached_certificate(tight).manifest["viable"]["area"]
+    assert verify_certificate(cert, west)["tail_proved"] is False
+    assert "prove_tail" not in Backup().to_dict() and Backup(prove_tail=False).to_dict()["prove_tail"] is False
+    assert Backup.from_dict(Backup(prove_tail=False).to_dict()) == Backup(prove_tail=False)
+    with pytest.raises(ValueError, match="'prove_tail'"):
+        Backup(prove_tail=1)

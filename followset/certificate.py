@@ -390,17 +390,24 @@ def _check_arrays(arrays: dict, man: dict, where: str) -> None:
     area = _areas(V)
     if abs(float(vm["area"]) - area) > 1e-9 * max(area, 1.0):
         raise _bad(where, f"manifest key 'viable.area' = {vm['area']!r} but the viable cells cover {area!r} m²")
-    steps = math.ceil(float(vm["horizon"]) / float(vm["dt"]) - 1e-9)
-    if len(V) * steps > MAX_FLOW_WORK:
+    work, steps, n_split = _verifier_work(len(V), vm["horizon"], vm["dt"], arrays["inside"], vm["cell_size"])
+    cell = float(vm["cell_size"])
+    if work > MAX_FLOW_WORK:
         raise _bad(where, f"{len(V)} viable cells × {steps} Taylor steps exceed the verifier's budget of "
                           f"{MAX_FLOW_WORK}")
-    ins = arrays["inside"]
-    cell = float(vm["cell_size"])
-    n_split = float(np.prod(np.maximum(1.0, 2.0 * (ins[:, :, 1] - ins[:, :, 0]) / cell), axis=1).sum()) \
-        if len(ins) else 0.0
     if n_split > MAX_SPLIT_CELLS:
         raise _bad(where, f"the INSIDE boxes split into up to {n_split:.3g} cells of 'viable.cell_size' = "
                           f"{cell!r}, more than {MAX_SPLIT_CELLS}")
+
+
+def _verifier_work(n_viable: int, horizon, dt, inside: np.ndarray, cell_size) -> tuple[int, int, float]:
+    """(V cells × Taylor steps, the steps, an upper bound of the INSIDE boxes' cells at ``cell_size``): what
+    verify computes, against :data:`MAX_FLOW_WORK` and :data:`MAX_SPLIT_CELLS`."""
+    steps = math.ceil(float(horizon) / float(dt) - 1e-9)
+    cell = float(cell_size)
+    n_split = float(np.prod(np.maximum(1.0, 2.0 * (inside[:, :, 1] - inside[:, :, 0]) / cell), axis=1).sum()) \
+        if len(inside) else 0.0
+    return n_viable * steps, steps, n_split
 
 
 def _check_matches(man: dict, spec, where) -> None:
@@ -877,12 +884,21 @@ def _prove_tail(tp: dict, paving: Paving, cell_size: float, progress, tube=None)
     first = _prove_tail_at(tp, paving, cell_size, progress, tube)
     if first["V"] is not None or first["stage"] != "A7":
         return first
-    fine = _prove_tail_at(tp, paving, cell_size / TAIL_FINE, progress, tube)
-    if fine["V"] is not None:
-        return fine
-    # not proved either way: the first attempt's record (its R, at the certificate's cell size), both reasons
-    first["tail"]["reason"] = (f"at {cell_size:g} m cells: {first['tail']['reason']}; at {cell_size / TAIL_FINE:g} m "
-                               f"cells: {fine['tail']['reason']}")
+    fine_size = cell_size / TAIL_FINE
+    _, _, n_split = _verifier_work(0, 1.0, 1.0, np.asarray(paving.inside, float), fine_size)
+    if n_split > MAX_SPLIT_CELLS:
+        why = f"{n_split:.3g} cells, more than the verifier's {MAX_SPLIT_CELLS}: not tried"
+    else:
+        fine = _prove_tail_at(tp, paving, fine_size, progress, tube)
+        V = fine["V"]
+        work = _verifier_work(len(V.cells), V.stats["horizon"], V.stats["dt"], np.zeros((0, 2, 2)), fine_size)[0] \
+            if V is not None else 0
+        if V is not None and work <= MAX_FLOW_WORK:
+            return fine
+        why = fine["tail"]["reason"] if V is None else (f"proved, but V ({len(V.cells)} cells) exceeds the verifier's "
+                                                        f"flow budget ({work} > {MAX_FLOW_WORK})")
+    # not proved: the first attempt's record (its R, at the certificate's cell size), both reasons
+    first["tail"]["reason"] = f"at {cell_size:g} m cells: {first['tail']['reason']}; at {fine_size:g} m cells: {why}"
     return first
 
 

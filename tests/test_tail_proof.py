@@ -294,3 +294,21 @@ def test_prove_tail_false_keeps_the_exact_flow_V_and_says_why():
     assert Backup.from_dict(Backup(prove_tail=False).to_dict()) == Backup(prove_tail=False)
     with pytest.raises(ValueError, match="'prove_tail'"):
         Backup(prove_tail=1)
+
+
+def test_the_finer_attempt_stays_within_the_verifiers_budget(monkeypatch):
+    """The second attempt is made only if its cells fit the verifier's budget (MAX_SPLIT_CELLS), else the first
+    attempt's record stays, with both reasons: a certificate certify writes always loads."""
+    import followset.certificate as C
+    spec = dict(load_map("harbor").members())["berth-north-tight"]
+    cert = cached_certificate(spec)
+    inside = cert.paving.inside
+    coarse = C._verifier_work(0, 1.0, 1.0, inside, 0.5)[2]
+    fine = C._verifier_work(0, 1.0, 1.0, inside, 0.25)[2]
+    assert fine > 2 * coarse
+    monkeypatch.setattr(C, "MAX_SPLIT_CELLS", int((coarse + fine) / 2))
+    small = C.certify(spec, progress=False)
+    tail = small.manifest["tail"]
+    assert tail["proved"] is False and small.manifest["viable"]["cell_size"] == 0.5
+    assert "at 0.25 m cells:" in tail["reason"] and "not tried" in tail["reason"]
+    assert verify_certificate(small, spec)["valid"]

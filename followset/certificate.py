@@ -106,7 +106,7 @@ from .paving import Paving, arrays_digest
 __all__ = ["Certificate", "CertificateError", "certify", "verify", "verify_certificate", "cached_certificate",
            "default_cache_dir", "built_in_this_process", "check_cycle_in_viable", "cycle_tube", "CERT_FORMAT", "ARRAY_NAMES",
            "MAX_BOXES", "MAX_GRID", "MIN_ORDER", "MAX_ORDER", "MAX_HORIZON", "MAX_STEPS", "MAX_FLOW_WORK",
-           "MAX_SPLIT_CELLS"]
+           "MAX_SPLIT_CELLS", "certified_cell_sizes", "split_cells_bound"]
 
 log = logging.getLogger(__name__)
 
@@ -390,8 +390,10 @@ def _check_arrays(arrays: dict, man: dict, where: str) -> None:
     area = _areas(V)
     if abs(float(vm["area"]) - area) > 1e-9 * max(area, 1.0):
         raise _bad(where, f"manifest key 'viable.area' = {vm['area']!r} but the viable cells cover {area!r} m²")
-    work, steps, n_split = _verifier_work(len(V), vm["horizon"], vm["dt"], arrays["inside"], vm["cell_size"])
+    steps = _taylor_steps(vm["horizon"], vm["dt"])
+    work = len(V) * steps
     cell = float(vm["cell_size"])
+    n_split = split_cells_bound(arrays["inside"], cell)
     if work > MAX_FLOW_WORK:
         raise _bad(where, f"{len(V)} viable cells × {steps} Taylor steps exceed the verifier's budget of "
                           f"{MAX_FLOW_WORK}")
@@ -400,14 +402,18 @@ def _check_arrays(arrays: dict, man: dict, where: str) -> None:
                           f"{cell!r}, more than {MAX_SPLIT_CELLS}")
 
 
-def _verifier_work(n_viable: int, horizon, dt, inside: np.ndarray, cell_size) -> tuple[int, int, float]:
-    """(V cells × Taylor steps, the steps, an upper bound of the INSIDE boxes' cells at ``cell_size``): what
-    verify computes, against :data:`MAX_FLOW_WORK` and :data:`MAX_SPLIT_CELLS`."""
-    steps = math.ceil(float(horizon) / float(dt) - 1e-9)
+def _taylor_steps(horizon, dt) -> int:
+    """Taylor steps per flow enclosure of a viable set (horizon / dt): V cells × this is checked against
+    :data:`MAX_FLOW_WORK`."""
+    return math.ceil(float(horizon) / float(dt) - 1e-9)
+
+
+def split_cells_bound(inside: np.ndarray, cell_size) -> float:
+    """An upper bound of the cells the boxes ``inside`` (K, 2, 2) split into at ``cell_size`` [m]: checked against
+    :data:`MAX_SPLIT_CELLS` before anything is allocated."""
     cell = float(cell_size)
-    n_split = float(np.prod(np.maximum(1.0, 2.0 * (inside[:, :, 1] - inside[:, :, 0]) / cell), axis=1).sum()) \
+    return float(np.prod(np.maximum(1.0, 2.0 * (inside[:, :, 1] - inside[:, :, 0]) / cell), axis=1).sum()) \
         if len(inside) else 0.0
-    return n_viable * steps, steps, n_split
 
 
 def _check_matches(man: dict, spec, where) -> None:
@@ -885,14 +891,13 @@ def _prove_tail(tp: dict, paving: Paving, cell_size: float, progress, tube=None)
     if first["V"] is not None or first["stage"] != "A7":
         return first
     fine_size = cell_size / TAIL_FINE
-    _, _, n_split = _verifier_work(0, 1.0, 1.0, np.asarray(paving.inside, float), fine_size)
+    n_split = split_cells_bound(np.asarray(paving.inside, float), fine_size)
     if n_split > MAX_SPLIT_CELLS:
         why = f"{n_split:.3g} cells, more than the verifier's {MAX_SPLIT_CELLS}: not tried"
     else:
         fine = _prove_tail_at(tp, paving, fine_size, progress, tube)
         V = fine["V"]
-        work = _verifier_work(len(V.cells), V.stats["horizon"], V.stats["dt"], np.zeros((0, 2, 2)), fine_size)[0] \
-            if V is not None else 0
+        work = len(V.cells) * _taylor_steps(V.stats["horizon"], V.stats["dt"]) if V is not None else 0
         if V is not None and work <= MAX_FLOW_WORK:
             return fine
         why = fine["tail"]["reason"] if V is None else (f"proved, but V ({len(V.cells)} cells) exceeds the verifier's "

@@ -1018,27 +1018,37 @@ def _feedforward(terms, out, A1, A2, w_try=None):
     return D1, D2
 
 
-def _a_priori_rho(field, y1, y2, err, h):
-    """ρ (N,) [m] with h·sup|ẏ| < ρ over (cell ⊕ [−ρ, ρ]²) × E(c⁺) (then y(t) stays in that box on the period:
-    |y(t) − y(t_k)| ≤ t·sup|ẏ| < ρ while it is inside, so it cannot reach the boundary), and the rows where
-    one was found (bool (N,))."""
-    n = y1.shape[0]
-    E, ED = _err_box(err, n)
-    speed = flat_box(field, y1, y2, E, ED, 1)["z3"].hi
-    rho = up(up(h * speed) * 1.25)
+def _apriori_radius(speed, h, n):
+    """The a-priori fixed point of S5/S6 and S6-R: ρ (n,) [m] with h·speed(ρ) < ρ, and the rows where one was found
+    (bool (n,)). ``speed(ρ)`` (n,) is an upper bound of the speed that matters over the start set grown by ρ
+    (``speed(None)``: the start set itself); then the motion cannot leave the grown set within h (|Δ| ≤ t·speed
+    < ρ while it is inside). ρ starts at 1.25·h·speed(None) and a row not yet proved takes 1.25·h·speed(ρ), at
+    most 4 times; each row's outcome depends on its own values only."""
+    rho = up(up(h * speed(None)) * 1.25)
     ok = np.isfinite(rho)
     rho = np.where(ok, rho, 0.0)
     good = np.zeros(n, bool)
     for _ in range(4):
-        b1, b2 = _inflate(y1, rho), _inflate(y2, rho)
-        S = flat_box(field, b1, b2, E, ED, 1)["z3"].hi
-        hs = up(h * S)
+        hs = up(h * speed(rho))
         good = np.isfinite(hs) & (hs < rho)
         if np.all(good | ~ok):
             break
         rho = np.where(good | ~ok, rho, up(hs * 1.25))
         rho = np.where(np.isfinite(rho), rho, 0.0)
     return rho, ok & good
+
+
+def _a_priori_rho(field, y1, y2, err, h):
+    """ρ (N,) [m] with h·sup|ẏ| < ρ over (cell ⊕ [−ρ, ρ]²) × E(c⁺) (then y(t) stays in that box on the period:
+    |y(t) − y(t_k)| ≤ t·sup|ẏ| < ρ while it is inside, so it cannot reach the boundary), and the rows where
+    one was found (bool (N,))."""
+    n = y1.shape[0]
+    E, ED = _err_box(err, n)
+
+    def speed(rho):
+        b1, b2 = (y1, y2) if rho is None else (_inflate(y1, rho), _inflate(y2, rho))
+        return flat_box(field, b1, b2, E, ED, 1)["z3"].hi
+    return _apriori_radius(speed, h, n)
 
 
 # ---------------------------------------------------------------------------- S5'': the joint mean-value bound
@@ -1273,15 +1283,13 @@ def _held_dprime(field, c1, c2, A1, A2, err: ErrorSet, k1, k0, splits, w_try=Non
         with np.errstate(all="ignore"):
             out = _core(terms, sub[:2], sub[2:], k1, k0, False)
             A1s, A2s = _ymat(A1[sl]), _ymat(A2[sl])
-            ms = []
-            for wt in (None, w_try):
-                if wt is None and ms:
-                    ms.append(np.full(len(ms[0]), np.inf))
-                    continue
+
+            def sup(wt):                               # max over the kept sub-boxes of |D'| (NaN: unknown)
                 D1, D2 = _feedforward(terms, out, A1s, A2s, wt)
                 m = ia.sqrt(ia.sqr(D1) + ia.sqr(D2)).hi
-                ms.append(np.where(keep, np.where(np.isnan(m), np.inf, m), 0.0).max(axis=1))
-        parts.append(ms)
+                return np.where(keep, np.where(np.isnan(m), np.inf, m), 0.0).max(axis=1)
+            d_a = sup(None)
+            parts.append((d_a, np.full(len(d_a), np.inf) if w_try is None else sup(w_try)))
     return (np.concatenate([p[0] for p in parts]) if parts else np.zeros(0),
             np.concatenate([p[1] for p in parts]) if parts else np.zeros(0))
 
@@ -1630,21 +1638,29 @@ def sampled_zoh_bound(field, y1, y2, ses: SampledErrorSet, envelope, splits: int
                       beta_error=beta_error)
         return np.where(np.isfinite(t["W"]), t["D_a"], np.inf)
 
-    D = bound(y1, y2)
-    # the current partition of every box into pieces: owner box, bounds, the piece's D̄ (a box's D̄ is the max
-    # over its pieces; every partition's max is a valid bound, and so is the smaller of two valid bounds)
+    def split(P, k):                                   # k × k pieces per box, box i's at rows i·k² … (i+1)·k² − 1
+        c1, c2 = _split_y(ia.Interval(P[0], P[1]), ia.Interval(P[2], P[3]), k)
+        return [c1.lo, c1.hi, c2.lo, c2.hi], np.repeat(np.arange(len(P[0])), k * k)
+
+    return _refine_bounds(bound(y1, y2), [y1.lo.copy(), y1.hi.copy(), y2.lo.copy(), y2.hi.copy()], split,
+                          lambda P: bound(ia.Interval(P[0], P[1]), ia.Interval(P[2], P[3])), ses.D_max, refine)
+
+
+def _refine_bounds(D, pieces, split, bound, D_max, rounds):
+    """The refinement of S6 and S6-R: each round, the pieces whose bound exceeds D_max are cut (``split(pieces,
+    r)`` → (the children's arrays, each child's index among the cut pieces)) and re-bounded (``bound(children)``).
+    An owner's bound is the max over its current pieces (every partition's max is a valid bound, and so is the
+    smaller of two valid bounds, which is kept). ``D`` (N,): the owners' first bounds, one piece each."""
     own = np.arange(len(D))
-    P = [y1.lo.copy(), y1.hi.copy(), y2.lo.copy(), y2.hi.copy()]
     Dp = D.copy()
-    for k in refine:
-        fail = Dp > ses.D_max                          # pieces that keep their box from passing
+    for r in rounds:
+        fail = Dp > D_max                              # pieces that keep their owner from passing
         if not fail.any():
             break
-        c1, c2 = _split_y(ia.Interval(P[0][fail], P[1][fail]), ia.Interval(P[2][fail], P[3][fail]), k)
-        Dk = bound(c1, c2)
-        own = np.concatenate([own[~fail], np.repeat(own[fail], k * k)])
-        P = [np.concatenate([x[~fail], y]) for x, y in zip(P, (c1.lo, c1.hi, c2.lo, c2.hi))]
-        Dp = np.concatenate([Dp[~fail], Dk])
+        children, parent = split([p[fail] for p in pieces], r)
+        own = np.concatenate([own[~fail], own[fail][parent]])
+        pieces = [np.concatenate([p[~fail], c]) for p, c in zip(pieces, children)]
+        Dp = np.concatenate([Dp[~fail], bound(children)])
         box = np.full(len(D), -np.inf)
         np.maximum.at(box, own, Dp)
         D = np.minimum(D, box)
@@ -1679,23 +1695,14 @@ def _radial_rho(field, cx, cy, a, b, err: ErrorSet, h):
     """ρ (n,) [m] with h·S_r < ρ, S_r ≥ sup |d|y − c|/dt| over the annulus a − ρ ≤ |y − c| ≤ b + ρ and ξ ∈ E(c⁺),
     and the rows where one was found with a − ρ > 0. By equivariance, S_r is the sup of |Ψ1 + e1| on the
     segment at angle 0 (there u = (y − c)/|y − c| = (1, 0) and d|y − c|/dt = u·ẏ = Ψ1 + e1), |e1| ≤ e_box."""
-    def speed(lo, hi):
+    def speed(rho):
+        lo, hi = (a, b) if rho is None else (down(a - rho), up(b + rho))
         s1, s2 = _segment(cx, cy, lo, hi)
         with np.errstate(all="ignore"):
             p1 = field.interval_centered("psi", s1, s2)[0]
             return up(np.maximum(np.abs(p1.lo), np.abs(p1.hi)) + err.e_box)
-    rho = up(up(h * speed(a, b)) * 1.25)
-    ok = np.isfinite(rho)
-    rho = np.where(ok, rho, 0.0)
-    good = np.zeros(len(a), bool)
-    for _ in range(4):
-        hs = up(h * speed(down(a - rho), up(b + rho)))
-        good = np.isfinite(hs) & (hs < rho)
-        if np.all(good | ~ok):
-            break
-        rho = np.where(good | ~ok, rho, up(hs * 1.25))
-        rho = np.where(np.isfinite(rho), rho, 0.0)
-    return rho, ok & good & (down(a - rho) > 0)
+    rho, ok = _apriori_radius(speed, h, len(a))
+    return rho, ok & (down(a - rho) > 0)
 
 
 def _radial_pieces(field, cx, cy, a, b, ses: SampledErrorSet, k1, k0, splits, beta_error):
@@ -1772,22 +1779,13 @@ def radial_zoh_bound(field, r_lo, r_hi, ses: SampledErrorSet, envelope, splits: 
     keys = np.unique(np.repeat(k_lo - o0, n0) + np.arange(int(n0.sum())))
     a = keys * piece
     b = (keys + 1) * piece
-    D = _radial_pieces(field, cx, cy, a, b, ses, k1, k0, splits, beta_error)
-    # halve the pieces that fail: the owner's bound is the max over its parts, and the smaller valid bound is kept
-    own, pa, pb, pd = np.arange(len(keys)), a, b, D.copy()
-    for _ in range(refine):
-        fail = pd > ses.D_max
-        if not fail.any():
-            break
-        m = 0.5 * (pa[fail] + pb[fail])               # exact: the ends are multiples of a power of two
-        ca, cb = np.concatenate([pa[fail], m]), np.concatenate([m, pb[fail]])
-        cd = _radial_pieces(field, cx, cy, ca, cb, ses, k1, k0, splits, beta_error)
-        own = np.concatenate([own[~fail], np.tile(own[fail], 2)])
-        pa, pb = np.concatenate([pa[~fail], ca]), np.concatenate([pb[~fail], cb])
-        pd = np.concatenate([pd[~fail], cd])
-        box = np.full(len(keys), -np.inf)
-        np.maximum.at(box, own, pd)
-        D = np.minimum(D, box)
+    def halve(P, _):                                   # exact midpoints: the ends are multiples of a power of two
+        m = 0.5 * (P[0] + P[1])
+        return [np.concatenate([P[0], m]), np.concatenate([m, P[1]])], np.tile(np.arange(len(m)), 2)
+
+    def bound(P):
+        return _radial_pieces(field, cx, cy, P[0], P[1], ses, k1, k0, splits, beta_error)
+    D = _refine_bounds(bound([a, b]), [a, b], halve, bound, ses.D_max, range(refine))
     # each cell: the max over its own run of pieces keys[start:stop] (runs of cells overlap, so gather them)
     start = np.searchsorted(keys, k_lo)
     count = np.searchsorted(keys, k_hi) + 1 - start

@@ -334,6 +334,12 @@ def _establish(cert: Certificate, map_spec, store: TrustStore, where: str, warn:
     return cert
 
 
+def _built_for(cert: Certificate, eps: float, cell_size: float) -> bool:
+    """The certificate is one certify builds when asked for (eps, cell_size): the same eps, and a V of that cell
+    size or of the tail proof's finer one (:func:`followset.certificate.certified_cell_sizes`)."""
+    return cert.manifest["eps"] == eps and cert.manifest["viable"]["cell_size"] in _cert.certified_cell_sizes(cell_size)
+
+
 def cached_trusted(map_spec, cache_dir=None, eps: float = 0.1, cell_size: float = 0.5) -> Certificate | None:
     """The cached certificate of ``map_spec`` if it is there, for these parameters, and its trust record
     verifies; else None (nothing is built or verified: the family builder then certifies it in a worker)."""
@@ -346,7 +352,7 @@ def cached_trusted(map_spec, cache_dir=None, eps: float = 0.1, cell_size: float 
     except CertificateError as exc:
         log.warning("cached certificate %s rejected (%s); it will be rebuilt", path, exc)
         return None
-    if cert.manifest["eps"] != eps or cert.manifest["viable"]["cell_size"] not in _cert.certified_cell_sizes(cell_size):
+    if not _built_for(cert, eps, cell_size):
         return None
     return cert if store.is_trusted(cert.content_digest(), map_spec.certificate_hash()) else None
 
@@ -436,8 +442,7 @@ def _from_cache(map_spec, store: TrustStore, eps: float, cell_size: float, progr
         if path.exists():
             try:
                 cert = Certificate.load(path, map_spec)
-                if cert.manifest["eps"] == eps and \
-                        cert.manifest["viable"]["cell_size"] in _cert.certified_cell_sizes(cell_size):
+                if _built_for(cert, eps, cell_size):
                     return _establish(cert, map_spec, store, str(path), warn=True)
                 log.warning("cached certificate %s has other parameters; rebuilding", path)
             except CertificateError as exc:

@@ -303,8 +303,8 @@ def test_the_finer_attempt_stays_within_the_verifiers_budget(monkeypatch):
     spec = dict(load_map("harbor").members())["berth-north-tight"]
     cert = cached_certificate(spec)
     inside = cert.paving.inside
-    coarse = C._verifier_work(0, 1.0, 1.0, inside, 0.5)[2]
-    fine = C._verifier_work(0, 1.0, 1.0, inside, 0.25)[2]
+    coarse = C.split_cells_bound(inside, 0.5)
+    fine = C.split_cells_bound(inside, 0.25)
     assert fine > 2 * coarse
     monkeypatch.setattr(C, "MAX_SPLIT_CELLS", int((coarse + fine) / 2))
     small = C.certify(spec, progress=False)

@@ -365,12 +365,12 @@ class FollowSetShield(gym.Wrapper):
     def _proved_members(certs, spec) -> list[tuple[str, Certificate]]:
         """``ShieldConfig.proved_only``: the members whose certificate proves the tail (A4, A5, A7), in the same
         order; a ValueError naming each member's reason when none does."""
-        proved = [(n, c) for n, c in certs if proof_terms(c).tail_proved]
+        terms = [(n, c, proof_terms(c)) for n, c in certs]
+        proved = [(n, c) for n, c, pt in terms if pt.tail_proved]
         if not proved:
             raise ValueError(f"FollowSetShield: parameter 'proved_only' is True but no backup of map {spec.name!r} "
-                             f"proves its tail: " + "; ".join(f"{n}: {proof_terms(c).tail_reason[:200]}"
-                                                              for n, c in certs))
-        left = [n for n, c in certs if not proof_terms(c).tail_proved]
+                             f"proves its tail: " + "; ".join(f"{n}: {pt.tail_reason[:200]}" for n, _, pt in terms))
+        left = [n for n, _, pt in terms if not pt.tail_proved]
         if left:
             logger.info("FollowSetShield: proved_only: members %s of map %r left out (tail not proved)", left,
                         spec.name)

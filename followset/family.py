@@ -210,6 +210,9 @@ def _build_members(map_spec, members, todo, done, *, eps, cell_size, workers, ra
         return
     log.info("certifying %d of %d members of map %r's backup family (%s)", len(todo), len(members),
              map_spec.name, f"Ray at {ray_address}" if ray_address else f"{workers or 'all'} local workers")
+    # the longest first, so that the short ones fill the workers at the end: the members whose tail is to be proved
+    # (a robust viable set, often twice the time of the others) before those with backup.prove_tail false
+    todo = sorted(todo, key=lambda i: not members[i][1].backup.prove_tail)
     tasks = [(members[i][0], {"spec_dict": members[i][1].to_dict(), "eps": eps, "cell_size": cell_size})
              for i in todo]
     results = run_tasks(_certify_member, tasks, workers=workers, ray_address=ray_address, progress=progress,

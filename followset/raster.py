@@ -111,7 +111,7 @@ class Raster:
         """Per query q: conv((c0 + Q·[−e, e]) ∪ (c1 + Q·[−e, e])) in the union? (:func:`covered_sweeps`)."""
         return covered_sweeps(np.ascontiguousarray(c0), np.ascontiguousarray(c1), np.ascontiguousarray(Q),
                               np.ascontiguousarray(e), self.cumx, self.root, self.g.astype(float),
-                              self.n.astype(np.int64))
+                              self.n.astype(np.int64), self.sat)
 
     def covered_cells(self, cells: np.ndarray) -> np.ndarray:
         """True where a dyadic cell that sits on the raster lies in the union (exact)."""
@@ -199,14 +199,17 @@ def chebyshev_depth(bad, out):
 
 
 @numba.njit(cache=True)
-def covered_sweeps(c0, c1, Q, e, cumx, root, g, n):
+def covered_sweeps(c0, c1, Q, e, cumx, root, g, n, sat):
     """For each query q: is conv((c0 + Q[−e,e]) ∪ (c1 + Q[−e,e])) inside the good pixels of a raster?
 
-    ``cumx``, ``root``, ``g``, ``n``: a :class:`Raster`'s column prefix sums of ``bad``, search box,
-    pixel side and pixel counts. Row by row (pixel strips in y), the polygon's x-range in the strip
-    is the union of the x-ranges of its 12 candidate edges (both rectangles' edges and the 4
-    corner-to-corner segments, which include every hull edge); the strip and the x-range are
-    widened by a relative 1e-9 so float rounding can only make the answer False more often.
+    ``cumx``, ``root``, ``g``, ``n``, ``sat``: a :class:`Raster`'s column prefix sums of ``bad``, search box,
+    pixel side, pixel counts and summed-area table. First the polygon's bounding box (the 8 corners' ranges,
+    widened like the strips below): when all its pixels are good, so are the polygon's (it lies inside its
+    bounding box), O(1) from ``sat``, the common case away from the union's border. Otherwise row by row
+    (pixel strips in y), the polygon's x-range in the strip is the union of the x-ranges of its 12 candidate
+    edges (both rectangles' edges and the 4 corner-to-corner segments, which include every hull edge); the
+    strip and the x-range are widened by a relative 1e-9 so float rounding can only make the answer False
+    more often.
     """
     M = c0.shape[0]
     out = np.zeros(M, dtype=np.bool_)
@@ -235,6 +238,16 @@ def covered_sweeps(c0, c1, Q, e, cumx, root, g, n):
         ja = int(np.floor((ymin - delta - root[1, 0]) / g[1] - 1e-9))
         jb = int(np.floor((ymax + delta - root[1, 0]) / g[1] + 1e-9))
         if ja < 0 or jb >= n[1]:
+            continue
+        xlo = P[0, 0]
+        xhi = P[0, 0]
+        for k in range(8):
+            xlo = min(xlo, P[k, 0])
+            xhi = max(xhi, P[k, 0])
+        ba = int(np.floor((xlo - delta - root[0, 0]) / g[0] - 1e-9))
+        bb = int(np.floor((xhi + delta - root[0, 0]) / g[0] + 1e-9)) + 1
+        if ba >= 0 and bb <= n[0] and sat[bb, jb + 1] - sat[ba, jb + 1] - sat[bb, ja] + sat[ba, ja] == 0:
+            out[q] = True                         # the bounding box's pixels are all good
             continue
         good = True
         for j in range(ja, jb + 1):

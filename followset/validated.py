@@ -14,7 +14,7 @@ Method (Nedialkov-Jackson-Corliss interval Taylor series, Lohner's QR variant):
   evaluators behind one chooser (:func:`taylor_coefficients`): the symbolic Lie
   derivatives on the batched numpy interval engine, the same (expanded) as
   straight-line scalar code for one box at a time, or interval Taylor-mode AD of
-  the ODE for rational fields (:func:`rational_ad`).
+  the ODE (the default for polynomial and rational fields, :func:`auto_ad`).
 * A-priori enclosure over a step [t_j, t_j + h] (high-order enclosure): a box B
   with  P + [0,h]^{K+1} f^[K+1](B) ⊂ int B,  P = [y_j] + Σ_{k=1}^{K} [0,h]^k f^[k]([y_j]),
   proves existence and y(t) ∈ B on the step; then y(t) ∈ P + [0,h]^{K+1} f^[K+1](B) too.
@@ -77,7 +77,7 @@ from .symbolic import compile_interval
 __all__ = ["TaylorIntegrator", "Tube", "TubeBlowUp", "TrajectoryStatus", "TrajectoryResult",
            "validate_trajectory", "integrate_tube", "MAX_COORD", "MAX_TUBE_WIDTH", "MAX_STEPS",
            "TaylorCoefficients", "SymbolicCoefficients", "ScalarSymbolicCoefficients", "TaylorADCoefficients",
-           "taylor_coefficients", "rational_ad", "COEFFICIENT_METHODS",
+           "taylor_coefficients", "auto_ad", "COEFFICIENT_METHODS",
            "LohnerState", "LohnerStep", "QRLohner", "time_powers", "sub_intervals",
            "exp_upper", "lognorm_upper", "gronwall_deviation"]
 
@@ -183,7 +183,7 @@ def _batched_symbolic(field_key, order: int, field: VectorField):
 
 class SymbolicCoefficients(TaylorCoefficients):
     """f^[k] from the symbolic Lie derivatives on the batched numpy interval engine: any field
-    the engine evaluates; the form for many boxes at once."""
+    the engine evaluates (the "auto" choice for fields the AD tape does not take, :func:`auto_ad`)."""
 
     def __init__(self, field: VectorField, order: int):
         self.order = order
@@ -224,8 +224,8 @@ def _scalar_symbolic(field_key, param_values: tuple, order: int, field: VectorFi
 
 
 class ScalarSymbolicCoefficients(TaylorCoefficients):
-    """f^[k] from the expanded symbolic Lie derivatives as plain-float interval code, one box at a time:
-    the fast form for a batch of one (no numpy call per operation). Polynomial fields (the code has
+    """f^[k] from the expanded symbolic Lie derivatives as plain-float interval code, one box at a time
+    (no numpy call per operation; ``method="symbolic"`` with ``single_box``). Polynomial fields (the code has
     + − × and integer powers); others raise ``ValueError`` when compiled. An overflow inside the code
     gives the whole line for that box (the caller's checks then fail for it)."""
 
@@ -305,13 +305,15 @@ class TaylorADCoefficients(TaylorCoefficients):
         return self.tape.jets(lo, hi, 2, False)[:, 2, :, 0]
 
 
-def rational_ad(field: VectorField, order: int) -> TaylorADCoefficients | None:
-    """The "auto" rule: AD coefficients if Ψ is rational (its tape divides), else None (Ψ polynomial,
-    or with nodes the AD tape does not support: sin, ...; or with square roots, which "ad" accepts).
+def auto_ad(field: VectorField, order: int) -> TaylorADCoefficients | None:
+    """The "auto" rule: AD coefficients whenever Ψ's tape compiles without square roots (polynomial and rational
+    fields), else None (nodes the AD tape does not support: sin, ...; or square roots, which "ad" accepts).
 
-    Rational fields (Loiter) have symbolic Lie derivatives that take ~30-45 s of sympy to compile and
-    are large to evaluate; for polynomial ones (VanDerPol) the symbolic form compiles in ~1 s and
-    encloses a little tighter.
+    Why AD for both: rational fields (Loiter) have symbolic Lie derivatives that take ~30-45 s of sympy to
+    compile and are large to evaluate; for polynomial ones (VanDerPol) the symbolic form compiles in 2-5 s per
+    process (paid by every certify worker), its batched evaluation is slower, and it is not tighter: on
+    VanDerPol's cycle tube (order 8, one box) AD ends 7x narrower (8.6e-7 vs 6.0e-6 m) and the viable set of
+    paper's map keeps the same cells (10587), 2 s sooner.
     """
     try:
         ad = TaylorADCoefficients(field, order)
@@ -319,14 +321,14 @@ def rational_ad(field: VectorField, order: int) -> TaylorADCoefficients | None:
         return None
     if np.any(ad.tape.code[:, 0] == TAYLOR_OPS["SQRT"]):
         return None        # "auto" keeps its choice of before the SQRT opcode (ConstantSpeed: symbolic); "ad" takes it
-    return ad if np.any(ad.tape.code[:, 0] == TAYLOR_OPS["DIV"]) else None
+    return ad
 
 
 def taylor_coefficients(field: VectorField, order: int, method: str = "auto",
                         single_box: bool = False) -> TaylorCoefficients:
     """The one chooser of how f^[k] are enclosed (:data:`COEFFICIENT_METHODS`).
 
-    ``"auto"``: :func:`rational_ad` for rational fields, else the symbolic Lie derivatives;
+    ``"auto"``: :func:`auto_ad` (AD for polynomial and rational fields), else the symbolic Lie derivatives;
     ``"ad"``: Taylor-mode AD; ``"symbolic"``: the Lie derivatives. The symbolic form is the
     batched numpy engine, or (``single_box``: a caller that integrates one box at a time)
     the scalar straight-line code.
@@ -338,7 +340,7 @@ def taylor_coefficients(field: VectorField, order: int, method: str = "auto",
         raise ValueError(f"taylor_coefficients: parameter 'order' must be an int >= 1, got {order!r}")
     if method == "ad":
         return TaylorADCoefficients(field, order)
-    ad = rational_ad(field, order) if method == "auto" else None
+    ad = auto_ad(field, order) if method == "auto" else None
     if ad is not None:
         return ad
     return ScalarSymbolicCoefficients(field, order) if single_box else SymbolicCoefficients(field, order)
@@ -771,21 +773,29 @@ class QRLohner:
         return B, c, t, verified
 
     def step(self, state: LohnerState, h: float, active: np.ndarray | None = None,
-             absolute: float = 0.0, relative: float = 0.0) -> LohnerStep:
+             absolute: float = 0.0, relative: float = 0.0, rho: np.ndarray | None = None) -> LohnerStep:
         """Advance every set by h (one Taylor step; see the module docstring): :meth:`series`,
         :meth:`apriori`, :meth:`advance`.
 
         ``absolute`` a ≥ 0 [m/s] and ``relative`` η ≥ 0 [-] (finite): enclose instead every solution of
         the differential inclusion ẏ = Ψ(y) + u(t), u measurable, |u(t)|₂ ≤ a + η·|Ψ(y(t))|₂
-        (:meth:`disturb`). Both 0 (the default): exactly the undisturbed step.
+        (:meth:`disturb`, with its first radius guess ``rho``). Both 0 (the default): exactly the undisturbed step.
         """
         C, J = self.series(state)
         st = self.advance(state, h, C, J, self.apriori(C, state.box, h, active))
         if absolute == 0.0 and relative == 0.0:
             return st
-        return self.disturb(st, absolute, relative)
+        return self.disturb(st, absolute, relative, rho)
 
-    def disturb(self, st: LohnerStep, absolute: float, relative: float) -> LohnerStep:
+    @staticmethod
+    def next_rho(st: LohnerStep) -> np.ndarray:
+        """A first radius guess for :meth:`disturb` on the step after ``st``: 1.5·δ + 1e-12 m where ``st``'s
+        deviation bound was proved (the bound changes little from one step to the next), NaN elsewhere."""
+        with np.errstate(all="ignore"):
+            return np.where(st.verified & np.isfinite(st.deviation), up(1.5 * st.deviation + 1e-12), np.nan)
+
+    def disturb(self, st: LohnerStep, absolute: float, relative: float,
+                rho: np.ndarray | None = None) -> LohnerStep:
         """The undisturbed step ``st`` widened to every solution of ẏ = Ψ(y) + u, |u|₂ ≤ a + η·|Ψ(y)|₂.
 
         Domain: a = ``absolute`` [m/s] and η = ``relative`` [-] finite ≥ 0; ``st`` an undisturbed step
@@ -807,8 +817,10 @@ class QRLohner:
         by Grönwall, r(s) ≤ r(s_i)·e^{μ_i(s − s_i)} + ε_i·(e^{μ_i(s − s_i)} − 1)/μ_i ≤ δ_{i+1}
         ((e^x − 1)/x = Σ x^k/(k+1)! ≤ 1 + (x/2)e^x termwise as (k+1)! ≥ 2(k−1)!; for μ ≤ 0 the
         bound with μ⁺ = 0 holds). δ_i increases with i, so r ≤ δ_P < ρ on [0, h]: at a first time
-        with r = ρ this would fail. ∎ ρ starts at 1.5·δ_P(ρ = 0) + 1e-12 m and becomes 1.5·δ_P + 1e-12 m
-        after a failed try (:attr:`apriori_iterations` tries); where (G) is not proved ``verified`` is False.
+        with r = ρ this would fail. ∎ Any ρ > 0 may be tried: ρ starts at the caller's guess ``rho`` (N,) where
+        it is finite and > 0 (:meth:`next_rho`: from the previous step's δ, which saves a deviation bound per
+        step), else at 1.5·δ_P(ρ = 0) + 1e-12 m, and becomes 1.5·δ_P + 1e-12 m after a failed try
+        (:attr:`apriori_iterations` tries); where (G) is not proved ``verified`` is False.
 
         Then y(h) ∈ x(h) + disc(δ_P): the Lohner set grows as r' ← r' + [−δ_r, δ_r]² with
         δ_r = δ_P/ρ_Q ≥ δ_P/|column of Q| (the float basis Q = ρ_Q·rotation: disc(δ) ⊂ Q·[−δ_r, δ_r]²),
@@ -831,8 +843,11 @@ class QRLohner:
         verified = np.zeros(n, dtype=bool)
         delta = np.zeros(n)
         with np.errstate(all="ignore"):
-            d0 = gronwall_deviation(first, X, st.h, absolute, relative)
-            rho = up(1.5 * d0 + 1e-12)
+            rho = np.full(n, np.nan) if rho is None else np.array(rho, dtype=float).reshape(n)
+            guess = np.isfinite(rho) & (rho > 0)
+            if not guess.all():
+                idx = np.nonzero(~guess)[0]
+                rho[idx] = up(1.5 * gronwall_deviation(first, X[idx], st.h, absolute, relative) + 1e-12)
             todo = st.verified & np.isfinite(rho)
             for _ in range(self.apriori_iterations):
                 if not todo.any():

@@ -115,7 +115,8 @@ __all__ = ["viable_set", "ViableSet", "split_cells", "flow_enclosures", "FlowEnc
 log = logging.getLogger(__name__)
 
 #: How f^[k] are enclosed by default (:func:`followset.validated.taylor_coefficients`): "auto" is AD
-#: for rational fields, the symbolic Lie derivatives for polynomial ones
+#: for polynomial and rational fields (:func:`followset.validated.auto_ad`), the symbolic Lie derivatives
+#: for the others
 COEFFICIENTS = "auto"
 #: a-priori enclosure tries per step; a cell still unverified after them is dropped
 APRIORI_ITERATIONS = 4
@@ -269,13 +270,16 @@ def flow_enclosures(field: VectorField, cells: np.ndarray, horizon: float, dt: f
     rect_e[:, 0] = np.stack([up(0.5 * (cells[:, 0, 1] - cells[:, 0, 0])),
                              up(0.5 * (cells[:, 1, 1] - cells[:, 1, 0]))], 1)
     H8 = ia.sqr(ia.Interval(h)) / 8.0
+    rho = None          # the deviation bound's first radius guess, from the step before (QRLohner.next_rho)
     with np.errstate(all="ignore"):
         for j in range(n_steps):
             check_time("viable_set", f"flow enclosures of {N} cells, step {j} of {n_steps}")
             if time == "real":
-                st = lohner.step(state, h, active=ok, absolute=absolute)
+                st = lohner.step(state, h, active=ok, absolute=absolute, rho=rho)
             else:
-                st = lohner.step(state, h, active=ok, relative=eta)
+                st = lohner.step(state, h, active=ok, relative=eta, rho=rho)
+            if st.deviation is not None:
+                rho = lohner.next_rho(st)
             ok &= st.verified
             # ÿ = 2·f^[2] along the undisturbed flow: |ÿ| over its a-priori box bounds its chord deviation on
             # the step (disturbed: the solution is within δ_j of that flow's, see sweep_queries)

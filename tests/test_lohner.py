@@ -6,6 +6,8 @@ batch is the same as its boxes one at a time, both a-priori rules and all coeffi
 evaluators enclose fine RK4 solutions, and the Lie series is the field's derivatives.
 """
 
+import dataclasses
+
 import numpy as np
 import pytest
 import sympy as sp
@@ -14,7 +16,7 @@ from followset import interval as ia
 from followset.fields import Loiter, VanDerPol
 from followset.model import rk4_step
 from followset.validated import (LohnerState, QRLohner, ScalarSymbolicCoefficients, SymbolicCoefficients,
-                                 TaylorADCoefficients, rational_ad, taylor_coefficients)
+                                 TaylorADCoefficients, auto_ad, taylor_coefficients)
 
 VDP = VanDerPol(mu=1.0, scale=0.1)
 
@@ -48,9 +50,12 @@ def test_lie_series_is_the_fields_derivatives():
 
 def test_one_chooser_picks_the_evaluator():
     assert isinstance(taylor_coefficients(Loiter(), 4), TaylorADCoefficients)
-    assert rational_ad(Loiter(), 4) is not None and rational_ad(VDP, 4) is None
-    assert isinstance(taylor_coefficients(VDP, 4), SymbolicCoefficients)
-    assert isinstance(taylor_coefficients(VDP, 4, single_box=True), ScalarSymbolicCoefficients)
+    # "auto" is AD for polynomial (VanDerPol) and rational (Loiter) fields; the symbolic forms on request
+    assert auto_ad(Loiter(), 4) is not None and auto_ad(VDP, 4) is not None
+    assert isinstance(taylor_coefficients(VDP, 4), TaylorADCoefficients)
+    assert isinstance(taylor_coefficients(VDP, 4, single_box=True), TaylorADCoefficients)
+    assert isinstance(taylor_coefficients(VDP, 4, "symbolic"), SymbolicCoefficients)
+    assert isinstance(taylor_coefficients(VDP, 4, "symbolic", single_box=True), ScalarSymbolicCoefficients)
     assert isinstance(taylor_coefficients(VDP, 4, "ad"), TaylorADCoefficients)
     with pytest.raises(ValueError, match="method"):
         taylor_coefficients(VDP, 4, "nope")
@@ -103,12 +108,12 @@ def test_a_batch_is_its_boxes_one_at_a_time(field):
 
 
 @pytest.mark.parametrize("tight", [False, True])
-@pytest.mark.parametrize("single_box", [False, True])
-def test_steps_enclose_fine_rk4(tight, single_box):
+@pytest.mark.parametrize("method,single_box", [("auto", False), ("symbolic", False), ("symbolic", True)])
+def test_steps_enclose_fine_rk4(tight, method, single_box):
     """The sets after each step, the a-priori enclosure and the sub-boxes hold RK4 solutions from the box."""
     rng = np.random.default_rng(3)
     boxes = _boxes(rng, 3 if single_box else 12, VDP, half=0.02)
-    lohner = QRLohner(taylor_coefficients(VDP, 5, single_box=single_box), apriori_iterations=6, tight=tight)
+    lohner = QRLohner(taylor_coefficients(VDP, 5, method, single_box=single_box), apriori_iterations=6, tight=tight)
     state = LohnerState.from_boxes(boxes)
     h, n_sub, fine = 0.1, 4, 200
     y = np.concatenate([rng.uniform(boxes[:, :, 0][:, None], boxes[:, :, 1][:, None], size=(len(boxes), 8, 2)),
@@ -145,3 +150,44 @@ def test_start_state_is_the_box():
     assert np.array_equal(s.box, boxes) and np.array_equal(s.basis, np.broadcast_to(np.eye(2), (4, 2, 2)))
     r = ia.Interval(s.r[:, 0, 0], s.r[:, 0, 1])
     assert np.all((r.lo <= boxes[:, 0, 0] - s.center[:, 0]) & (boxes[:, 0, 1] - s.center[:, 0] <= r.hi))
+
+
+def test_disturbed_step_radius_guess_is_only_a_starting_point():
+    """QRLohner.disturb's ``rho`` (the previous step's 1.5·δ, QRLohner.next_rho) only changes where the search for
+    a proved radius starts: no guess (NaN) gives the bits of no ``rho``; a guess far too small is retried to a
+    proved bound; every proved δ is below its radius, and the disturbed sets hold float solutions of the
+    inclusion (pushes of |u| = η·|Ψ| perpendicular to Ψ, both signs) over a step."""
+    field = Loiter(center=(0.0, 0.0), radius=6.0, speed=1.0)
+    rng = np.random.default_rng(9)
+    lo = rng.uniform(-9, 9, size=(40, 2))
+    boxes = np.stack([lo, lo + 0.3], axis=2)
+    lohner = QRLohner(taylor_coefficients(field, 4))
+    lohner.first = taylor_coefficients(field, 1)
+    eta, h = 0.03, 0.5
+    state = LohnerState.from_boxes(boxes)
+    plain = lohner.step(state, h, relative=eta)
+    nan = lohner.step(state, h, relative=eta, rho=np.full(len(boxes), np.nan))
+    assert np.array_equal(plain.deviation, nan.deviation) and np.array_equal(plain.state.box, nan.state.box)
+    tiny = lohner.step(state, h, relative=eta, rho=np.full(len(boxes), 1e-15))
+    assert plain.verified.all() and tiny.verified.all()
+    assert np.all(tiny.deviation > 1e-15) and np.allclose(tiny.deviation, plain.deviation, rtol=0.05)
+    nxt = lohner.next_rho(plain)
+    assert np.all(nxt > plain.deviation) and np.isnan(QRLohner.next_rho(
+        dataclasses.replace(plain, verified=np.zeros(len(boxes), bool)))).all()
+    # the next step from the guess: its sets hold pushed float solutions
+    st2 = lohner.step(plain.state, h, relative=eta, rho=nxt)
+    assert st2.verified.all()
+    for sign in (1.0, -1.0):
+        y = boxes.mean(axis=2).copy()
+        n = 400
+        for _ in range(2 * n):
+            def f(p):
+                v = field(p)
+                return v + sign * eta * np.stack([-v[:, 1], v[:, 0]], 1)
+            k1 = f(y)
+            k2 = f(y + 0.5 * h / n * k1)
+            k3 = f(y + 0.5 * h / n * k2)
+            k4 = f(y + h / n * k3)
+            y = y + h / n / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        b = st2.state.box
+        assert np.all((b[:, :, 0] - 1e-9 <= y) & (y <= b[:, :, 1] + 1e-9))

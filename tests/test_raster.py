@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from followset.raster import BoxIndex, Raster, depth_raster
+from followset.raster import BoxIndex, Raster, covered_sweeps, depth_raster
 from followset.sivia import bisect
 
 ROOT = np.array([[-4.0, 4.0], [-2.0, 6.0]])
@@ -80,6 +80,33 @@ def test_covered_sweeps_of_a_point_rectangle_is_the_cell_lookup():
     same = np.all(np.floor((c + 0.02 - ROOT[:, 0]) / side) == cell_of, axis=1) \
         & np.all(np.floor((c - 0.02 - ROOT[:, 0]) / side) == cell_of, axis=1)
     assert np.all(got[deep & same])
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_covered_sweeps_bounding_box_shortcut_changes_no_answer(seed):
+    """The O(1) bounding-box acceptance gives the answers of the strip scan alone (run with the summed-area
+    table of an all-bad raster, which never accepts), and every accepted sweep is in the union (dense samples
+    of the polygon: convex combinations of its two rectangles)."""
+    rng = np.random.default_rng(10 + seed)
+    cells = np.concatenate([_dyadic_cells(rng, levels=(4,), n=12), _dyadic_cells(rng, levels=(6, 8), n=60)])
+    r = Raster.union(ROOT, cells)
+    M = 3000
+    c0 = rng.uniform(ROOT[:, 0], ROOT[:, 1], size=(M, 2))
+    c1 = c0 + rng.normal(scale=0.3, size=(M, 2))
+    th = rng.uniform(0, 2 * np.pi, M)
+    Q = np.stack([np.stack([np.cos(th), -np.sin(th)], 1), np.stack([np.sin(th), np.cos(th)], 1)], 1)
+    e = rng.uniform(0.01, 0.4, size=(M, 2))
+    got = r.covered_sweeps(c0, c1, Q, e)
+    n = r.n.astype(np.int64)
+    all_bad = np.outer(np.arange(n[0] + 1), np.arange(n[1] + 1)).astype(np.int64)
+    ref = covered_sweeps(c0, c1, np.ascontiguousarray(Q), e, r.cumx, r.root, r.g.astype(float), n, all_bad)
+    assert np.array_equal(got, ref)
+    assert 0.05 < got.mean() < 0.95
+    idx = np.nonzero(got)[0]
+    lam = rng.uniform(0, 1, size=(len(idx), 40, 1))
+    loc = rng.uniform(-1, 1, size=(len(idx), 40, 2)) * e[idx, None, :]
+    pts = c0[idx, None] + lam * (c1 - c0)[idx, None] + np.einsum("nij,nkj->nki", Q[idx], loc)
+    assert _in_cells(pts.reshape(-1, 2), cells).all()
 
 
 def _depth_brute(bad):

@@ -149,9 +149,9 @@ def test_constant_speed_tape_compile_time_and_auto_unchanged():
         cf = taylor_coefficients(fv, 5, "ad")
         assert time.perf_counter() - t < 20.0
         assert np.any(cf.tape.code[:, 0] == TAYLOR_OPS["SQRT"])
-    from followset.validated import rational_ad
-    assert rational_ad(ConstantSpeed(Loiter(center=(0, 0), radius=5.0), 1.0), 3) is None
-    assert rational_ad(Loiter(center=(0, 0), radius=5.0), 3) is not None
+    from followset.validated import auto_ad
+    assert auto_ad(ConstantSpeed(Loiter(center=(0, 0), radius=5.0), 1.0), 3) is None
+    assert auto_ad(Loiter(center=(0, 0), radius=5.0), 3) is not None
 
 
 def test_constant_speed_whole_line_near_equilibrium():

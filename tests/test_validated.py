@@ -148,7 +148,7 @@ def test_rational_field_tube_by_taylor_ad_encloses_rk4():
     """Loiter (rational) gets its Taylor coefficients by interval AD (not minutes of sympy
     expansion); the one-period tube from a box must hold RK4 solutions from its corners."""
     from followset.fields import Loiter
-    from followset.validated import rational_ad as _ad_functions
+    from followset.validated import auto_ad as _ad_functions
     f = Loiter(center=(1.0, 2.0), radius=8.0, speed=1.5)
     assert _ad_functions(f, 8) is not None
     y0 = np.array([[8.999, 9.001], [1.999, 2.001]])

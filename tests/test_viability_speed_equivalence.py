@@ -70,9 +70,10 @@ def test_ad_coefficients_enclose_lie_derivatives_at_points_of_the_box(field):
             assert np.all((a.lo - tol <= m) & (m <= a.hi + tol))
 
 
-def test_auto_uses_ad_for_rational_fields_only():
+def test_auto_uses_ad_for_polynomial_and_rational_fields():
     assert isinstance(_coefficients(Loiter(), 4), _TaylorADCoefficients)
-    assert not isinstance(_coefficients(VanDerPol(), 4), _TaylorADCoefficients)
+    assert isinstance(_coefficients(VanDerPol(), 4), _TaylorADCoefficients)
+    assert not isinstance(_coefficients(VanDerPol(), 4, "symbolic"), _TaylorADCoefficients)
     with pytest.raises(ValueError):
         _coefficients(Loiter(), 4, "nope")
 

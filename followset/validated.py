@@ -791,6 +791,8 @@ class QRLohner:
     def next_rho(st: LohnerStep) -> np.ndarray:
         """A first radius guess for :meth:`disturb` on the step after ``st``: 1.5·δ + 1e-12 m where ``st``'s
         deviation bound was proved (the bound changes little from one step to the next), NaN elsewhere."""
+        if st.deviation is None:
+            raise ValueError("QRLohner.next_rho: parameter 'st' must be a disturbed step (it has no deviation)")
         with np.errstate(all="ignore"):
             return np.where(st.verified & np.isfinite(st.deviation), up(1.5 * st.deviation + 1e-12), np.nan)
 
@@ -843,7 +845,10 @@ class QRLohner:
         verified = np.zeros(n, dtype=bool)
         delta = np.zeros(n)
         with np.errstate(all="ignore"):
-            rho = np.full(n, np.nan) if rho is None else np.array(rho, dtype=float).reshape(n)
+            rho = np.full(n, np.nan) if rho is None else np.array(rho, dtype=float)
+            if rho.shape != (n,):
+                raise ValueError(f"QRLohner.disturb: parameter 'rho' must have shape ({n},) (one radius per set), "
+                                 f"got {rho.shape}")
             guess = np.isfinite(rho) & (rho > 0)
             if not guess.all():
                 idx = np.nonzero(~guess)[0]

@@ -171,6 +171,10 @@ def test_disturbed_step_radius_guess_is_only_a_starting_point():
     tiny = lohner.step(state, h, relative=eta, rho=np.full(len(boxes), 1e-15))
     assert plain.verified.all() and tiny.verified.all()
     assert np.all(tiny.deviation > 1e-15) and np.allclose(tiny.deviation, plain.deviation, rtol=0.05)
+    with pytest.raises(ValueError, match="'rho'"):
+        lohner.step(state, h, relative=eta, rho=np.ones(3))
+    with pytest.raises(ValueError, match="'st'"):
+        lohner.next_rho(lohner.step(state, h))
     nxt = lohner.next_rho(plain)
     assert np.all(nxt > plain.deviation) and np.isnan(QRLohner.next_rho(
         dataclasses.replace(plain, verified=np.zeros(len(boxes), bool)))).all()

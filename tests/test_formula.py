@@ -20,7 +20,7 @@ from unittest import mock
 import numpy as np
 import pytest
 import sympy as sp
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from followset.fields import SympyField, VanDerPol, Y1, Y2, field_from_dict
@@ -365,7 +365,7 @@ EXPRS = st.recursive(_LEAVES, _extend, max_leaves=10)
 
 def _representable(e: sp.Expr) -> bool:
     """True if e is a finite real expression within the parser's limits."""
-    if e.has(sp.zoo, sp.nan, sp.oo, -sp.oo, sp.I):
+    if e.has(sp.zoo, sp.nan, sp.oo, -sp.oo, sp.I) or e.atoms(sp.AccumBounds):   # sin(oo) is AccumBounds(-1, 1)
         return False
     for p in e.atoms(sp.Pow):
         ex = p.exp
@@ -382,6 +382,7 @@ def _representable(e: sp.Expr) -> bool:
 
 @FUZZ
 @given(EXPRS)
+@example(sp.sin(sp.oo))           # AccumBounds(-1, 1): not a formula (found by CI's hypothesis run)
 def test_round_trip_of_sympy_trees(e):
     """Random expression trees -> str (what SympyField and the manifests store) -> parse -> the same tree."""
     if not _representable(e):

@@ -722,6 +722,11 @@ BULK_ACTUATOR_LEVELS = ACTUATOR_LEVELS[:2]
 TAIL_HOPELESS = 12.0
 #: cells probed first when the field has no known limit cycle (the tail proof stops if none passes)
 PROBE_CELLS = 256
+#: cells per chunk of the last ZOH level when one failure decides (the limit cycle's cells, which must all pass:
+#: :func:`tail_cell_checks`'s ``stop_at_failure``). Paper's Van der Pol: 51 of its 462 cycle cells are beyond
+#: TAIL_HOPELESS after the first level, which decides at once; refining the other 411 cost 1.44 s of its 5.8 s
+#: certify before (3.5 s now; measured)
+TAIL_STOP_CHUNK = 32
 
 
 def resolve_backup_speed(map_spec) -> float:
@@ -796,7 +801,7 @@ def _actuator_checks(tp: dict, cells: np.ndarray, levels: tuple = ACTUATOR_LEVEL
     return ok
 
 
-def tail_cell_checks(tp: dict, cells: np.ndarray, actuator=None) -> dict:
+def tail_cell_checks(tp: dict, cells: np.ndarray, actuator=None, stop_at_failure: bool = False) -> dict:
     """Per cell (K, 2, 2): ``actuator`` (A4: β over the cell × the error region inside the interior of the agent's
     set) and ``zoh`` (D̄ [m/s³] ≥ sup|D'| over a held period from the cell, +inf where A4 fails; A5 by S6 of
     :mod:`followset.error_set`: E(c) is invariant at the samples, and the region between them, while
@@ -805,7 +810,11 @@ def tail_cell_checks(tp: dict, cells: np.ndarray, actuator=None) -> dict:
     then the box levels of :data:`TAIL_LEVELS` on the cells where it does not apply (and, for other fields, on
     every cell), cheapest first (a cell beyond :data:`TAIL_HOPELESS` after the first stops there); each bound is
     valid, the smallest is kept; a cell left above D_max is out of R, which never costs safety.
-    ``actuator``: the A4 verdicts of these cells when already computed."""
+    ``actuator``: the A4 verdicts of these cells when already computed. ``stop_at_failure`` (for a set of cells
+    that must all pass, the limit cycle's): a cell failing A4, or left above D_max after every level (or
+    hopeless after the first), already decides that the set does not; the last level then runs on the cells
+    in chunks of :data:`TAIL_STOP_CHUNK`, worst first, until one stays above D_max, and the cells not refined
+    keep their earlier (valid) bounds. ``unrefined`` counts them (0 without ``stop_at_failure``)."""
     from .error_set import cell_radii, radial_zoh_bound, sampled_zoh_bound
     if len(cells) == 0:
         return {"actuator": np.zeros(0, bool), "zoh": np.zeros(0)}
@@ -822,15 +831,34 @@ def tail_cell_checks(tp: dict, cells: np.ndarray, actuator=None) -> dict:
         # the box levels only where S6-R does not apply (its band reaches the centre): where it gives a finite
         # bound above D_max they almost never prove the cell (paper's 9 m loiter: 2 of 411, for 1.4 s)
         boxed &= ~np.isfinite(D)
+    unrefined = 0
+    # a cell failing A4, or S6-R's bound (final where the box levels do not run) above D_max: decided already
+    decided = stop_at_failure and bool((~act | (~boxed & ~(D <= D_max))).any())
+
+    def level(idx, splits, y_splits, refine):
+        y1, y2 = _cell_intervals(cells[idx])
+        D[idx] = np.minimum(D[idx], np.asarray(sampled_zoh_bound(tp["field"], y1, y2, err, env, splits, y_splits,
+                                                                 refine=refine), float))
     for k, (splits, y_splits, refine) in enumerate(TAIL_LEVELS):
         hopeless = (D > TAIL_HOPELESS * D_max) if k > 0 else np.zeros(len(D), bool)
         todo = np.nonzero(boxed & ~(D <= D_max) & ~hopeless)[0]
+        decided = decided or (stop_at_failure and bool((boxed & hopeless).any()))
         if len(todo) == 0:
             break
-        y1, y2 = _cell_intervals(cells[todo])
-        D[todo] = np.minimum(D[todo], np.asarray(sampled_zoh_bound(tp["field"], y1, y2, err, env, splits, y_splits,
-                                                                   refine=refine), float))
-    return {"actuator": act, "zoh": D}
+        if decided:
+            unrefined = len(todo)
+            break
+        if not (stop_at_failure and k == len(TAIL_LEVELS) - 1):
+            level(todo, splits, y_splits, refine)
+            continue
+        todo = todo[np.argsort(-D[todo], kind="stable")]          # worst first: the likeliest to fail for good
+        for start in range(0, len(todo), TAIL_STOP_CHUNK):
+            chunk = todo[start:start + TAIL_STOP_CHUNK]
+            level(chunk, splits, y_splits, refine)
+            if not (D[chunk] <= D_max).all():
+                unrefined = len(todo) - start - len(chunk)
+                break
+    return {"actuator": act, "zoh": D, "unrefined": int(unrefined)}
 
 
 def _cycle_cells(field, cells: np.ndarray) -> np.ndarray:
@@ -950,7 +978,7 @@ def _prove_tail_at(tp: dict, paving: Paving, cell_size: float, progress, tube) -
                                  f"interior of the agent's input set; ZOH bound not evaluated, D_max {D_max:.3g} "
                                  f"m/s³)")
                 return {"tail": out, "robust": np.zeros((0, 2, 2)), "V": None, "stage": "cells"}
-        chk = tail_cell_checks(tp, cells[part], actuator=act)
+        chk = tail_cell_checks(tp, cells[part], actuator=act, stop_at_failure=on_cycle)
         ok_zoh = chk["zoh"] <= D_max
         keep = chk["actuator"] & ok_zoh
         out["checked_cells"] += int(len(part))
@@ -969,10 +997,12 @@ def _prove_tail_at(tp: dict, paving: Paving, cell_size: float, progress, tube) -
             return {"tail": out, "robust": np.zeros((0, 2, 2)), "V": None, "stage": "cells"}
         if on_cycle and not keep.all():
             zmin = out["zoh_min"] if out["zoh_min"] is not None else math.inf
+            stop = (f"; {chk['unrefined']} of them not refined further: a cell that cannot pass decided it"
+                    if chk["unrefined"] else "")
             out["reason"] = (f"the tail proof does not close on the limit cycle's cells (the float cycle's and "
                              f"its tube's): {int((~keep).sum())} of "
                              f"{len(part)} fail (actuator feasibility {int((~chk['actuator']).sum())}, ZOH bound "
-                             f"{int((chk['actuator'] & ~ok_zoh).sum())}; smallest ZOH bound {zmin:.3g} vs "
+                             f"{int((chk['actuator'] & ~ok_zoh).sum())}{stop}; smallest ZOH bound {zmin:.3g} vs "
                              f"D_max {D_max:.3g} m/s³ at control period {tp['control_period']} s)")
             return {"tail": out, "robust": np.zeros((0, 2, 2)), "V": None, "stage": "cells"}
     out["robust_cells"] = int(len(robust))

@@ -474,7 +474,7 @@ class ActuatorEnvelope(Constraint):
     @staticmethod
     def flat_terms(enc: BoxEnclosure, field) -> tuple[ia.Interval, ...]:
         """[n², p2, d2, p3, d3] of ``field`` over the enclosure's boxes (cached on ``enc``)."""
-        cache = enc.__dict__.setdefault("_actuator_flat_terms", {})
+        cache = enc.error_free.setdefault("actuator_flat_terms", {})      # of the boxes alone: see quantities
         out = cache.get(field)
         if out is None:
             ev = field.interval_centered if enc.centered else field.interval
@@ -489,7 +489,9 @@ class ActuatorEnvelope(Constraint):
         """Enclosures over each box of z3, z4, z6, a1, a2, kappa, dkds (the steady backup; design §2.1) and
         ``n2``; whole line where n² may vanish."""
         field, v = self._base_and_speed(enc)
-        cache = enc.__dict__.setdefault("_actuator_quantities", {})
+        # every quantity here is of the base field over the boxes (and of v): none depends on enc.error, so it is
+        # kept with the enclosure's error-free values (BoxEnclosure.restricted reuses them)
+        cache = enc.error_free.setdefault("actuator_quantities", {})
         if (field, v) in cache:
             return cache[(field, v)]
         n2, p2, d2, p3, d3 = self.flat_terms(enc, field)

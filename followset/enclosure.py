@@ -124,6 +124,9 @@ class BoxEnclosure:
     eqs. R1-R2). Bad values raise ValueError naming 'error' (:func:`check_error`).
     """
 
+    #: the cached quantities of the boxes alone, never of ``error`` (what :meth:`restricted` reuses)
+    ERROR_FREE = ("psi", "_nominal_curvature_terms", "_jacobian", "_lie2")
+
     def __init__(self, field: VectorField, robot: TankTrailer, y1: ia.Interval, y2: ia.Interval,
                  centered: bool = True, error=None):
         self.field = field
@@ -132,10 +135,36 @@ class BoxEnclosure:
         self.y2 = y2
         self.centered = centered
         self.error = check_error(error)
+        #: other modules' caches on this enclosure of quantities of the boxes alone (never of ``error``), by key:
+        #: reused by :meth:`restricted` (:class:`followset.constraints.ActuatorEnvelope` keeps its flat terms here)
+        self.error_free: dict = {}
 
     def _ev(self, name, *extra):
         f = self.field.interval_centered if self.centered else self.field.interval
         return f(name, self.y1, self.y2, *extra)
+
+    def restricted(self, rows: np.ndarray, error=None) -> "BoxEnclosure":
+        """The enclosure of the boxes ``rows`` (integer indices) with the tracking error ``error``, holding from
+        the start what this one already computed of :data:`ERROR_FREE` and ``error_free``, at those rows.
+
+        Every enclosure here is computed box by box (elementwise interval operations, mean-value forms about
+        each box's own midpoint), so a reused value is, bit for bit, the one the new enclosure would compute:
+        the robust follow set's second pass over the boxes the nominal pass did not reject
+        (:func:`followset.sivia.classify_boxes`) then skips Ψ, the nominal curvature terms and the actuator
+        envelope's flat terms, a third of its work."""
+        rows = np.asarray(rows)
+        out = BoxEnclosure(self.field, self.robot, self.y1[rows], self.y2[rows], self.centered, error)
+        n = self.y1.shape[0]
+        for name in self.ERROR_FREE:
+            if name in self.__dict__:
+                out.__dict__[name] = _take(self.__dict__[name], rows, n)
+        out.error_free = _take(self.error_free, rows, n)
+        return out
+
+    @functools.cached_property
+    def _lie2(self) -> tuple[ia.Interval, ia.Interval]:
+        """L²_Ψ y over the boxes (mean-value ∩ natural form)."""
+        return self._ev("lie2")
 
     @functools.cached_property
     def psi(self) -> tuple[ia.Interval, ia.Interval]:
@@ -170,7 +199,7 @@ class BoxEnclosure:
     @functools.cached_property
     def acceleration(self) -> tuple[ia.Interval, ia.Interval]:
         """ÿ = L²_Ψ y + JΨ·e + ė over the boxes (= L²_Ψ y without error), natural form in e, ė."""
-        L1, L2 = self._ev("lie2")
+        L1, L2 = self._lie2
         if self.error is None:
             return L1, L2
         E, D = self._error_boxes
@@ -186,7 +215,7 @@ class BoxEnclosure:
         P0, Q0 = self.psi
         E, D = self._error_boxes
         J11, J12, J21, J22 = self._jacobian
-        L1, L2 = self._ev("lie2")
+        L1, L2 = self._lie2
         P, Q = self.velocity
         with np.errstate(invalid="ignore", over="ignore"):   # unbounded inputs (Ψ may vanish): NaN -> whole line
             A1, A2 = self.acceleration
@@ -273,6 +302,20 @@ class BoxEnclosure:
     def parts(self) -> list[Part]:
         """The robot's parts as oriented rectangles: trailer, hitch (zero width), tank."""
         return self._parts
+
+
+def _take(value, rows: np.ndarray, n: int):
+    """``value`` (an Interval, array, or a tuple / list / dict of them, nested) at ``rows`` of its batch of ``n``
+    boxes; anything else (scalars, keys, a value not of the batch's length) as it is."""
+    if isinstance(value, ia.Interval):
+        return value[rows] if np.ndim(value.lo) >= 1 and len(value.lo) == n else value
+    if isinstance(value, np.ndarray):
+        return value[rows] if value.ndim >= 1 and len(value) == n else value
+    if isinstance(value, dict):
+        return {k: _take(v, rows, n) for k, v in value.items()}
+    if isinstance(value, (tuple, list)):
+        return type(value)(_take(v, rows, n) for v in value)
+    return value
 
 
 def _meet(a: ia.Interval, b: ia.Interval, floor: float) -> ia.Interval:

@@ -31,6 +31,11 @@ rounding is :mod:`followset.interval.rounding`'s):
 Rationals with a numerator or denominator beyond 2**53 are hidden from CSE as
 opaque symbols: CSE would split p/q into factors (a huge integer times a tiny
 power of 2) each wider than p/q, or outside the float range although p/q is not.
+
+Programs are also transformed here, without sympy: :func:`compose` feeds one
+program's outputs to another's inputs, :func:`gradient` differentiates a program
+by forward mode (the mean-value forms' gradients: linear in the program's size,
+where differentiating the sympy trees cost seconds per quantity).
 """
 
 from __future__ import annotations
@@ -44,7 +49,8 @@ import sympy as sp
 
 from .interval.rounding import down, up
 
-__all__ = ["OPS", "ARITHMETIC_OPS", "SUPPORTED_FUNCTIONS", "Const", "Node", "Program", "constant", "translate"]
+__all__ = ["OPS", "ARITHMETIC_OPS", "SUPPORTED_FUNCTIONS", "Const", "Node", "Program", "constant", "translate",
+           "compose", "gradient"]
 
 #: the closed op set of the intermediate form
 OPS = ("INPUT", "CONST", "PI", "ADD", "MUL", "NEG", "POWI", "SQRT", "SIN", "COS", "EXP", "ABS")
@@ -215,3 +221,139 @@ def translate(exprs: Sequence[sp.Expr], inputs: Sequence[sp.Symbol], constants: 
         b.memo[sym] = b.expr(val)
     outputs = tuple(b.expr(r) for r in reduced)   # before the nodes are read: this adds nodes
     return Program(tuple(b.nodes), outputs, len(inputs))
+
+
+# ------------------------------------------------------------------ program transformations
+def _exact(v: float) -> Const:
+    """A small integer or half as an exact constant (the derivative rules' coefficients)."""
+    f = float(v)
+    return Const(Fraction(f), f, f, f)
+
+
+class _Emitter:
+    """Nodes appended to a program, one node per distinct (op, args, n, const): the transformations' CSE."""
+
+    def __init__(self, nodes: Sequence[Node]):
+        self.nodes: list[Node] = list(nodes)
+        self.memo: dict[Node, int] = {}
+        for i, node in enumerate(self.nodes):
+            self.memo.setdefault(node, i)
+
+    def add(self, op: str, args: tuple[int, ...] = (), n: int = 0, const: Const | None = None) -> int:
+        node = Node(op, tuple(args), n, const)
+        i = self.memo.get(node)
+        if i is None:
+            self.nodes.append(node)
+            i = self.memo[node] = len(self.nodes) - 1
+        return i
+
+    def const(self, v: float) -> int:
+        return self.add("CONST", const=_exact(v))
+
+
+def compose(outer: Program, inner: Program, n_direct: int) -> Program:
+    """The program computing ``outer`` with its inputs 0 .. ``n_direct`` − 1 taken from ``inner``'s inputs of the
+    same index and its input ``n_direct`` + k from ``inner``'s output k (so it has ``inner``'s inputs).
+
+    The composition of the two functions, node for node the operations of evaluating ``inner`` and then
+    ``outer`` on its results: the same bits in every backend. ``ValueError`` when the inputs do not match."""
+    n_inner_in = inner.n_inputs
+    if not (0 <= n_direct <= n_inner_in and outer.n_inputs == n_direct + len(inner.outputs)):
+        raise ValueError(f"compose: the outer program takes {outer.n_inputs} inputs, not n_direct ({n_direct}) + the "
+                         f"inner program's {len(inner.outputs)} outputs (inner inputs: {n_inner_in})")
+    em = _Emitter(inner.nodes)
+    inputs = {node.n: i for i, node in enumerate(inner.nodes) if node.op == "INPUT"}
+    where: list[int] = []
+    for node in outer.nodes:
+        if node.op == "INPUT":
+            where.append(inputs[node.n] if node.n < n_direct else inner.outputs[node.n - n_direct])
+        else:
+            where.append(em.add(node.op, tuple(where[a] for a in node.args), node.n, node.const))
+    return Program(tuple(em.nodes), tuple(where[o] for o in outer.outputs), n_inner_in)
+
+
+_ONE = -1     # the tangent of the input differentiated by: 1, kept symbolic (x·1 = x costs no node)
+
+
+def gradient(prog: Program, wrt: Sequence[int] = (0, 1), owner: str = "gradient") -> Program:
+    """The program of the partial derivatives of ``prog``'s outputs by its inputs ``wrt`` (forward mode), outputs
+    in the order ∂out_0/∂x_wrt[0], ∂out_0/∂x_wrt[1], ..., ∂out_1/∂x_wrt[0], ... (sympy's
+    ``[diff(e, v) for e in exprs for v in wrt]``), with the same inputs as ``prog``.
+
+    Each node's derivative is the chain rule on its arguments' derivatives (structural zeros are dropped):
+    (a + b)' = a' + b', (a·b)' = a·b' + a'·b, (−a)' = −a', (a^n)' = n·a^(n−1)·a', (√a)' = ½·(√a)^−1·a',
+    sin' = cos·a', cos' = −sin·a', exp' = exp·a'. **Claim**: wherever every node of ``prog`` is differentiable
+    (no √ of 0, no negative power of 0), each output of the new program is, in real arithmetic, the partial
+    derivative of ``prog``'s function; an interval backend evaluating it over a box therefore encloses the
+    derivative at every point of the box where that holds, like the interval extension of any formula of it.
+    Where a node is not differentiable, the nodes computing its derivative divide by an interval holding 0
+    (unbounded or NaN bounds: nothing is claimed there, as with the symbolic derivative). ABS has no rule:
+    ``ValueError`` naming ``owner``."""
+    em = _Emitter(prog.nodes)
+    for w in wrt:
+        if not (isinstance(w, int) and 0 <= w < prog.n_inputs):
+            raise ValueError(f"{owner}: parameter 'wrt' must hold input indices in [0, {prog.n_inputs}), got {w!r}")
+
+    def mul(a, b):                 # a·b, either a node, _ONE or None (0)
+        if a is None or b is None:
+            return None
+        if a == _ONE:
+            return b
+        if b == _ONE:
+            return a
+        return em.add("MUL", (a, b))
+
+    def add(a, b):
+        if a is None:
+            return b
+        if b is None:
+            return a
+        return em.add("ADD", (em.const(1) if a == _ONE else a, em.const(1) if b == _ONE else b))
+
+    def neg(a):
+        if a is None:
+            return None
+        return em.const(-1) if a == _ONE else em.add("NEG", (a,))
+
+    tangents = []
+    for w in wrt:
+        t: list = [None] * len(prog.nodes)
+        for i, node in enumerate(prog.nodes):
+            op, a = node.op, node.args
+            if op == "INPUT":
+                t[i] = _ONE if node.n == w else None
+            elif op in ("CONST", "PI"):
+                t[i] = None
+            elif op == "ADD":
+                t[i] = add(t[a[0]], t[a[1]])
+            elif op == "MUL":
+                t[i] = add(mul(a[0], t[a[1]]), mul(t[a[0]], a[1]))
+            elif op == "NEG":
+                t[i] = neg(t[a[0]])
+            elif t[a[0]] is None:      # a function of a constant
+                t[i] = None
+            elif op == "POWI":
+                n = node.n
+                if n == 1:
+                    t[i] = t[a[0]]
+                else:
+                    base = a[0] if n == 2 else em.add("POWI", (a[0],), n - 1)
+                    t[i] = mul(em.add("MUL", (em.const(n), base)), t[a[0]])
+            elif op == "SQRT":
+                t[i] = mul(em.add("MUL", (em.const(0.5), em.add("POWI", (i,), -1))), t[a[0]])
+            elif op == "SIN":
+                t[i] = mul(em.add("COS", (a[0],)), t[a[0]])
+            elif op == "COS":
+                t[i] = neg(mul(em.add("SIN", (a[0],)), t[a[0]]))
+            elif op == "EXP":
+                t[i] = mul(i, t[a[0]])
+            else:
+                raise ValueError(f"{owner}: no derivative rule for {op} (the derivative of Abs is not a supported "
+                                 f"function)")
+        tangents.append(t)
+    outputs = []
+    for o in prog.outputs:
+        for t in tangents:
+            v = t[o]
+            outputs.append(em.const(0) if v is None else em.const(1) if v == _ONE else v)
+    return Program(tuple(em.nodes), tuple(outputs), prog.n_inputs)

@@ -215,9 +215,10 @@ def _build_members(map_spec, members, todo, done, *, eps, cell_size, workers, ra
     todo = sorted(todo, key=lambda i: not members[i][1].backup.prove_tail)
     tasks = [(members[i][0], {"spec_dict": members[i][1].to_dict(), "eps": eps, "cell_size": cell_size})
              for i in todo]
-    results = run_tasks(_certify_member, tasks, workers=workers, ray_address=ray_address, progress=progress,
-                        desc=f"family of {map_spec.name}")
-    for i, r in zip(todo, results):
+
+    def take(k: int, r) -> None:
+        """One finished member: re-checked, registered and cached while the workers build the others."""
+        i = todo[k]
         name, spec = members[i]
         if not r.ok:
             raise CertificateError(f"map {map_spec.name!r}: certifying family member {name!r} failed:\n{r.error}",
@@ -227,7 +228,7 @@ def _build_members(map_spec, members, todo, done, *, eps, cell_size, workers, ra
             done[i] = FamilyMember(name, spec, None, r.value["refused"])
             if use_cache:
                 store_refusal(spec, r.value["refused"], cache_dir, eps, cell_size)
-            continue
+            return
         cert = Certificate.from_content(r.value["manifest"], r.value["arrays"], spec,
                                         f"family member {name!r} (from a worker)", require_hashes=False)
         _cert.register_built(cert)
@@ -236,6 +237,9 @@ def _build_members(map_spec, members, todo, done, *, eps, cell_size, workers, ra
         done[i] = FamilyMember(name, spec, cert)
         log.info("family member %r: V %.0f m², tail %s (%.1f s)", name, cert.manifest["viable"]["area"],
                  "proved" if cert.manifest["tail"]["proved"] else "not proved", r.seconds)
+
+    run_tasks(_certify_member, tasks, workers=workers, ray_address=ray_address, progress=progress,
+              desc=f"family of {map_spec.name}", on_result=take)
 
 
 def certify_family(map_spec: MapSpec, eps: float = 0.1, cell_size: float = 0.5, workers: int | None = None,

@@ -31,7 +31,8 @@ import sympy as sp
 
 from . import interval as ia
 from .formula import MAX_DIGITS, FormulaError, parse_formula
-from .symbolic import SUPPORTED_FUNCTIONS, compile_float, compile_interval
+from .expr_ir import Program, compose, gradient, translate
+from .symbolic import SUPPORTED_FUNCTIONS, compile_float_program, compile_interval_program
 
 __all__ = ["VectorField", "VanDerPol", "Loiter", "SympyField", "ConstantSpeed", "Y1", "Y2", "field_from_dict",
            "param_symbols", "LieSeries"]
@@ -91,7 +92,8 @@ class VectorField:
     @property
     def expressions(self) -> "_Derivations":
         """Derived sympy expressions by name (psi, jacobian, hessian, lie2, lie3,
-        curvature_terms, hitch_poly, and '<name>/grad'), derived on first use."""
+        curvature_terms, hitch_poly, and '<name>/grad': the symbolic reference of the compiled forward-mode
+        gradient), derived on first use."""
         return _derive(self)
 
     def sympy_psi(self, substitute: bool = True) -> tuple[sp.Expr, sp.Expr]:
@@ -172,9 +174,10 @@ class VectorField:
     def interval_centered(self, name: str, y1: ia.Interval, y2: ia.Interval, *extra):
         """Mean-value form f(m) + ∇f(Y)·(Y - m), intersected with the natural form.
 
-        The gradient comes from the symbolic derivative, so both forms enclose the
-        same real function: their intersection does too, and is tighter than
-        either (quadratic overestimation in the box width instead of linear).
+        The gradient '<name>/grad' is the forward-mode derivative of the quantity's own program
+        (:func:`followset.expr_ir.gradient`), so both forms enclose the same real function: their
+        intersection does too, and is tighter than either (quadratic overestimation in the box width
+        instead of linear).
         """
         nat = self.interval(name, y1, y2, *extra)
         grads = self.interval(name + "/grad", y1, y2, *extra)
@@ -427,24 +430,24 @@ class _ConstantSpeedDerivations(_Derivations):
             out = self._cache[name] = [x.xreplace(subs) for x in raw]
         return out
 
-    def compile(self, name: str, backend: str, symbols: tuple) -> Callable:
-        """The named quantity compiled in two stages (CSE of the substituted trees is slow: 93 s for a
-        Loiter's hessian/grad): stage 1 evaluates the base's partial derivatives the quantity uses, stage 2
-        the short chain-rule expression with those values as extra inputs. Same real function as
-        ``self[name]``; with intervals, stage 1 encloses each derivative and stage 2 is an interval extension
-        in them, so the composition encloses it too. ``symbols``: the arguments (y1, y2, *params, *extra)."""
+    def program(self, name: str, symbols: tuple) -> Program:
+        """The named quantity as one program (:mod:`followset.expr_ir`) built in two stages (CSE of the
+        substituted trees is slow: 93 s for a Loiter's hessian/grad): stage 1 computes the base's partial
+        derivatives the quantity uses, stage 2 the short chain-rule expression with those values as extra
+        inputs, composed (:func:`~followset.expr_ir.compose`: stage 1's outputs feed stage 2). Same real function
+        as ``self[name]``. A '<name>/grad' is the forward-mode :func:`~followset.expr_ir.gradient` of the program of
+        <name> (no sympy derivative: a Loiter's hessian/grad took 0.7 s to derive and compile that way, its
+        program 0.03 s, and encloses ~10 % tighter). ``symbols``: the arguments (y1, y2, *params, *extra)."""
+        if name.endswith("/grad"):
+            return gradient(self.program(name[:-5], symbols), owner=f"{name} of {type(self).__name__}")
         raw = self._inner(name)
         atoms = set().union(*(x.atoms(sp.Derivative) for x in raw)) if raw else set()
         atoms = sorted(atoms, key=sp.default_sort_key) + [f(Y1, Y2) for f in self._base_exprs]
         dsyms = tuple(sp.Symbol(f"_cs_d{k}", real=True) for k in range(len(atoms)))
         table = dict(zip(atoms, dsyms))
-        comp = compile_float if backend == "float" else compile_interval
-        stage1 = comp([self._base_derivative(a) for a in atoms], symbols)
-        stage2 = comp([x.xreplace(table) for x in raw], tuple(symbols) + dsyms)
-
-        def fn(*args):
-            return stage2(*args, *stage1(*args))
-        return fn
+        stage1 = translate([self._base_derivative(a) for a in atoms], symbols, owner=name)
+        stage2 = translate([x.xreplace(table) for x in raw], tuple(symbols) + dsyms, owner=name)
+        return compose(stage2, stage1, len(symbols))
 
 
 #: quantities compiled through :class:`_ConstantSpeedDerivations` (opaque Ψ, ``normalize=False``) for every
@@ -470,20 +473,31 @@ def _derive(field: VectorField) -> _Derivations:
     return d
 
 
+def _program(field: VectorField, name: str, symbols: tuple) -> Program:
+    """The named quantity of ``field`` as a program of ``symbols`` (:mod:`followset.expr_ir`): a '<name>/grad'
+    by forward mode on the program of <name> (:func:`~followset.expr_ir.gradient`), and so d3psi from the
+    hessian's (the third derivatives of a Loiter at constant speed cost 0.75 s of sympy otherwise); through the
+    chain rule on opaque Ψ for :class:`ConstantSpeed` and :data:`_CHAIN_RULE_QUANTITIES`; else the translation
+    of the derived sympy expressions (the symbolic forms stay the reference: ``field.expressions``)."""
+    if name == "d3psi":      # ∂³Ψ_i/∂y_j∂y_k∂y_l at i·8 + j·4 + k·2 + l is ∂/∂y_l of hessian[i·4 + j·2 + k]
+        return gradient(_program(field, "hessian", symbols), owner=f"d3psi of {type(field).__name__}")
+    d = _derive(field)
+    if isinstance(d, _ConstantSpeedDerivations):
+        return d.program(name, symbols)
+    if name.split("/")[0] in _CHAIN_RULE_QUANTITIES:
+        return _opaque(field).program(name, symbols)
+    if name.endswith("/grad"):
+        return gradient(_program(field, name[:-5], symbols), owner=f"{name} of {type(field).__name__}")
+    return translate(d[name], symbols, owner=f"{name} of {type(field).__name__}")
+
+
 def _compiled(field: VectorField, name: str, backend: str) -> Callable:
     key = (field._key, name, backend)
     fn = _COMPILED.get(key)
     if fn is None:
-        d = _derive(field)
         symbols = field.symbols + _EXTRA_ARGS.get(name, ())
-        if isinstance(d, _ConstantSpeedDerivations):
-            fn = d.compile(name, backend, symbols)
-        elif name.split("/")[0] in _CHAIN_RULE_QUANTITIES:
-            fn = _opaque(field).compile(name, backend, symbols)
-        else:
-            comp = compile_float if backend == "float" else compile_interval
-            fn = comp(d[name], symbols)
-        _COMPILED[key] = fn
+        prog = _program(field, name, symbols)
+        fn = _COMPILED[key] = (compile_float_program if backend == "float" else compile_interval_program)(prog)
     return fn
 
 

@@ -14,6 +14,11 @@ the cells of a training benchmark)::
   of memory) is reported with the exit code and the worker replaced; the other tasks finish either way.
   Spawn, not fork: numba's and torch's thread pools do not survive a fork. Spawned workers import the
   caller's ``__main__``: call from a guarded ``if __name__ == "__main__":`` block (or a notebook).
+  Each worker's BLAS / OpenMP thread pools get ``cores // workers`` threads (at least 1; the variables of
+  :data:`THREAD_LIMIT_VARS`, unless the caller's environment sets them), as joblib's loky workers do: the
+  workers are the parallelism, and pools of one thread per core in every worker oversubscribe the cores
+  (OpenBLAS threads spin while they wait). On 2 cores a family certify of paper padded to 8 members took
+  ~15 % longer with the default pools (``benchmarks/bench_family.py``).
 * ``ray_address`` (``"auto"``, ``"ray://host:10001"``, ...) sends every task to a Ray cluster instead
   (``ray.remote``); Ray is optional (``pip install 'trailer-env[ray]'``) and imported only then.
 
@@ -24,6 +29,7 @@ reads anything from disk, so nothing here deserializes a file.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import logging
 import multiprocessing as mp
@@ -33,9 +39,13 @@ import traceback
 from multiprocessing.connection import wait
 from typing import Any, Callable, Sequence
 
-__all__ = ["TaskResult", "run_tasks", "default_workers"]
+__all__ = ["TaskResult", "run_tasks", "default_workers", "THREAD_LIMIT_VARS", "worker_thread_limits"]
 
 log = logging.getLogger(__name__)
+
+# the thread-pool sizes a native library reads once, when it loads (before the worker imports numpy)
+THREAD_LIMIT_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "VECLIB_MAXIMUM_THREADS",
+                     "NUMEXPR_NUM_THREADS", "BLIS_NUM_THREADS")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -52,6 +62,30 @@ class TaskResult:
 def default_workers(n_tasks: int) -> int:
     """Processes used by default: the cores of this machine, at most ``n_tasks``, at least 1."""
     return max(1, min(os.cpu_count() or 1, n_tasks))
+
+
+def worker_thread_limits(workers: int, environ: "dict[str, str] | None" = None) -> dict[str, str]:
+    """The thread-pool variables a local worker of ``workers`` is spawned with: ``cores // workers`` (at
+    least 1) for each of :data:`THREAD_LIMIT_VARS` that ``environ`` (default ``os.environ``) does not set."""
+    environ = os.environ if environ is None else environ
+    n = str(max(1, (os.cpu_count() or 1) // max(1, workers)))
+    return {k: n for k in THREAD_LIMIT_VARS if k not in environ}
+
+
+@contextlib.contextmanager
+def _environment(extra: dict[str, str]):
+    """``os.environ`` with ``extra`` added while the block runs (a spawned child copies the environment when
+    it starts), restored after."""
+    old = {k: os.environ.get(k) for k in extra}
+    os.environ.update(extra)
+    try:
+        yield
+    finally:
+        for k, v in old.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
 
 
 def _call(fn: Callable, kwargs: dict) -> tuple[bool, Any, str, float]:
@@ -104,67 +138,90 @@ def _bar(total: int, progress: bool | None, desc: str):
 
 def run_tasks(fn: Callable, tasks: Sequence[tuple[str, dict]], workers: int | None = None,
               ray_address: str | None = None, progress: bool | None = None,
-              desc: str = "tasks") -> list[TaskResult]:
+              desc: str = "tasks", on_result: Callable[[int, TaskResult], None] | None = None) -> list[TaskResult]:
     """Run ``fn(**kwargs)`` for every ``(name, kwargs)`` of ``tasks``; one :class:`TaskResult` per task, in order.
 
     ``workers``: processes on this machine (None: :func:`default_workers`; 1: in this process).
     ``ray_address``: run on that Ray cluster instead (``workers`` is then ignored).
     ``progress``: a tqdm bar over finished tasks (None: when there are 2 or more).
+    ``on_result``: called here as ``on_result(index in tasks, result)`` for each task as it finishes (local
+    workers: in completion order, after the idle workers were given their next tasks; Ray: as results are
+    collected, in task order): what the caller does with a result (check,
+    store) overlaps the other tasks instead of following the last one. An exception it raises ends the run (the
+    workers are stopped) and propagates.
     """
+    if on_result is not None and not callable(on_result):
+        raise ValueError(f"run_tasks: parameter 'on_result' must be callable or None, got {on_result!r}")
     tasks = _check(tasks, workers)
     if not tasks:
         return []
     if ray_address is not None:
-        return _run_ray(fn, tasks, ray_address, progress, desc)
+        return _run_ray(fn, tasks, ray_address, progress, desc, on_result)
     workers = default_workers(len(tasks)) if workers is None else workers
     bar = _bar(len(tasks), progress, desc)
     try:
         if workers == 1:
             results = []
-            for name, kw in tasks:
+            for i, (name, kw) in enumerate(tasks):
                 ok, value, err, sec = _call(fn, kw)
                 if not ok:
                     log.error("task %r failed:\n%s", name, err)
                 results.append(TaskResult(name, ok, value, err, sec))
                 if bar is not None:
                     bar.update(1)
+                if on_result is not None:
+                    on_result(i, results[-1])
             return results
-        return _run_processes(fn, tasks, workers, bar)
+        return _run_processes(fn, tasks, workers, bar, on_result)
     finally:
         if bar is not None:
             bar.close()
 
 
-def _run_processes(fn, tasks, workers: int, bar) -> list[TaskResult]:
+def _run_processes(fn, tasks, workers: int, bar, on_result=None) -> list[TaskResult]:
     ctx = mp.get_context("spawn")
     results: list[TaskResult | None] = [None] * len(tasks)
     pending = list(range(len(tasks)))[::-1]
     idle: list = []                                          # (process, conn) waiting for a task
     busy: dict[Any, tuple[int, Any, float]] = {}             # conn -> (task index, process, t0)
 
+    received: list[int] = []                                 # finished, not yet handed to on_result
+
     def finish(i: int, r: TaskResult) -> None:
         results[i] = r
+        received.append(i)
+        log.debug("task %r finished (%s) in %.1f s", r.name, "ok" if r.ok else "failed", r.seconds)
         if not r.ok:
             log.error("task %r failed:\n%s", r.name, r.error)
         if bar is not None:
             bar.update(1)
 
+    limits = worker_thread_limits(workers)
+
     def start_worker():
         parent, child = ctx.Pipe(duplex=True)
         p = ctx.Process(target=_worker, args=(child, fn), name="run_tasks-worker", daemon=True)
-        p.start()
+        with _environment(limits):
+            p.start()
         child.close()      # the worker holds the only other end: EOF here when it dies
         return p, parent
 
     try:
         for _ in range(min(workers, len(tasks))):
             idle.append(start_worker())
-        while pending or busy:
+        while pending or busy or received:
             while pending and idle:
                 p, conn = idle.pop()
                 i = pending.pop()
                 conn.send(tasks[i][1])
+                log.debug("task %r sent to worker %d", tasks[i][0], p.pid)
                 busy[conn] = (i, p, time.perf_counter())
+            for i in received:                     # the idle workers have their next tasks: now the caller's part
+                if on_result is not None:
+                    on_result(i, results[i])
+            received.clear()
+            if not busy:
+                continue
             for conn in wait(list(busy)):
                 i, p, t0 = busy.pop(conn)
                 name = tasks[i][0]
@@ -194,7 +251,7 @@ def _run_processes(fn, tasks, workers: int, bar) -> list[TaskResult]:
     return results   # type: ignore[return-value]
 
 
-def _run_ray(fn, tasks, address: str, progress, desc) -> list[TaskResult]:
+def _run_ray(fn, tasks, address: str, progress, desc, on_result=None) -> list[TaskResult]:
     try:
         import ray
     except ImportError:
@@ -217,6 +274,15 @@ def _run_ray(fn, tasks, address: str, progress, desc) -> list[TaskResult]:
             results.append(TaskResult(name, ok, value, err, sec))
             if bar is not None:
                 bar.update(1)
+            if on_result is not None:
+                on_result(len(results) - 1, results[-1])
+    except BaseException:
+        for ref in refs[len(results):]:     # stopped (on_result raised, interrupt): the rest is not wanted
+            try:
+                ray.cancel(ref)
+            except Exception:    # already finished, or a Ray without cancel: nothing to stop
+                pass
+        raise
     finally:
         if bar is not None:
             bar.close()

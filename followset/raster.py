@@ -223,12 +223,14 @@ def covered_sweeps(c0, c1, Q, e, cumx, root, g, n, sat):
             P[k, 1] = c0[q, 1] + oy
             P[4 + k, 0] = c1[q, 0] + ox
             P[4 + k, 1] = c1[q, 1] + oy
-        ymin = P[0, 1]
-        ymax = P[0, 1]
+        xlo = xhi = P[0, 0]
+        ymin = ymax = P[0, 1]
         finite = True
-        for k in range(8):
+        for k in range(8):              # the 8 corners' ranges (the bounding box) and finiteness, in one pass
             if not (np.isfinite(P[k, 0]) and np.isfinite(P[k, 1])):
                 finite = False
+            xlo = min(xlo, P[k, 0])
+            xhi = max(xhi, P[k, 0])
             ymin = min(ymin, P[k, 1])
             ymax = max(ymax, P[k, 1])
         if not finite:
@@ -239,11 +241,6 @@ def covered_sweeps(c0, c1, Q, e, cumx, root, g, n, sat):
         jb = int(np.floor((ymax + delta - root[1, 0]) / g[1] + 1e-9))
         if ja < 0 or jb >= n[1]:
             continue
-        xlo = P[0, 0]
-        xhi = P[0, 0]
-        for k in range(8):
-            xlo = min(xlo, P[k, 0])
-            xhi = max(xhi, P[k, 0])
         ba = int(np.floor((xlo - delta - root[0, 0]) / g[0] - 1e-9))
         bb = int(np.floor((xhi + delta - root[0, 0]) / g[0] + 1e-9)) + 1
         if ba >= 0 and bb <= n[0] and sat[bb, jb + 1] - sat[ba, jb + 1] - sat[bb, ja] + sat[ba, ja] == 0:

@@ -68,12 +68,13 @@ def classify_boxes(field: VectorField, robot: TankTrailer, constraints: Sequence
     boxes = np.asarray(boxes, dtype=float)
     y1 = ia.Interval(boxes[:, 0, 0], boxes[:, 0, 1])
     y2 = ia.Interval(boxes[:, 1, 0], boxes[:, 1, 1])
-    v = _verdicts(enclose(field, robot, y1, y2), constraints, len(boxes))
+    nominal = enclose(field, robot, y1, y2)
+    v = _verdicts(nominal, constraints, len(boxes))
     if err is None:
         return v
     rows = np.nonzero(v != Verdict.OUTSIDE)[0]
-    if rows.size:
-        enc = enclose(field, robot, y1[rows], y2[rows], error=err)
+    if rows.size:     # what the nominal pass computed of the boxes alone is reused (BoxEnclosure.restricted)
+        enc = nominal.restricted(rows, error=err)
         v[rows] = np.minimum(v[rows], _verdicts(enc, constraints, rows.size))
     return v
 

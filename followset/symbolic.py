@@ -26,7 +26,8 @@ from . import interval as ia
 from .expr_ir import SUPPORTED_FUNCTIONS, Program, translate
 from .interval.rounding import widen_down, widen_up
 
-__all__ = ["compile_float", "compile_interval", "SUPPORTED_FUNCTIONS"]
+__all__ = ["compile_float", "compile_interval", "compile_float_program", "compile_interval_program",
+           "SUPPORTED_FUNCTIONS"]
 
 _CALLS = {"POWI": "pw", "SQRT": "sqrt", "SIN": "sin", "COS": "cos", "EXP": "exp", "ABS": "Abs"}
 
@@ -95,8 +96,8 @@ def _interval_ns(consts) -> dict:
             "Abs": ia.absolute, "PI": ia.PI, **{f"_k{k}": ia.Interval(c.lo, c.hi) for k, c in enumerate(consts)}}
 
 
-def _build(exprs, args, make_ns, owner: str) -> Callable:
-    src, consts = _source(translate(exprs, args, owner=owner))
+def _build(prog: Program, make_ns) -> Callable:
+    src, consts = _source(prog)
     scope = make_ns(consts)
     exec(compile(src, "<followset.symbolic>", "exec"), scope)  # noqa: S102 - emitted from IR nodes only
     fn = scope["_compiled"]
@@ -106,7 +107,12 @@ def _build(exprs, args, make_ns, owner: str) -> Callable:
 
 def compile_float(exprs: Sequence[sp.Expr], args: Sequence[sp.Symbol]) -> Callable:
     """f(*arrays) -> tuple of float arrays broadcast to the arguments' shape."""
-    fn = _build(exprs, args, _float_ns, "compile_float")
+    return compile_float_program(translate(exprs, args, owner="compile_float"))
+
+
+def compile_float_program(prog: Program) -> Callable:
+    """:func:`compile_float` of a program (:mod:`followset.expr_ir`: e.g. a :func:`~followset.expr_ir.gradient`)."""
+    fn = _build(prog, _float_ns)
 
     def evaluate(*vals):
         shape = np.broadcast_shapes(*(np.shape(v) for v in vals))
@@ -120,7 +126,13 @@ def compile_float(exprs: Sequence[sp.Expr], args: Sequence[sp.Symbol]) -> Callab
 
 def compile_interval(exprs: Sequence[sp.Expr], args: Sequence[sp.Symbol]) -> Callable:
     """f(*Intervals-or-floats) -> tuple of Intervals enclosing the exact results."""
-    fn = _build(exprs, args, _interval_ns, "compile_interval")
+    return compile_interval_program(translate(exprs, args, owner="compile_interval"))
+
+
+def compile_interval_program(prog: Program) -> Callable:
+    """:func:`compile_interval` of a program (:mod:`followset.expr_ir`: e.g. a
+    :func:`~followset.expr_ir.gradient`): Intervals enclosing the exact results of its nodes' real operations."""
+    fn = _build(prog, _interval_ns)
 
     def evaluate(*vals):
         shape = np.broadcast_shapes(*(np.shape(v.lo) if isinstance(v, ia.Interval)

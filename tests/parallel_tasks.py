@@ -20,3 +20,7 @@ def big(n):
 
 def pid(i):
     return os.getpid()
+
+
+def environ(names):
+    return {k: os.environ.get(k) for k in names}

@@ -218,17 +218,17 @@ def test_constant_speed_d3psi_against_finite_differences(name):
         np.testing.assert_allclose(D3[..., l], fd, atol=2e-6, rtol=1e-5)
 
 
-_ENCLOSURE_CASES = ([(n, q) for n in ("paper", "loiter") for q in ("psi", "jacobian", "hessian", "lie2", "lie3")]
-                    + [pytest.param(n, "d3psi", marks=pytest.mark.slow) for n in ("paper", "loiter")]
+_ENCLOSURE_CASES = ([(n, q) for n in ("paper", "loiter")
+                     for q in ("psi", "jacobian", "hessian", "d3psi", "lie2", "lie3")]
                     + [(n + "-base", "flat_terms") for n in ("paper", "loiter")])
 
 
 @pytest.mark.parametrize("name, quantity", _ENCLOSURE_CASES)
 def test_constant_speed_interval_enclosures_contain_samples(name, quantity):
     """Natural and mean-value ∩ natural enclosures hold float samples (corners, centre, random points) of
-    random boxes: for Ψ_v and, for flat_terms (what ActuatorEnvelope evaluates), for the base fields.
-    The d3psi enclosures of Ψ_v (4th derivatives for the mean-value form: ~10 s to compile) are slow;
-    test_constant_speed_d3psi_natural_enclosure covers d3psi fast."""
+    random boxes: for Ψ_v and, for flat_terms (what ActuatorEnvelope evaluates), for the base fields. (The
+    mean-value form of d3psi needs 4th derivatives of Ψ_v: ~10 s of sympy to compile them before they came by
+    forward mode, < 1 s now.)"""
     name = name.replace("-base", "")
     f = CS[name] if quantity != "flat_terms" else FIELDS[name]
     rng = np.random.default_rng(3)

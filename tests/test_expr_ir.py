@@ -292,3 +292,92 @@ def test_symbol_names_never_reach_emitted_source():
         compile_float([sp.Symbol("PI") * X], [X, Y])
     with pytest.raises(ValueError, match="free symbol z"):
         compile_scalar_interval([sp.Symbol("z") * X], [X])
+
+
+# ------------------------------------------------------------------ forward-mode gradient, composition
+def _no_abs(e) -> bool:
+    return not e.has(sp.Abs)
+
+
+def _mp_value(e, px: float, py: float):
+    """e at (px, py) to 60 digits (None where it is undefined): the reference of the gradient test."""
+    import mpmath
+    with mpmath.workdps(60):
+        try:
+            v = sp.N(e.subs({X: sp.Rational(px), Y: sp.Rational(py)}), 60)
+        except (ZeroDivisionError, ValueError):
+            return None
+        if v.has(sp.zoo, sp.nan, sp.oo, sp.I) or not v.is_real:
+            return None
+        return sp.Rational(v)
+
+
+@settings(SETTINGS, max_examples=60)
+@given(FULL.filter(_no_abs), FULL.filter(_no_abs), POINTS, st.sampled_from([0.0, 1e-9, 1e-3, 0.25]))
+@example(X * Y + sp.sqrt(1 + X**2) * sp.sin(Y), sp.exp(X / 8) / (1 + Y**2) - sp.cos(X) ** 3, (0.7, -2.0), 0.25)
+@example((X + 1) ** -3 * Y, -X * X * X, (0.1, 0.5), 1e-3)
+@example(X, sp.sin(X + 9007199254740993), (0.0, 0.0), 0.0)     # found by a full run: 2**53 + 1 is no float
+def test_gradient_program_encloses_the_symbolic_derivative(e1, e2, pt, w):
+    """gradient(translate(exprs)) evaluated over a box [p, p + w]² by the interval backend holds sympy's derivative
+    at p, for both inputs, in sympy's output order; the float backend's value at p lies in the interval backend's
+    enclosure at p widened by its width (the rounding of the same program; a constant such as 2**53 + 1 is its
+    nearest float there)."""
+    from followset.expr_ir import gradient
+    from followset.symbolic import compile_float_program, compile_interval_program
+    px, py = pt
+    prog = gradient(translate([e1, e2], [X, Y]))
+    assert len(prog.outputs) == 4 and prog.n_inputs == 2
+    box = (ia.Interval(px, px + w), ia.Interval(py, py + w))
+    got = compile_interval_program(prog)(*box)
+    flt = compile_float_program(prog)(np.array([px]), np.array([py]))
+    refs = [sp.diff(e, v) for e in (e1, e2) for v in (X, Y)]
+    for k, d in enumerate(refs):
+        for r in _readings(d):
+            v = _mp_value(r, px, py)
+            if v is None:
+                continue
+            lo, hi = float(got[k].lo), float(got[k].hi)
+            assert (math.isnan(lo) or math.isnan(hi) or _holds(lo, hi, Fraction(int(v.p), int(v.q)))), \
+                (k, e1, e2, d, pt, w, lo, hi, float(v))
+    at_p = compile_interval_program(prog)(ia.Interval(px), ia.Interval(py))
+    for k in range(4):
+        f, lo, hi = float(flt[k][0]), float(at_p[k].lo), float(at_p[k].hi)
+        if math.isfinite(f) and math.isfinite(lo) and math.isfinite(hi):
+            slack = (hi - lo) + 1e-9 * (1.0 + max(abs(lo), abs(hi)))
+            assert lo - slack <= f <= hi + slack, (k, e1, e2, pt, f, lo, hi)
+
+
+def test_gradient_of_a_polynomial_at_a_point():
+    """x²·y + 3y: ∂/∂x = 2xy, ∂/∂y = x² + 3, enclosed within a few ulps at a point (the engine steps every
+    rounded result one ulp outward); a constant output has zero derivatives; ABS has no rule (named); 'wrt' out
+    of range is refused."""
+    from followset.expr_ir import gradient
+    from followset.symbolic import compile_interval_program
+    prog = gradient(translate([X**2 * Y + 3 * Y, sp.Integer(5)], [X, Y]))
+    out = compile_interval_program(prog)(ia.Interval(1.5), ia.Interval(-2.0))
+    for o, v in zip(out, (-6.0, 5.25, 0.0, 0.0)):
+        assert float(o.lo) <= v <= float(o.hi) and float(o.hi) - float(o.lo) <= 8 * np.spacing(max(abs(v), 1.0))
+    assert [(float(o.lo), float(o.hi)) for o in out[2:]] == [(0.0, 0.0), (0.0, 0.0)]
+    with pytest.raises(ValueError, match="no derivative rule for ABS"):
+        gradient(translate([sp.Abs(X)], [X, Y]), owner="test")
+    with pytest.raises(ValueError, match="parameter 'wrt'"):
+        gradient(translate([X], [X, Y]), wrt=(2,))
+
+
+def test_compose_feeds_the_inner_outputs_to_the_outer_inputs_bit_for_bit():
+    """compose(outer, inner): the same bits as evaluating inner, then outer on its results; mismatched inputs are
+    refused."""
+    from followset.expr_ir import compose
+    from followset.symbolic import compile_interval_program
+    Z1, Z2 = sp.symbols("z1 z2", real=True)
+    inner = translate([X * Y + sp.Rational(1, 3), sp.sqrt(1 + X**2)], [X, Y])
+    outer = translate([Z1 * Z2 - X, Z2**3 + Z1 / (1 + Y**2)], [X, Y, Z1, Z2])
+    box = (ia.Interval(np.array([0.5, -1.0]), np.array([0.75, 2.0])), ia.Interval(np.array([0.1, -3.0]),
+                                                                                  np.array([0.1, -2.5])))
+    mid = compile_interval_program(inner)(*box)
+    two = compile_interval_program(outer)(*box, *mid)
+    one = compile_interval_program(compose(outer, inner, 2))(*box)
+    for a, b in zip(one, two):
+        assert np.array_equal(a.lo, b.lo) and np.array_equal(a.hi, b.hi)
+    with pytest.raises(ValueError, match="compose: the outer program takes 4 inputs"):
+        compose(outer, inner, 1)

@@ -1,10 +1,11 @@
 """followset.parallel.run_tasks: order, failures and crashes reported per task, Ray dispatch."""
+import os
 import sys
 import types
 
 import pytest
 
-from followset.parallel import TaskResult, default_workers, run_tasks
+from followset.parallel import THREAD_LIMIT_VARS, TaskResult, default_workers, run_tasks, worker_thread_limits
 from tests import parallel_tasks as pt
 
 
@@ -64,7 +65,10 @@ def test_ray_path_uses_remote_and_get(monkeypatch):
 
     fake.remote, fake.get = remote, get
     monkeypatch.setitem(sys.modules, "ray", fake)
-    res = run_tasks(pt.square, [("a", {"x": 2}), ("b", {"x": 13})], ray_address="ray://head:10001", progress=False)
+    seen = []
+    res = run_tasks(pt.square, [("a", {"x": 2}), ("b", {"x": 13})], ray_address="ray://head:10001", progress=False,
+                    on_result=lambda i, r: seen.append((i, r.ok)))
+    assert seen == [(0, True), (1, False)]
     assert calls["init"]["address"] == "ray://head:10001"
     assert res[0] == TaskResult("a", True, 4, "", res[0].seconds)
     assert not res[1].ok and "node lost" in res[1].error
@@ -86,3 +90,46 @@ def test_workers_serve_many_tasks_and_a_dead_one_is_replaced():
     res = run_tasks(_dispatch, tasks, workers=2, progress=False)
     assert [r.ok for r in res] == [True, False, True, True, True, True]
     assert [r.value for r in res[2:]] == [0, 1, 4, 9]
+
+
+def test_workers_get_one_thread_pool_share_and_the_callers_choice_wins(monkeypatch):
+    """Spawned workers start with cores // workers BLAS/OpenMP threads (no oversubscription), a variable the
+    caller set is passed on unchanged, and this process's environment is left as it was."""
+    monkeypatch.setattr(os, "cpu_count", lambda: 4)
+    assert worker_thread_limits(2, {}) == {k: "2" for k in THREAD_LIMIT_VARS}
+    assert worker_thread_limits(8, {}) == {k: "1" for k in THREAD_LIMIT_VARS}
+    assert "OMP_NUM_THREADS" not in worker_thread_limits(2, {"OMP_NUM_THREADS": "3"})
+    monkeypatch.undo()
+    monkeypatch.delenv("OPENBLAS_NUM_THREADS", raising=False)
+    monkeypatch.setenv("OMP_NUM_THREADS", "7")
+    before = dict(os.environ)
+    res = run_tasks(pt.environ, [(f"t{i}", {"names": THREAD_LIMIT_VARS}) for i in range(3)], workers=2,
+                    progress=False)
+    share = str(max(1, (os.cpu_count() or 1) // 2))
+    for r in res:
+        assert r.ok, r.error
+        assert r.value["OMP_NUM_THREADS"] == "7"
+        assert r.value["OPENBLAS_NUM_THREADS"] == share
+    assert dict(os.environ) == before
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_on_result_sees_every_result_as_it_finishes_and_can_stop_the_run(workers):
+    """on_result gets (index, result) once per task, the same results run_tasks returns; a raise in it ends the
+    run there (no further callback) and propagates; a non-callable is refused by name."""
+    seen = []
+    tasks = [(f"t{i}", {"x": i}) for i in range(5)]
+    res = run_tasks(pt.square, tasks, workers=workers, progress=False, on_result=lambda i, r: seen.append((i, r)))
+    assert sorted(i for i, _ in seen) == list(range(5))
+    assert all(res[i] is r for i, r in seen)
+
+    calls = []
+
+    def stop(i, r):
+        calls.append(i)
+        raise KeyError("stop here")
+    with pytest.raises(KeyError, match="stop here"):
+        run_tasks(pt.square, tasks, workers=workers, progress=False, on_result=stop)
+    assert len(calls) == 1
+    with pytest.raises(ValueError, match="'on_result'"):
+        run_tasks(pt.square, tasks, on_result=3)

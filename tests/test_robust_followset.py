@@ -392,3 +392,50 @@ def test_boxes_where_the_velocity_may_vanish_are_never_inside(field):
     assert not enc.defined[psi_small].any()
     v = classify_boxes(field, ROBOT, [HitchAngle(70.0)], boxes, error=err)
     assert not (v[psi_small | ~enc.defined] == Verdict.INSIDE).any()
+
+
+def _bits(x):
+    """A nested structure of Intervals / arrays as a flat list of arrays (for bit-for-bit comparison)."""
+    if isinstance(x, ia.Interval):
+        return [np.asarray(x.lo), np.asarray(x.hi)]
+    if isinstance(x, dict):
+        return [a for k in sorted(x, key=str) for a in _bits(x[k])]
+    if isinstance(x, (tuple, list)):
+        return [a for v in x for a in _bits(v)]
+    return [np.asarray(x)]
+
+
+@pytest.mark.parametrize("field", [PAPER_FIELD, LOITER], ids=["vdp", "loiter"])
+def test_restricted_enclosure_reuses_the_error_free_values_bit_for_bit(field):
+    """BoxEnclosure.restricted(rows, error): once the nominal enclosure computed Ψ, the curvature terms and the
+    actuator envelope's quantities, the restricted one holds them at those rows, and every quantity the
+    constraints read (and each constraint's verdict) is bit for bit a fresh robust enclosure's over the same
+    boxes; the error-dependent ones are not copied."""
+    from followset.constraints import ActuatorEnvelope
+    from followset.fields import ConstantSpeed
+    rng = np.random.default_rng(11)
+    f = ConstantSpeed(base=field, speed=1.0)
+    boxes = _boxes(rng, 300, -25.0, 25.0, 0.01, 1.5)
+    y1, y2 = _intervals(boxes)
+    err = (0.03, 0.05)
+    act = ActuatorEnvelope(speed=1.0, error_radius=0.03)
+    cons = [HitchAngle(70.0), Obstacles([PAPER_OBSTACLE]), Workspace(PAPER_WORKSPACE), act]
+    nominal = BoxEnclosure(f, ROBOT, y1, y2)
+    for c in cons:
+        c.verdict(nominal)
+    assert "psi" in nominal.__dict__ and nominal.error_free
+    rows = np.sort(rng.choice(len(boxes), 170, replace=False))
+    got = nominal.restricted(rows, error=err)
+    assert got.error == err and "psi" in got.__dict__ and "curvature_terms" not in got.__dict__
+    fresh = BoxEnclosure(f, ROBOT, y1[rows], y2[rows], error=err)
+    for c in cons:
+        a, b = c.verdict(got), c.verdict(fresh)
+        assert np.array_equal(a, b), type(c).__name__
+    for name in ("psi", "curvature_terms", "heading", "tan_hitch", "tank_heading", "defined", "acceleration"):
+        for a, b in zip(_bits(getattr(got, name)), _bits(getattr(fresh, name))):
+            assert np.array_equal(a, b, equal_nan=True), name
+    for a, b in zip(_bits([(p.c1, p.c2, p.a1, p.a2) for p in got.parts()]),
+                    _bits([(p.c1, p.c2, p.a1, p.a2) for p in fresh.parts()])):
+        assert np.array_equal(a, b, equal_nan=True)
+    for a, b in zip(_bits(act.quantities(got)), _bits(act.quantities(fresh))):
+        assert np.array_equal(a, b, equal_nan=True)

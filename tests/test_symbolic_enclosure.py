@@ -369,6 +369,56 @@ def test_vanderpol_expressions_enclosed(params, bx, by, ell_sq, tan_sq, name):
                 assert_encloses(cen[k], v, f"centred VanDerPol({params}).{name}[{k}] at ({px}, {py})")
 
 
+# ------------------------------------------------------ gradients of a Loiter at constant speed
+CS_GRAD_NAMES = ["psi/grad", "jacobian/grad", "hessian/grad", "curvature_terms/grad", "hitch_poly/grad",
+                 "flat_terms/grad"]
+
+
+@functools.lru_cache(maxsize=None)
+def _loiter_cs():
+    from followset.fields import ConstantSpeed, Loiter
+    return ConstantSpeed(base=Loiter(center=(3.0, -2.0), radius=9.0, gain=0.75), speed=1.25)
+
+
+@functools.lru_cache(maxsize=None)
+def _cs_reference(name):
+    """The quantity of '<name>/grad' (its symbolic form) for mpmath: its partial derivatives are taken by central
+    differences at 2·PREC bits (an independent reference: no sympy derivative, no program)."""
+    f = _loiter_cs()
+    field = f.base if name.startswith("flat_terms") else f      # flat_terms: of Ψ itself (the opaque route)
+    syms = list(field.symbols) + (list(_EXTRA) if name.startswith("hitch_poly") else [])
+    return field, sp.lambdify(syms, field.expressions[name[:-5]], modules="mpmath")
+
+
+@settings(FEW, max_examples=40)
+@given(st.floats(-20, 20), st.floats(-20, 20), st.sampled_from([0.0, 1e-6, 0.01, 0.3]),
+       st.sampled_from(CS_GRAD_NAMES), st.integers(0, 2**31))
+@example(12.0, -2.0, 0.3, "hessian/grad", 0)
+@example(3.5, 5.0, 0.01, "hitch_poly/grad", 1)
+def test_loiter_constant_speed_gradients_enclose_the_symbolic_derivative(x, y, w, name, seed):
+    """The compiled '<name>/grad' (forward mode on the quantity's program: :func:`followset.expr_ir.gradient`) of
+    a Loiter travelled at constant speed holds the derivative of the quantity's symbolic form (central differences
+    at 400 bits) at points of the box, through both chain-rule routes (ConstantSpeed's and the opaque one of
+    flat_terms)."""
+    field, ref = _cs_reference(name)
+    extra = (1.0, 2.5) if name.startswith("hitch_poly") else ()
+    Y1, Y2 = Interval(np.float64(x), np.float64(x + w)), Interval(np.float64(y), np.float64(y + w))
+    got = field.interval(name, Y1, Y2, *[Interval(np.float64(e)) for e in extra])
+    rng = np.random.default_rng(seed)
+    for px, py in [(x, y), (x + w, y + w), (x + rng.uniform(0, w), y + rng.uniform(0, w))]:
+        px, py = min(float(px), float(Y1.hi)), min(float(py), float(Y2.hi))
+        with mpmath.workprec(2 * PREC):      # central differences, step 2^-PREC/2: error ~2^-PREC
+            rest = [mpmath.mpf(v) for v in field._param_values] + [mpmath.mpf(e) for e in extra]
+            h = mpmath.mpf(2) ** (-PREC // 2)
+            a, b = mpmath.mpf(px), mpmath.mpf(py)
+            dx = [(p - m) / (2 * h) for p, m in zip(ref(a + h, b, *rest), ref(a - h, b, *rest))]
+            dy = [(p - m) / (2 * h) for p, m in zip(ref(a, b + h, *rest), ref(a, b - h, *rest))]
+            assert 2 * len(dx) == len(got)
+            for k in range(len(dx)):
+                for j, d in enumerate((dx[k], dy[k])):
+                    assert_encloses(got[2 * k + j], d, f"{name}[{2 * k + j}] of {field} at ({px}, {py})")
+
+
 @functools.lru_cache(maxsize=None)
 def _vdp_numpy(name):
     field = VanDerPol()

@@ -222,9 +222,19 @@ def test_harbor_tight_loiter_proves_its_tail_by_the_radial_bound(harbor_tight, m
     cyc = cells[_cycle_cells(spec.field, cells)]
     radial = tail_cell_checks(tp, cyc)["zoh"]
     assert np.all(radial <= tp["error_set"].D_max)
+    # a set that passes: stop_at_failure changes nothing
+    same = tail_cell_checks(tp, cyc, stop_at_failure=True)
+    assert np.array_equal(same["zoh"], radial) and same["unrefined"] == 0
     monkeypatch.setattr(Loiter, "rotation_center", lambda self: None)
     boxed = tail_cell_checks(tp, cyc)["zoh"]
-    assert np.all(radial <= boxed) and np.mean(boxed > tp["error_set"].D_max) > 0.5
+    D_max = tp["error_set"].D_max
+    assert np.all(radial <= boxed) and np.mean(boxed > D_max) > 0.5
+    # a set that fails: stop_at_failure decides the same (some cell above D_max) refining fewer cells; a refined
+    # cell has the full cascade's bound bit for bit, an unrefined one its first level's (valid, never smaller)
+    stopped = tail_cell_checks(tp, cyc, stop_at_failure=True)
+    assert (stopped["zoh"] > D_max).any() and stopped["unrefined"] > 0
+    assert np.all(stopped["zoh"] >= boxed) and (stopped["zoh"] != boxed).sum() <= stopped["unrefined"]
+    assert np.array_equal(stopped["actuator"], tail_cell_checks(tp, cyc)["actuator"])
     plain = certify(spec, progress=False)
     assert plain.manifest["tail"]["proved"] is False and "ZOH bound" in plain.manifest["tail"]["reason"]
 

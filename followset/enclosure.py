@@ -136,7 +136,8 @@ class BoxEnclosure:
         self.centered = centered
         self.error = check_error(error)
         #: other modules' caches on this enclosure of quantities of the boxes alone (never of ``error``), by key:
-        #: reused by :meth:`restricted` (:class:`followset.constraints.ActuatorEnvelope` keeps its flat terms here)
+        #: reused by :meth:`restricted` (:class:`followset.constraints.ActuatorEnvelope` keeps its flat terms here).
+        #: Values: Intervals or arrays with the batch on their first axis (or scalars), in tuples / lists / dicts
         self.error_free: dict = {}
 
     def _ev(self, name, *extra):

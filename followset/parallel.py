@@ -17,8 +17,8 @@ the cells of a training benchmark)::
   Each worker's BLAS / OpenMP thread pools get ``cores // workers`` threads (at least 1; the variables of
   :data:`THREAD_LIMIT_VARS`, unless the caller's environment sets them), as joblib's loky workers do: the
   workers are the parallelism, and pools of one thread per core in every worker oversubscribe the cores
-  (OpenBLAS threads spin while they wait). On 2 cores a family certify of paper padded to 8 members took
-  ~15 % longer with the default pools (``benchmarks/bench_family.py``).
+  (OpenBLAS threads spin while they wait): on 2 cores a family certify of paper padded to 8 members took
+  13-15 % longer with the default pools (alternating runs in one session, ``benchmarks/bench_family.py``).
 * ``ray_address`` (``"auto"``, ``"ray://host:10001"``, ...) sends every task to a Ray cluster instead
   (``ray.remote``); Ray is optional (``pip install 'trailer-env[ray]'``) and imported only then.
 
@@ -146,9 +146,9 @@ def run_tasks(fn: Callable, tasks: Sequence[tuple[str, dict]], workers: int | No
     ``progress``: a tqdm bar over finished tasks (None: when there are 2 or more).
     ``on_result``: called here as ``on_result(index in tasks, result)`` for each task as it finishes (local
     workers: in completion order, after the idle workers were given their next tasks; Ray: as results are
-    collected, in task order): what the caller does with a result (check,
-    store) overlaps the other tasks instead of following the last one. An exception it raises ends the run (the
-    workers are stopped) and propagates.
+    collected, in task order), so that what the caller does with a result (check, store) overlaps the other
+    tasks instead of following the last one. An exception it raises ends the run (the workers are stopped)
+    and propagates.
     """
     if on_result is not None and not callable(on_result):
         raise ValueError(f"run_tasks: parameter 'on_result' must be callable or None, got {on_result!r}")
@@ -196,7 +196,7 @@ def _run_processes(fn, tasks, workers: int, bar, on_result=None) -> list[TaskRes
         if bar is not None:
             bar.update(1)
 
-    limits = worker_thread_limits(workers)
+    limits = worker_thread_limits(min(workers, len(tasks)))     # the workers that will run at once
 
     def start_worker():
         parent, child = ctx.Pipe(duplex=True)

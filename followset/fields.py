@@ -435,11 +435,8 @@ class _ConstantSpeedDerivations(_Derivations):
         substituted trees is slow: 93 s for a Loiter's hessian/grad): stage 1 computes the base's partial
         derivatives the quantity uses, stage 2 the short chain-rule expression with those values as extra
         inputs, composed (:func:`~followset.expr_ir.compose`: stage 1's outputs feed stage 2). Same real function
-        as ``self[name]``. A '<name>/grad' is the forward-mode :func:`~followset.expr_ir.gradient` of the program of
-        <name> (no sympy derivative: a Loiter's hessian/grad took 0.7 s to derive and compile that way, its
-        program 0.03 s, and encloses ~10 % tighter). ``symbols``: the arguments (y1, y2, *params, *extra)."""
-        if name.endswith("/grad"):
-            return gradient(self.program(name[:-5], symbols), owner=f"{name} of {type(self).__name__}")
+        as ``self[name]``. (A '<name>/grad' is compiled from the program of <name> by :func:`_program`.)
+        ``symbols``: the arguments (y1, y2, *params, *extra)."""
         raw = self._inner(name)
         atoms = set().union(*(x.atoms(sp.Derivative) for x in raw)) if raw else set()
         atoms = sorted(atoms, key=sp.default_sort_key) + [f(Y1, Y2) for f in self._base_exprs]
@@ -479,15 +476,15 @@ def _program(field: VectorField, name: str, symbols: tuple) -> Program:
     hessian's (the third derivatives of a Loiter at constant speed cost 0.75 s of sympy otherwise); through the
     chain rule on opaque Ψ for :class:`ConstantSpeed` and :data:`_CHAIN_RULE_QUANTITIES`; else the translation
     of the derived sympy expressions (the symbolic forms stay the reference: ``field.expressions``)."""
-    if name == "d3psi":      # ∂³Ψ_i/∂y_j∂y_k∂y_l at i·8 + j·4 + k·2 + l is ∂/∂y_l of hessian[i·4 + j·2 + k]
+    if name.endswith("/grad"):   # no sympy derivative: a Loiter's hessian/grad took 0.7 s that way, now 0.03 s
+        return gradient(_program(field, name[:-5], symbols), owner=f"{name} of {type(field).__name__}")
+    if name == "d3psi":          # ∂³Ψ_i/∂y_j∂y_k∂y_l at i·8 + j·4 + k·2 + l is ∂/∂y_l of hessian[i·4 + j·2 + k]
         return gradient(_program(field, "hessian", symbols), owner=f"d3psi of {type(field).__name__}")
     d = _derive(field)
     if isinstance(d, _ConstantSpeedDerivations):
         return d.program(name, symbols)
-    if name.split("/")[0] in _CHAIN_RULE_QUANTITIES:
+    if name in _CHAIN_RULE_QUANTITIES:
         return _opaque(field).program(name, symbols)
-    if name.endswith("/grad"):
-        return gradient(_program(field, name[:-5], symbols), owner=f"{name} of {type(field).__name__}")
     return translate(d[name], symbols, owner=f"{name} of {type(field).__name__}")
 
 

@@ -817,7 +817,7 @@ def tail_cell_checks(tp: dict, cells: np.ndarray, actuator=None, stop_at_failure
     keep their earlier (valid) bounds. ``unrefined`` counts them (0 without ``stop_at_failure``)."""
     from .error_set import cell_radii, radial_zoh_bound, sampled_zoh_bound
     if len(cells) == 0:
-        return {"actuator": np.zeros(0, bool), "zoh": np.zeros(0)}
+        return {"actuator": np.zeros(0, bool), "zoh": np.zeros(0), "unrefined": 0}
     err, env = tp["error_set"], tp["envelope"]
     act = _actuator_checks(tp, cells) if actuator is None else np.asarray(actuator, bool)
     D = np.full(len(cells), np.inf)        # a cell failing A4 is out of R whatever its ZOH bound: not computed

@@ -274,10 +274,8 @@ def flow_enclosures(field: VectorField, cells: np.ndarray, horizon: float, dt: f
     with np.errstate(all="ignore"):
         for j in range(n_steps):
             check_time("viable_set", f"flow enclosures of {N} cells, step {j} of {n_steps}")
-            if time == "real":
-                st = lohner.step(state, h, active=ok, absolute=absolute, rho=rho)
-            else:
-                st = lohner.step(state, h, active=ok, relative=eta, rho=rho)
+            # one of the two is 0: absolute ε in real time, relative ε/v in the field's time
+            st = lohner.step(state, h, active=ok, absolute=absolute, relative=eta, rho=rho)
             if st.deviation is not None:
                 rho = lohner.next_rho(st)
             ok &= st.verified

@@ -27,26 +27,39 @@ from . import model
 from .fields import VectorField
 from .flatness import gamma
 
-__all__ = ["TrackingController", "ClosedLoopResult", "beta_row", "beta_kernel", "field_values"]
+__all__ = ["TrackingController", "ClosedLoopResult", "beta_row", "beta_switched_row", "beta_core_row", "error_level",
+           "beta_kernel", "field_values"]
 
 
 # _nrt=False: takes arrays but allocates none, so a call does no reference counting
 # (~100 ns per call saved in the shield's rollouts, which call these millions of times).
 @numba.njit(cache=True, nogil=True, _nrt=False)
-def beta_row(z, f, k1, k0, min_z3, out):
-    """a = β(z) for one robot, the formula of the module docstring (the only place it is written).
+def error_level(e0, e1, ed0, ed1, P11, P12, P22):
+    """ξᵀ(P⊗I₂)ξ for the tracking error ξ = (e, ė), e = (e0, e1) [m/s], ė = (ed0, ed1) [m/s²], P = [[P11, P12],
+    [P12, P22]]: the quadratic form whose sublevel sets are the error sets E of :mod:`followset.error_set` (the
+    one place it is written for the kernels: the shield's end test and :func:`beta_switched_row`)."""
+    return P11 * (e0 * e0 + e1 * e1) + 2.0 * P12 * (e0 * ed0 + e1 * ed1) + P22 * (ed0 * ed0 + ed1 * ed1)
 
-    z (6,) flat state; f (14,) = Ψ(y) (2), JΨ(y) (4, row-major), HΨ(y) (8, [i, j, k] at i·4 + j·2 + k)
-    (:meth:`followset.fields.VectorField.tape`). out (6,) = (a1, a2, e1, e2, ė1, ė2).
-    Returns True (and a = 0) where |z3| < min_z3 (β singular).
+
+@numba.njit(cache=True, nogil=True, _nrt=False)
+def beta_core_row(z, f, c, s, k1, k0, k1_out, k0_out, P11, P12, P22, level, min_z3, out):
+    """a = β(z) for one robot, the formula of the module docstring (the only place it is written), with the
+    gains chosen by the tracking error: (k1, k0) where ξᵀ(P⊗I₂)ξ ≤ ``level`` (:func:`error_level`), else
+    (k1_out, k0_out). ξ does not depend on the gains, so the choice is a function of the state.
+
+    z (6,) flat state; c, s = cos z5, sin z5 (the caller computed them for eq. (5):
+    :func:`followset.model.flat_coordinates_trig_row`); f (14,) = Ψ(y) (2), JΨ(y) (4, row-major), HΨ(y) (8,
+    [i, j, k] at i·4 + j·2 + k) (:meth:`followset.fields.VectorField.tape`). out (6,) = (a1, a2, e1, e2, ė1, ė2).
+    Returns True (and a = 0) where |z3| < min_z3 (β singular). A NaN level test picks (k1_out, k0_out).
     """
-    c, s = math.cos(z[4]), math.sin(z[4])
     z3, z4, z6 = z[2], z[3], z[5]
     yd0, yd1 = z3 * c, z3 * s                                    # ẏ = z3·w
     ydd0, ydd1 = z4 * c - z3 * z6 * s, z4 * s + z3 * z6 * c      # ÿ = z4·w + z3 z6·w⊥
     e0, e1 = yd0 - f[0], yd1 - f[1]
     ed0 = ydd0 - (f[2] * yd0 + f[3] * yd1)
     ed1 = ydd1 - (f[4] * yd0 + f[5] * yd1)
+    if not error_level(e0, e1, ed0, ed1, P11, P12, P22) <= level:
+        k1, k0 = k1_out, k0_out
     h0 = f[6] * yd0 * yd0 + f[7] * yd0 * yd1 + f[8] * yd1 * yd0 + f[9] * yd1 * yd1
     h1 = f[10] * yd0 * yd0 + f[11] * yd0 * yd1 + f[12] * yd1 * yd0 + f[13] * yd1 * yd1
     t0 = h0 + (f[2] * ydd0 + f[3] * ydd1) - k1 * ed0 - k0 * e0   # y⃛*
@@ -58,6 +71,24 @@ def beta_row(z, f, k1, k0, min_z3, out):
     out[0] = c * t0 + s * t1 + z3 * z6 * z6
     out[1] = (-s * t0 + c * t1 - 2.0 * z4 * z6) / z3
     return False
+
+
+@numba.njit(cache=True, nogil=True, _nrt=False)
+def beta_switched_row(z, f, k1, k0, k1_out, k0_out, P11, P12, P22, level, min_z3, out):
+    """:func:`beta_core_row` with cos z5, sin z5 computed here."""
+    return beta_core_row(z, f, math.cos(z[4]), math.sin(z[4]), k1, k0, k1_out, k0_out, P11, P12, P22, level,
+                         min_z3, out)
+
+
+@numba.njit(cache=True, nogil=True, _nrt=False)
+def beta_row(z, f, k1, k0, min_z3, out):
+    """a = β(z) for one robot with gains (k1, k0) everywhere (:func:`beta_core_row` with one gain pair).
+
+    z (6,) flat state; f (14,) = Ψ(y) (2), JΨ(y) (4, row-major), HΨ(y) (8, [i, j, k] at i·4 + j·2 + k)
+    (:meth:`followset.fields.VectorField.tape`). out (6,) = (a1, a2, e1, e2, ė1, ė2).
+    Returns True (and a = 0) where |z3| < min_z3 (β singular).
+    """
+    return beta_switched_row(z, f, k1, k0, k1, k0, 0.0, 0.0, 0.0, 0.0, min_z3, out)
 
 
 @numba.njit("void(float64[:, ::1], float64[:, ::1], float64, float64, float64, float64[:, ::1], boolean[::1])",

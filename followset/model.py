@@ -47,7 +47,7 @@ __all__ = ["SingularFeedbackError", "dynamics", "output", "hitch_angle", "flat_f
            "state_from_flat", "decoupling_matrix", "flattened_feedback", "flat_dynamics",
            "closed_loop_dynamics", "rk4_step", "advance", "DEFAULT_MIN_SPEED", "wrap_angle",
            "dynamics_kernel", "feedback_kernel", "flat_kernel", "closed_loop_kernel", "advance_kernel",
-           "wrap_angle_row", "flat_coordinates_row", "advance_row", "as_rows"]
+           "wrap_angle_row", "flat_coordinates_row", "flat_coordinates_trig_row", "advance_row", "as_rows"]
 
 #: |x5| below which the flattened feedback is declared singular [m/s]
 DEFAULT_MIN_SPEED = 1e-6
@@ -113,13 +113,24 @@ def _feedback(x3, x4, x5, v1, a2, hitch, min_speed):
 
 
 @numba.njit(**_JIT)
-def flat_coordinates_row(x1, x2, x3, x4, x5, v1, hitch):
-    """z = φ(x, v1), eq. (5), for one robot: the tuple (z1 … z6) of the flat coordinates.
+def flat_coordinates_trig_row(x1, x2, x3, x4, x5, v1, hitch):
+    """(z1 … z6, cos x4, sin x4): z = φ(x, v1), eq. (5), for one robot and the cosine and sine of the trailer
+    heading z5 = x4 it computed (the tracking controller needs them again: :func:`followset.controller.beta_core_row`).
 
     numba-compiled; callable from other kernels (the env's, the shield's)."""
+    c4, s4 = math.cos(x4), math.sin(x4)
     d = x3 - x4
-    return (x1 - hitch * math.cos(x4), x2 - hitch * math.sin(x4), x5 * math.cos(d), v1, x4,
-            x5 * math.sin(d) / hitch)
+    return x1 - hitch * c4, x2 - hitch * s4, x5 * math.cos(d), v1, x4, x5 * math.sin(d) / hitch, c4, s4
+
+
+@numba.njit(**_JIT)
+def flat_coordinates_row(x1, x2, x3, x4, x5, v1, hitch):
+    """z = φ(x, v1), eq. (5), for one robot: the tuple (z1 … z6) of the flat coordinates
+    (:func:`flat_coordinates_trig_row`, the one place eq. (5) is written).
+
+    numba-compiled; callable from other kernels (the env's, the shield's)."""
+    z1, z2, z3, z4, z5, z6, _, _ = flat_coordinates_trig_row(x1, x2, x3, x4, x5, v1, hitch)
+    return z1, z2, z3, z4, z5, z6
 
 
 @numba.njit(**_JIT)

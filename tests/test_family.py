@@ -340,12 +340,14 @@ def test_shield_hands_over_only_on_accepted_steps_and_stays_safe(family, tmp_pat
 def test_family_shield_accepts_starts_a_single_member_refuses(family, tmp_path):
     """A start driving clockwise 2 m outside the circle: the counter-clockwise backup (member 0 alone) does not
     bring it back into its error set within the horizon, the family's clockwise member does, and the shield
-    starts with it."""
+    starts with it. Both with the certified gains everywhere: with the default approach gains (A11 of
+    trailer_env.shield) member 0 turns the robot around on this map by itself, from every such start."""
     from trailer_env.env import TankTrailerEnv
     from trailer_env.shield import FollowSetShield
-    fam_env = _family_shield(family, tmp_path)
+    certified = {"approach_k1": None, "approach_k0": None}
+    fam_env = _family_shield(family, tmp_path, **certified)
     solo = FollowSetShield(TankTrailerEnv(map=_spec()), certificate=family.members[0].certificate,
-                           config={"eps": EPS, "cell_size": CELL}, cache_dir=tmp_path / "cache")
+                           config={"eps": EPS, "cell_size": CELL, **certified}, cache_dir=tmp_path / "cache")
     assert [m.name for m in solo.members] == ["main"]
     found = 0
     for heading in np.linspace(-np.pi, np.pi, 24, endpoint=False):

@@ -172,9 +172,12 @@ def test_a_field_tape_without_its_compiled_function_gives_nan_and_singular():
     bare = sk.FieldTape(tape.code, tape.consts, tape.outs, tape.n_regs, tape.speed)    # no compiled function
     assert sk.STATUS[sk.backup_rollout(s0.copy(), p, sp_, bare, vok, geom)[0]] == "singular"
     out = np.zeros(sk.OUT_SIZE)
-    assert sk.STATUS[sk.shield_check(s0, np.zeros(2), np.zeros(2), True, p, sp_, bare, vok, geom, out)[0]] \
-        == "singular"
-    assert np.isnan(out[2:]).all()                            # the backup input is NaN, never a stale value
+    assert sk.STATUS[sk.shield_check(s0, np.zeros(2), np.zeros(2), True, p, sp_, bare, vok, env.inside_raster, geom,
+                                     out)[0]] == "singular"
+    assert np.isnan(out[2:8]).all()                           # the backup input is NaN, never a stale value
+    np.testing.assert_array_equal(out[8:10], [0.0, 0.0])        # the agent's normalized action (clipped)
+    with pytest.raises(ValueError, match="parameter 'out' must hold at least OUT_SIZE"):
+        sk.shield_check(s0, np.zeros(2), np.zeros(2), True, p, sp_, tape, vok, env.inside_raster, geom, np.zeros(8))
 
 
 def test_env_accessors_for_the_shield():
@@ -189,6 +192,16 @@ def test_env_accessors_for_the_shield():
     z = env.flat_state
     z[:] = 0.0                                               # a copy: the env is unchanged
     assert np.any(env.flat_state != 0.0)
+    # the no-copy accessors: the env's own arrays, updated in place by step, replaced by reset
+    s_arr, z_arr = env.state_array, env.flat_array
+    np.testing.assert_array_equal(s_arr, env.full_state)
+    np.testing.assert_array_equal(z_arr, env.flat_state)
+    env.step(np.array([0.3, -0.2]))
+    assert env.state_array is s_arr and env.flat_array is z_arr
+    np.testing.assert_array_equal(s_arr, env.full_state)
+    np.testing.assert_array_equal(z_arr, env.flat_state)
+    env.reset(seed=5)
+    assert env.state_array is not s_arr
     env.set_flat_override(np.array([0.25, -0.5]))
     with pytest.raises(ValueError, match="set_flat_override: parameter 'a'"):
         env.set_flat_override(np.array([np.nan, 0.0]))

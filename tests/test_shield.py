@@ -38,10 +38,11 @@ def shielded(paper_cert):
 
 def _sp(**over):
     """A SHIELD_PARAMS record for kernel tests (every field named; ``over`` replaces some)."""
-    base = dict(k1=2.0, k0=1.0, min_z3=1e-6, hitch_bound=1.2, hitch_margin=0.0, collision_margin=0.0,
-                workspace_margin=0.0, max_margin=0.0, robot_reach=0.0, r_trailer=1.0, r_tank=0.6, rk_eps=sk.RK_EPS,
-                rk_eps_angle=sk.RK_EPS_ANGLE, P11=3.0, P12=1.0, P22=2.0, c=0.05, v_x0=0.0, v_y0=0.0, v_gx=1.0,
-                v_gy=1.0, max_steps=0, min_steps=0)
+    base = dict(k1=2.0, k0=1.0, k1_approach=2.0, k0_approach=1.0, min_z3=1e-6, hitch_bound=1.2, hitch_margin=0.0,
+                collision_margin=0.0, workspace_margin=0.0, max_margin=0.0, robot_reach=0.0, r_trailer=1.0,
+                r_tank=0.6, rk_eps=sk.RK_EPS, rk_eps_angle=sk.RK_EPS_ANGLE, P11=3.0, P12=1.0, P22=2.0, c=0.05,
+                v_x0=0.0, v_y0=0.0, v_gx=1.0, v_gy=1.0, in_x0=0.0, in_y0=0.0, in_gx=1.0, in_gy=1.0, max_steps=0,
+                min_steps=0)
     base.update(over)
     return sk.shield_params(**base)
 
@@ -224,13 +225,26 @@ def test_reset_is_verified_and_deterministic(shielded):
         np.testing.assert_array_equal(u, v)
 
 
+def _backup_controller(shield, s) -> TrackingController:
+    """The tracking controller the shield's backup applies at state s (A11), computed independently of the
+    kernels: the certified gains where ξᵀ(P⊗I₂)ξ ≤ 1.01·c (E of the certificate in use), the config's approach
+    gains elsewhere."""
+    base = shield.unwrapped
+    lim, cfg, es = base.limits, shield.config, shield.proof.error_set
+    ctrl = TrackingController(shield.field, hitch=base.hitch, k1=lim.tracking_k1, k0=lim.tracking_k0)
+    e, ed = ctrl.errors(model.flat_from_state(s[:5], s[5], base.hitch))
+    level = es.P11 * (e @ e) + 2 * es.P12 * (e @ ed) + es.P22 * (ed @ ed)
+    if level <= 1.01 * es.c or cfg.approach_k1 is None:
+        return ctrl
+    return TrackingController(shield.field, hitch=base.hitch, k1=cfg.approach_k1, k0=cfg.approach_k0)
+
+
 def test_accepted_step_is_what_the_shield_simulated(shielded):
     """Accepted: the env lands exactly where the shield's rollout started (same kernel, bit for bit);
-    overridden: the applied input is the backup β at the state."""
+    overridden: the applied input is the backup β at the state (its gains chosen by ξ, A11)."""
     base = shielded.unwrapped
     pol = RandomPolicy(0)
     shielded.reset(seed=0)
-    ctrl = TrackingController(shielded.field, hitch=base.hitch)
     p = base.step_params[0]
     seen = {True: 0, False: 0}
     for _ in range(300):
@@ -243,7 +257,7 @@ def test_accepted_step_is_what_the_shield_simulated(shielded):
         np.testing.assert_array_equal(base.full_state, ref)
         if sh["intervened"]:
             # the backup β at s, applied through the agent's envelope (design S7): envelope(z, clip(β))
-            beta = ctrl.action(s)
+            beta = _backup_controller(shielded, s).action(s)
             z = model.flat_from_state(s[:5], s[5], base.hitch)
             want = kernels.envelope_row(z[2], z[3], z[5], np.clip(beta[0], -p["max_jerk"], p["max_jerk"]),
                                         np.clip(beta[1], -p["max_turn_accel"], p["max_turn_accel"]),
@@ -254,6 +268,8 @@ def test_accepted_step_is_what_the_shield_simulated(shielded):
         else:
             np.testing.assert_array_equal(sh["applied_action"], sh["agent_action"])
             assert sh["reason"] == ""
+        # the follow_set term (the kernel's lookup on accepted steps) is the INSIDE test of the state reached
+        assert (info["rewards"]["follow_set"] == 0.0) == shielded.in_follow_set(base.flat_state)
         seen[sh["intervened"]] += 1
         if term or trunc:
             shielded.reset()
@@ -281,10 +297,18 @@ def test_no_violation_under_attack_short(shielded):
 def test_bad_inputs(shielded, paper_cert):
     shielded.reset(seed=0)
     s = shielded.unwrapped.full_state
-    for bad in ([np.nan, 0.0], [0.0, np.inf], [1.0, 2.0, 3.0], "x"):
-        with pytest.raises(ValueError, match="action"):
+    n0 = (shielded._n_steps, shielded._n_interventions)
+    # lists go through check_action, float arrays through the kernel (NON_FINITE in phase 0, then check_action's
+    # message): both refuse NaN/inf before anything changes
+    for bad in ([np.nan, 0.0], [0.0, np.inf], [1.0, 2.0, 3.0], "x", np.array([np.nan, 0.0]),
+                np.array([0.0, -np.inf], dtype=np.float32), np.array([np.inf, np.inf]), np.zeros(3)):
+        with pytest.raises(ValueError, match="action must"):
             shielded.step(bad)
         np.testing.assert_array_equal(shielded.unwrapped.full_state, s)
+    assert (shielded._n_steps, shielded._n_interventions) == n0
+    _, _, _, _, info = shielded.step(np.array([5.0, -7.0]))             # out of the box: clipped, as the env does
+    if not info["shield"]["intervened"]:
+        assert info["shield"]["applied_normalized"].tolist() == [1.0, -1.0]
     with pytest.raises(ValueError, match="shield"):
         make_env(map="paper", shield="yes")
     with pytest.raises(ValueError, match="certificate"):
@@ -419,16 +443,16 @@ def test_compiled_entry_computes_what_the_dispatcher_computes():
     s0 = env.full_state
     out_a, out_b = np.empty(sk.OUT_SIZE), np.empty(sk.OUT_SIZE)
     entry = sk.compiled_entry(sk.shield_check, s0, np.zeros(2), np.zeros(2), True, env.step_params, m.params,
-                              m.tape, m.viable_ok, sh.geometry, out_a)
+                              m.tape, m.viable_ok, sh.inside_raster, sh.geometry, out_a)
     assert callable(entry)
     statuses = set()
     for _ in range(60):
         s = s0 + np.r_[rng.normal(0, 2.0, 2), rng.normal(0, 0.3, 2), rng.normal(0, 0.3), rng.normal(0, 0.5)]
         act = rng.uniform(-1.5, 1.5, 2)
-        a = entry(s.copy(), act, np.zeros(2), True, env.step_params, m.params, m.tape, m.viable_ok, sh.geometry,
-                  out_a)
+        a = entry(s.copy(), act, np.zeros(2), True, env.step_params, m.params, m.tape, m.viable_ok,
+                  sh.inside_raster, sh.geometry, out_a)
         b = sk.shield_check(s.copy(), act, np.zeros(2), True, env.step_params, m.params, m.tape, m.viable_ok,
-                            sh.geometry, out_b)
+                            sh.inside_raster, sh.geometry, out_b)
         assert a == b
         np.testing.assert_array_equal(out_a, out_b)
         statuses.add(a[0])
@@ -443,7 +467,7 @@ def test_compiled_entry_computes_what_the_dispatcher_computes():
 def test_the_shield_decides_the_same_through_its_compiled_entries_and_numba_dispatch(mode, monkeypatch):
     """FollowSetShield.step calls each member's compiled entry (no typing per call); with the module's kernel
     replaced by a plain Python pass-through it falls back to numba's dispatcher. Both take the same decisions,
-    hand-overs and plans, bit for bit, over a family (paper's 3 members) under the adversary."""
+    hand-overs and plans, bit for bit, over a family (paper's members) under the adversary."""
     import trailer_env.shield as sh_mod
 
     def run():
@@ -451,13 +475,15 @@ def test_the_shield_decides_the_same_through_its_compiled_entries_and_numba_disp
         adv = AdversarialPolicy("paper", seed=1)
         env.reset(seed=1)
         adv.reset(1)
-        rec = []
-        for _ in range(400):
+        rec, ep = [], 1
+        for _ in range(600):
             _, r, term, trunc, info = env.step(adv(env))
             s = info["shield"]
             rec.append((r, s["intervened"], s["backup"], s["plan_steps"], tuple(s["applied_action"])))
             if term or trunc:
-                break
+                ep += 1
+                env.reset(seed=ep)
+                adv.reset(ep)
         return rec
 
     fast = run()
@@ -465,5 +491,5 @@ def test_the_shield_decides_the_same_through_its_compiled_entries_and_numba_disp
     monkeypatch.setattr(sh_mod.sk, "shield_check", lambda *a: real(*a))
     slow = run()
     assert fast == slow
-    assert sum(r[1] for r in fast) >= 10                                    # refusals were compared
+    assert sum(r[1] for r in fast) >= 5                                     # refusals were compared
     assert sum(a[2] != b[2] for a, b in zip(fast, fast[1:])) >= 1            # and hand-overs

@@ -194,10 +194,11 @@ def test_rk_eps_bounds_the_rk4_defect():
 
 # ----------------------------------------------------------------- kernels: margins and end test
 def _sp(**over):
-    base = dict(k1=2.0, k0=1.0, min_z3=1e-6, hitch_bound=math.radians(70), hitch_margin=math.radians(1),
-                collision_margin=0.05, workspace_margin=0.05, max_margin=0.5, robot_reach=2.0, r_trailer=R_TRAILER,
-                r_tank=R_TANK, rk_eps=sk.RK_EPS, rk_eps_angle=sk.RK_EPS_ANGLE, P11=3.2, P12=1.0, P22=1.6, c=0.06,
-                v_x0=0.0, v_y0=0.0, v_gx=1.0, v_gy=1.0, max_steps=10, min_steps=0)
+    base = dict(k1=2.0, k0=1.0, k1_approach=2.0, k0_approach=1.0, min_z3=1e-6, hitch_bound=math.radians(70),
+                hitch_margin=math.radians(1), collision_margin=0.05, workspace_margin=0.05, max_margin=0.5,
+                robot_reach=2.0, r_trailer=R_TRAILER, r_tank=R_TANK, rk_eps=sk.RK_EPS, rk_eps_angle=sk.RK_EPS_ANGLE,
+                P11=3.2, P12=1.0, P22=1.6, c=0.06, v_x0=0.0, v_y0=0.0, v_gx=1.0, v_gy=1.0, in_x0=0.0, in_y0=0.0,
+                in_gx=1.0, in_gy=1.0, max_steps=10, min_steps=0)
     base.update(over)
     return sk.shield_params(**base)
 
@@ -243,6 +244,66 @@ def test_end_test_is_the_ellipsoid_and_v():
         n_in += want
         n_out += not want
     assert n_in > 50 and n_out > 50
+
+
+def test_the_gain_switch_takes_the_certified_gains_on_E_and_the_approach_gains_outside():
+    """A11: beta_switched_row at the shield's switch level APPROACH_SWITCH·c. For random flat states and field
+    values, c is set from the *exact* (rational) level of the float ξ the formula computes: a ξ of E (exact
+    level ≤ c) gets the certified input bit for bit, a ξ beyond 1.02·c the approach input bit for bit."""
+    from fractions import Fraction
+
+    from followset.controller import beta_row, beta_switched_row
+    rng = np.random.default_rng(11)
+    k1, k0, k1a, k0a = 2.0, 1.0, 5.0, 6.25
+    P11, P12, P22 = 3.2, 1.0, 1.6
+    out, ref = np.empty(6), np.empty(6)
+    seen = {"in": 0, "out": 0}
+    for _ in range(400):
+        z = np.array([*rng.uniform(-5, 5, 2), rng.uniform(0.3, 3.0), rng.normal(), rng.uniform(-3, 3), rng.normal()])
+        f = rng.normal(size=14)
+        beta_row(z, f, k1, k0, 1e-6, ref)
+        e0, e1, ed0, ed1 = (Fraction(float(v)) for v in ref[2:6])
+        exact = (Fraction(P11) * (e0 * e0 + e1 * e1) + 2 * Fraction(P12) * (e0 * ed0 + e1 * ed1)
+                 + Fraction(P22) * (ed0 * ed0 + ed1 * ed1))
+        for where, c in (("in", math.nextafter(float(exact), math.inf)),     # ξ on E's boundary (exact ≤ c)
+                         ("out", float(exact) / 1.02 / sk.APPROACH_SWITCH)):  # ξ beyond 1.02·c
+            beta_switched_row(z, f, k1, k0, k1a, k0a, P11, P12, P22, c * sk.APPROACH_SWITCH, 1e-6, out)
+            beta_row(z, f, *((k1, k0) if where == "in" else (k1a, k0a)), 1e-6, ref)
+            np.testing.assert_array_equal(out, ref)
+            seen[where] += 1
+    # and the two inputs differ (the comparison bites)
+    beta_row(z, f, k1a, k0a, 1e-6, ref)
+    beta_row(z, f, k1, k0, 1e-6, out)
+    assert not np.array_equal(out[:2], ref[:2]) and seen == {"in": 400, "out": 400}
+
+
+def test_approach_gains_are_checked():
+    for bad in ({"approach_k1": 0.0}, {"approach_k1": -1.0}, {"approach_k0": math.nan}, {"approach_k1": True},
+                {"approach_k1": None}, {"approach_k0": "4"}):
+        with pytest.raises(ValueError, match="approach_k"):
+            ShieldConfig(**bad)
+    assert ShieldConfig(approach_k1=None, approach_k0=None).approach_k1 is None
+
+
+def test_approach_gains_refused_for_an_error_set_too_small_to_switch_reliably(certs, monkeypatch):
+    """A11's check: with MIN_APPROACH_E raised above paper's e_max / (max_speed + v) the shield refuses the
+    approach gains, naming the member and e_max; without approach gains the same shield is built."""
+    monkeypatch.setattr(sk, "MIN_APPROACH_E", 1.0)
+    with pytest.raises(ValueError, match=r"member 'main'.*e_max .* too small for approach gains"):
+        FollowSetShield(TankTrailerEnv(map="paper"), certificate=certs["paper"])
+    FollowSetShield(TankTrailerEnv(map="paper"), certificate=certs["paper"],
+                    config={"approach_k1": None, "approach_k0": None})
+
+
+def test_no_approach_gains_means_the_certified_gains_everywhere(certs):
+    """approach_k1/k0 = None: the kernels get the certified pair twice (one β everywhere, as before A11)."""
+    sh = FollowSetShield(TankTrailerEnv(map="paper"), certificate=certs["paper"],
+                         config={"approach_k1": None, "approach_k0": None})
+    sp = sh.member.params[0]
+    assert (sp["k1_approach"], sp["k0_approach"]) == (sp["k1"], sp["k0"]) == (2.0, 1.0)
+    sh = FollowSetShield(TankTrailerEnv(map="paper"), certificate=certs["paper"])
+    sp = sh.member.params[0]
+    assert (sp["k1_approach"], sp["k0_approach"]) == (ShieldConfig.approach_k1, ShieldConfig.approach_k0)
 
 
 def test_violation_code_takes_its_margins(certs):

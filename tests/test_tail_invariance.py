@@ -8,6 +8,8 @@ assumption directly, with the env's own integrator and the enveloped backup: fro
 *boundary* of E (y in V), 300 s backup rollouts must keep ξ in E at every control period, y in the INSIDE
 paving, and every constraint satisfied. It can fail: an error set too small for the ZOH disturbance, or a
 backup whose input the envelope clips, leaves E within seconds (checked on paper with an E shrunk 50×).
+The same rollouts with the certified gains everywhere are the same bit for bit: in the tail the backup never
+uses its approach gains (A11 of :mod:`trailer_env.shield`).
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ import gymnasium as gym
 import trailer_env  # noqa: F401
 from followset import model
 from followset.controller import TrackingController
+from trailer_env import shield_kernels as sk
 from trailer_env.geometry import MapGeometry
 from trailer_env.shield import FollowSetShield
 
@@ -53,11 +56,25 @@ def _edge_states(sh, rng, n, scale=1.0):
     return out
 
 
+def _certified_gains_trajectory(sh, s0, seconds):
+    """The backup's states from s0 as :meth:`FollowSetShield.backup_trajectory`, but with the certified gains
+    everywhere (no approach gains, A11)."""
+    m = sh.member
+    same = m.params.copy()
+    same[0]["k1_approach"], same[0]["k0_approach"] = same[0]["k1"], same[0]["k0"]
+    n = int(np.ceil(seconds / sh.unwrapped.sim.control_period))
+    out = np.empty((n + 1, 6))
+    sk.rollout_states(np.asarray(s0, dtype=float), sh.unwrapped.step_params, same, n, m.tape, out)
+    return out
+
+
 def _tail(sh, s0, seconds):
     """max over the rollout of ξᵀ(P⊗I)ξ / c, whether y left INSIDE, whether a constraint was violated."""
     es = sh.proof.error_set
     hitch = sh.unwrapped.hitch
     S = sh.backup_trajectory(s0, seconds)
+    # A11: on the tail (ξ in E) the backup applies the certified gains, so the approach gains change nothing
+    np.testing.assert_array_equal(S, _certified_gains_trajectory(sh, s0, seconds))
     ctrl = TrackingController(sh.proof.field, hitch=hitch, k1=sh.unwrapped.limits.tracking_k1,
                               k0=sh.unwrapped.limits.tracking_k0)
     z = model.flat_from_state(S[:, :5], S[:, 5], hitch)
@@ -85,6 +102,9 @@ def test_long_backup_rollouts_from_the_edge_of_E_stay_in_E(name):
         assert worst <= 1.0 + 1e-9, f"{name}: the tracking error left E (max ξᵀPξ/c = {worst:.4f}) from {s0}"
         assert not left, f"{name}: y left the INSIDE paving within {SECONDS} s from {s0}"
         assert not bad, f"{name}: a constraint was violated within {SECONDS} s from {s0}"
+    assert sh.config.approach_k1 != sh.unwrapped.limits.tracking_k1            # the comparison above bites:
+    s_out = _edge_states(sh, rng, 1, scale=3.0)[0]                             # from outside E they differ
+    assert not np.array_equal(sh.backup_trajectory(s_out, 2.0), _certified_gains_trajectory(sh, s_out, 2.0))
     if name == "paper":
         # the test can fail: on the Van der Pol field the ZOH disturbance is large enough to push ξ out of
         # a 50× smaller E (on the Loiter maps' circles the steady inputs are constant and it is ~0)

@@ -201,6 +201,9 @@ class ShieldConfig:
     proved_only: bool = False               # [-] use only the members whose certificate proves the tail (then
                                             #     info["shield"]["verified"] is True at every step, unless an
                                             #     assumption is off); refused when no member proves it
+    approach_k1: float | None = 5.0         # [1/s] the backup's damping gain while ξ is outside its error set E
+    approach_k0: float | None = 6.25        # [1/s²] its stiffness gain there (None, None: the certified gains
+                                            #     everywhere); inside E the certified (k1, k0) always apply
     # removed in certificate format 2: refused when given (None = not given)
     tracking_tolerance: None = dataclasses.field(default=None, repr=False, compare=False)
     tracking_rate_tolerance: None = dataclasses.field(default=None, repr=False, compare=False)
@@ -228,6 +231,16 @@ class ShieldConfig:
         check_flag("ShieldConfig.unverified", self.unverified)
         check_flag("ShieldConfig.family", self.family)
         check_flag("ShieldConfig.proved_only", self.proved_only)
+        if (self.approach_k1 is None) != (self.approach_k0 is None):
+            raise ValueError(f"ShieldConfig: parameters 'approach_k1' and 'approach_k0' are both None (the certified "
+                             f"gains everywhere) or both numbers, got approach_k1={self.approach_k1!r}, "
+                             f"approach_k0={self.approach_k0!r}")
+        if self.approach_k1 is not None:
+            for k in ("approach_k1", "approach_k0"):
+                v = getattr(self, k)
+                if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v > 0):
+                    raise ValueError(f"ShieldConfig: parameter {k!r} must be a finite number > 0 (a Hurwitz "
+                                     f"error dynamics ë + k1·ė + k0·e = 0) or None, got {v!r}")
         if isinstance(self.family_workers, bool) or not isinstance(self.family_workers, int) \
                 or self.family_workers < 1:
             raise ValueError(f"ShieldConfig: parameter 'family_workers' must be an int >= 1, "

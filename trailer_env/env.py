@@ -247,6 +247,13 @@ RENDER_WIDTH_RANGE = (64, 4096)  # [px] frame width; the height is bounded by th
 
 def check_action(action, shape: tuple[int, ...]) -> np.ndarray:
     """``action`` as a float array of ``shape`` clipped to [-1, 1]; ValueError on a bad shape or NaN/inf."""
+    if shape == (2,) and type(action) is np.ndarray and action.shape == shape and action.dtype.kind == "f":
+        # the common case on every step (a float array from a policy): tolist gives the two Python floats
+        # without numpy's scalar boxing (~1 µs of the shielded step)
+        a0, a1 = action.tolist()
+        if not (math.isfinite(a0) and math.isfinite(a1)):
+            raise ValueError(f"action must be finite, got {[a0, a1]!r}; the state was not changed")
+        return np.array((min(max(a0, -1.0), 1.0), min(max(a1, -1.0), 1.0)))
     try:
         a = np.asarray(action, dtype=float)
     except (TypeError, ValueError):
@@ -426,6 +433,20 @@ class TankTrailerEnv(gym.Env[np.ndarray, np.ndarray]):
         if self._s is None:
             raise gym.error.ResetNeeded("call reset() before reading the state")
         return self._s
+
+    @property
+    def state_array(self) -> np.ndarray:
+        """s = (x, v1) (6,), the integrator's own array (no copy, unlike :attr:`full_state`): ``step`` updates it in
+        place and ``reset`` replaces it. For per-step readers that only read it before the next step (the
+        shield's decision kernel, which copies it before simulating); do not modify it."""
+        return self._placed_state()
+
+    @property
+    def flat_array(self) -> np.ndarray:
+        """z = φ(s) (6,), the env's own array (no copy, unlike :attr:`flat_state`; same contract as
+        :attr:`state_array`): z1, z2 = the trailer centre y."""
+        self._placed_state()
+        return self._z1
 
     @property
     def has_state(self) -> bool:

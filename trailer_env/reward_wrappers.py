@@ -69,6 +69,13 @@ class InsideLookup:
             grids[key] = grids[key] | (d >= 0) if key in grids else d >= 0
         self._covered = [(np.where(m, 0, -1).astype(np.int16), x0, y0, gx, gy)
                          for (x0, y0, gx, gy, _), m in grids.items()]
+        self._entry = None
+
+    @property
+    def single_grid(self):
+        """(coverage, x0, y0, gx, gy) when every raster lies on one grid (a map's family: the union as one int16
+        raster, 0 covered, −1 not), else None. What the shield's decision kernel reads."""
+        return self._covered[0] if len(self._covered) == 1 else None
 
     def depth_at(self, y) -> int:
         """Pixels of clearance of y (2,) inside the paving (the largest over the union); −1 outside it."""
@@ -77,11 +84,21 @@ class InsideLookup:
 
     def __call__(self, y) -> bool:
         """True when y (2,) [m] lies in a raster pixel covered by the INSIDE paving (of some certificate)."""
-        y1, y2 = float(y[0]), float(y[1])
+        if type(y) is np.ndarray and y.dtype == np.float64:
+            y1, y2 = y[:2].tolist()                    # Python floats without numpy's scalar boxing
+        else:
+            y1, y2 = float(y[0]), float(y[1])
         if len(self._covered) == 1:                    # one grid (a map's family): one call, no generator
-            d, x0, y0, gx, gy = self._covered[0]
-            return sk.depth_at(y1, y2, d, x0, y0, gx, gy) >= 0
+            entry = self._entry
+            if entry is None:                          # depth_at compiled for these argument types (no dispatch)
+                entry = self._entry = sk.compiled_entry(sk.depth_at, 0.0, 0.0, *self._covered[0])
+            return entry(y1, y2, *self._covered[0]) >= 0
         return any(sk.depth_at(y1, y2, *r) >= 0 for r in self._covered)
+
+    def __getstate__(self) -> dict:
+        state = self.__dict__.copy()
+        state["_entry"] = None                         # compiled code: made again on first use
+        return state
 
 
 def inside_lookup(cert: Certificate, *more: Certificate) -> InsideLookup:

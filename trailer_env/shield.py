@@ -9,8 +9,13 @@ env = FollowSetShield(TankTrailerEnv(map="harbor"), certificate="harbor.cert")
 
 The backup policy is the paper's tracking controller β (ë + k1·ė + k0·e = 0) making the trailer
 centre y follow the certificate's backup field Ψ (:func:`proof_terms`), its input applied exactly as
-an agent's would be: a = envelope_row(z, clip(β1, ±max_jerk), clip(β2, ±max_turn_accel)). For each
-proposed action the shield
+an agent's would be: a = envelope_row(z, clip(β1, ±max_jerk), clip(β2, ±max_turn_accel)). Its gains
+depend on the tracking error ξ = (e, ė) alone: the certified (k1, k0) (``ActionLimits.tracking_k1/k0``,
+what the certificate proves) where ξᵀ(P⊗I₂)ξ ≤ APPROACH_SWITCH·c, a 1 % larger set than the error set E,
+and the *approach gains* ``ShieldConfig.approach_k1/k0`` (default 5, 6.25: a double pole at −2.5 instead
+of −1) outside it. Outside E nothing is proved about β: every step there is simulated and checked, so
+any gains are sound, and faster ones reach E sooner (the random agent's plans: 67 → 41 control periods
+on paper, ``benchmarks/bench_shield.py``). For each proposed action the shield
 
 1. simulates the step with the env's own integrator (the compiled RK4 of
    :func:`followset.model.advance_row`, the same flat input as the env);
@@ -56,6 +61,7 @@ of ``ShieldConfig`` are floors of the computed ones.
 | A8 | each substep's checks are sound for the continuous trajectory: margin ≥ ½·(path-length bound of every robot point) + ε_RK at both ends; hitch margin ≥ ½·(bound of the hitch-angle change) + ε_RK,angle | computed in the kernel per substep from the state and the held input (:func:`trailer_env.shield_kernels.substep_margins`, :mod:`trailer_env.motion`); a substep asking more than the broad phase allows is refused (``motion_bound``); tests: sampled point paths never exceed the bounds |
 | A9 | rollout end: ξ_end ∈ E (P-norm, float slack 1e-9·c) and y_end in a pixel of V's raster | :func:`trailer_env.shield_kernels.end_ok`, simulated with the env's kernel |
 | A10 | no config value used by the proof is outside what it covers: ``sim.min_speed`` < v − e_max (the stall branch is never taken in the tail) | refused config |
+| A11 | wherever ξ ∈ E the backup applies the certified gains: the float test ξᵀ(P⊗I₂)ξ ≤ 1.01·c (``APPROACH_SWITCH``) holds for every ξ of E unless the float ξ is off by ~0.5 % of E's radius (its rounding is ~1e-15 of \|ẏ\|, \|ÿ\|) | refused config: approach gains need e_max ≥ ``MIN_APPROACH_E``·(max_speed + v); tested: points of E at its boundary (exact rationals) get the certified input bit for bit |
 
 ``unverified=True`` (``ShieldConfig``) accepts a config that breaks A2, A3 or A10: a WARNING at
 construction names each assumption that is off and ``info["shield"]["verified"]`` is False. It is also
@@ -69,14 +75,14 @@ theorem is not proved.
 pass every check (A8, A2) and end with ξ ∈ E and y ∈ V (A9); otherwise it applies the next input of the
 last verified plan. Every applied input, agent's or backup's, is envelope_row(z, ·) of an input in the
 agent's box, hence in A(z): (1). Between the checks A8 with A2 covers the continuous trajectory. After
-the end of a plan, let T* be the first time y leaves R or ξ leaves E: on [t_end, T*) A4 makes the
-applied input β unsaturated, A5 keeps ξ in int E and A7 keeps y in int R; the proofs are strict
-(outward rounding), so T* = ∞, and A6 makes x(t) safe for all t: (2). ∎
+the end of a plan, let T* be the first time y leaves R or ξ leaves E: on [t_end, T*) A11 makes the
+applied law the certified β, A4 makes its input unsaturated, A5 keeps ξ in int E and A7 keeps y in
+int R; the proofs are strict (outward rounding), so T* = ∞, and A6 makes x(t) safe for all t: (2). ∎
 
 ## Backup families (issue #13)
 
 A map may list several backups (``family`` in its JSON, :mod:`followset.family`); member 0 is the map's own
-field. Each member k has its own certificate C_k (its own Ψ_k, speed, E_k, V_k, R_k, all of A1-A10). With
+field. Each member k has its own certificate C_k (its own Ψ_k, speed, E_k, V_k, R_k, all of A1-A11). With
 the family the shield holds, at every step, one *plan in use*: a backup rollout of one member k that was
 verified from the state it starts at. For a proposed action it
 
@@ -302,6 +308,14 @@ class FollowSetShield(gym.Wrapper):
         dt = base.sim.control_period
         self._max_steps = int(math.ceil(cfg.horizon / dt))
         self._min_steps = int(math.ceil(cfg.min_horizon / dt - 1e-9))
+        # the follow_set term's test: the union of the members' INSIDE pavings (one implementation with the
+        # reward-only wrapper, trailer_env.reward_wrappers); on one grid the decision kernel also reads it, for
+        # the state an accepted action leads to
+        self._inside = inside_lookup(*(c for _, c in certs))
+        grid = self._inside.single_grid
+        self._inside_in_kernel = grid is not None
+        self._inside_raster = grid if grid is not None else (np.full((1, 1), -1, dtype=np.int16), 0.0, 0.0, 1.0,
+                                                             1.0)
         members = [self._member_state(name, cert, geo, max_margin) for name, cert in certs]
         off_all = [f"member {m.name!r}: {msg}" if len(members) > 1 else msg
                    for m in members for msg in m.assumptions_off]
@@ -319,9 +333,6 @@ class FollowSetShield(gym.Wrapper):
                                spec.name, f" member {m.name!r}" if len(members) > 1 else "", m.proof.tail_reason)
         self.members: tuple[BackupMemberState, ...] = tuple(members)
         self._checks = self._compiled_checks()
-        # the follow_set term's test: the union of the members' INSIDE pavings (one implementation with the
-        # reward-only wrapper, trailer_env.reward_wrappers)
-        self._inside = inside_lookup(*(m.certificate for m in members))
         self.assumptions_off = tuple(off_all)
         self._cur = 0                                       # the member of the last verified plan
         self._out = np.empty(sk.OUT_SIZE)
@@ -329,6 +340,7 @@ class FollowSetShield(gym.Wrapper):
         self._zero2 = np.zeros(2)
         self._a_in = np.zeros(2)
         self._plan_left = 0
+        self._flat_mode = base.flat_mode                    # fixed for the env's lifetime (its action_mode)
         self._n_steps = 0
         self._n_interventions = 0
         self._n_switches = 0
@@ -385,24 +397,42 @@ class FollowSetShield(gym.Wrapper):
         lim, robot = base.limits, base.map_spec.robot
         vok, v_x0, v_y0, v_gx, v_gy = depth_raster(cert.viable_cells, root)
         es = pt.error_set
+        k1a, k0a = self._approach_gains(base, pt, name)
         sp = sk.shield_params(
-            k1=lim.tracking_k1, k0=lim.tracking_k0, min_z3=1e-6, hitch_bound=base.hitch_bound,
-            hitch_margin=cfg.hitch_margin, collision_margin=cfg.collision_margin,
+            k1=lim.tracking_k1, k0=lim.tracking_k0, k1_approach=k1a, k0_approach=k0a, min_z3=1e-6,
+            hitch_bound=base.hitch_bound, hitch_margin=cfg.hitch_margin, collision_margin=cfg.collision_margin,
             workspace_margin=cfg.workspace_margin, max_margin=max_margin, robot_reach=geo.reach,
             r_trailer=max(math.hypot(robot.trailer[0] / 2, robot.trailer[1] / 2), robot.hitch),   # + hitch bar
             r_tank=math.hypot(robot.tank[0] / 2, robot.tank[1] / 2), rk_eps=sk.RK_EPS,
             rk_eps_angle=sk.RK_EPS_ANGLE, P11=es.P11, P12=es.P12, P22=es.P22, c=es.c, v_x0=v_x0, v_y0=v_y0,
-            v_gx=v_gx, v_gy=v_gy, max_steps=self._max_steps, min_steps=self._min_steps)
+            v_gx=v_gx, v_gy=v_gy, in_x0=self._inside_raster[1], in_y0=self._inside_raster[2],
+            in_gx=self._inside_raster[3], in_gy=self._inside_raster[4], max_steps=self._max_steps,
+            min_steps=self._min_steps)
         return BackupMemberState(name, cert, pt, self._field_tape(pt.field), vok, (v_x0, v_y0, v_gx, v_gy),
                                  sp, not off and pt.tail_proved, tuple(off))
 
+    def _approach_gains(self, base: TankTrailerEnv, pt: ProofTerms, name: str) -> tuple[float, float]:
+        """(k1, k0) of the backup outside E(APPROACH_SWITCH·c): ``config.approach_k1/k0``, or the certified gains when
+        those are None. ValueError when E is too small for the switch test to be decided reliably in floats
+        (e_max / (max_speed + v) < :data:`~trailer_env.shield_kernels.MIN_APPROACH_E`)."""
+        cfg, lim = self.config, base.limits
+        if cfg.approach_k1 is None:
+            return float(lim.tracking_k1), float(lim.tracking_k0)
+        scale = float(lim.max_speed) + pt.speed
+        if not pt.error_set.e_max >= sk.MIN_APPROACH_E * scale:
+            raise ValueError(f"FollowSetShield: member {name!r}: its error set (e_max {pt.error_set.e_max!r} m/s) is "
+                             f"too small for approach gains (needs e_max >= {sk.MIN_APPROACH_E} x {scale!r} m/s so "
+                             f"that rounding never picks the approach gains inside E); pass "
+                             f"shield={{'approach_k1': None, 'approach_k0': None}}")
+        return float(cfg.approach_k1), float(cfg.approach_k0)
+
     def _compiled_checks(self) -> list:
         """Per member, the decision kernel compiled for its argument types (:func:`~trailer_env.shield_kernels.
-        compiled_entry`: no numba typing per call). step() makes every argument itself, with these types: a
-        (6,) state copy, (2,) float64 arrays, a bool, the two records, the member's tables, a (8,) out array.
-        Not pickled (compiled code): rebuilt on unpickling."""
+        compiled_entry`: no numba typing per call). step() makes every argument itself, with these types: the
+        env's (6,) state array, (2,) float64 arrays, a bool, the two records, the member's tables, the INSIDE
+        raster, the geometry, an (OUT_SIZE,) out array. Not pickled (compiled code): rebuilt on unpickling."""
         return [sk.compiled_entry(_SHIELD_CHECK, np.zeros(6), np.zeros(2), np.zeros(2), True, self._params,
-                                  m.params, m.tape, m.viable_ok, self._geom, np.empty(sk.OUT_SIZE))
+                                  m.params, m.tape, m.viable_ok, self.inside_raster, self._geom, np.empty(sk.OUT_SIZE))
                 for m in self.members]
 
     def __getstate__(self) -> dict:
@@ -418,6 +448,14 @@ class FollowSetShield(gym.Wrapper):
     def member(self) -> BackupMemberState:
         """The member whose verified plan the shield follows now (the backup in use)."""
         return self.members[self._cur]
+
+    @property
+    def inside_raster(self) -> np.ndarray:
+        """The coverage raster (int16, ≥ 0 on pixels covered by some member's INSIDE paving) the decision kernel reads
+        for the ``follow_set`` term of an accepted step (grid in each member's ``params``: ``in_x0`` …); when the
+        members' pavings lie on different grids, an all-uncovered 1×1 raster (the term is then looked up in
+        Python, :meth:`in_follow_set`)."""
+        return self._inside_raster[0]
 
     @property
     def geometry(self):
@@ -573,37 +611,47 @@ class FollowSetShield(gym.Wrapper):
     def step(self, action):
         t0 = time.perf_counter()
         b = self._base
-        if not b.has_state:
-            raise gym.error.ResetNeeded("call reset() before step()")
-        s = b.full_state
-        act = check_action(action, (2,))                    # ValueError on NaN/inf or a wrong shape
-        flat_mode = b.flat_mode
+        try:
+            s = b.state_array                               # the env's array: only read (the kernel copies it)
+        except gym.error.ResetNeeded:
+            raise gym.error.ResetNeeded("call reset() before step()") from None
+        flat_mode = self._flat_mode
         if flat_mode:
             a_in = self._zero2
+            if type(action) is np.ndarray and action.shape == (2,) and action.dtype.kind == "f":
+                # a policy's float array: the kernel clips it and refuses NaN/inf (NON_FINITE in phase 0, turned
+                # into check_action's ValueError below, before anything changed)
+                act = np.array(action, dtype=np.float64)    # a fresh (2,) float64 array: the type `check` was made for
+            else:
+                act = check_action(action, (2,))            # ValueError on NaN/inf or a wrong shape
         else:
+            act = check_action(action, (2,))
             a_in = self._a_in                              # a (2,) float64 buffer: the type `check` was made for
             a_in[:] = dynamics.flat_input(s[None], act[None], b.action_mode, b.limits, b.hitch,
                                           z=b.flat_state[None])[0]
         out = self._out
-        m = self.member
+        m = self.members[self._cur]
         # the member's compiled entry (no per-call typing); the module's function if it was replaced (tests)
         check = sk.shield_check
         patched = check is not _SHIELD_CHECK
         if not patched:
             check = self._checks[self._cur]
-        st, phase, k = check(s, act, a_in, flat_mode, self._params, m.params, m.tape, m.viable_ok, self._geom, out)
+        st, phase, k = check(s, act, a_in, flat_mode, self._params, m.params, m.tape, m.viable_ok, self.inside_raster,
+                             self._geom, out)
+        if st == sk.NON_FINITE and phase == 0:
+            check_action(action, (2,))                      # a NaN/inf action: the documented ValueError
         if st != sk.OK and phase == 1 and len(self.members) > 1:
             # hand-over: accept the action if the plan of another certified member verifies from the state it
             # leads to (an unsafe agent step itself, phase 0, fails for every member: not retried); otherwise
             # out (the backup input of the plan in use, at this state) stays as computed
-            y1, y2 = (float(v) for v in b.flat_state[:2])     # the trailer centre y = (z1, z2)
+            y1, y2 = b.flat_array[:2].tolist()             # the trailer centre y = (z1, z2)
             for i in self._order()[1:]:
                 mi = self.members[i]
                 if sk.depth_at(y1, y2, mi.viable_ok, *mi.viable_grid) < 0:
                     continue                                # only members whose V holds y now (cost bound)
                 check_i = check if patched else self._checks[i]
                 st_i, ph_i, k_i = check_i(s, act, a_in, flat_mode, self._params, mi.params, mi.tape, mi.viable_ok,
-                                          self._geom, self._out2)
+                                          self.inside_raster, self._geom, self._out2)
                 if st_i == sk.OK:
                     st, phase, k = st_i, ph_i, k_i
                     out = self._out2
@@ -611,21 +659,21 @@ class FollowSetShield(gym.Wrapper):
                     self._n_switches += 1
                     break
         intervened = st != sk.OK
-        agent_a = out[0:2].copy()
+        o = out.copy()                                      # this step's numbers: info's arrays are views of it
+        agent_a = o[0:2]
         if intervened:
-            applied = out[2:4].copy()                       # exactly what the rollouts simulate (enveloped β)
-            applied_norm = out[6:8].copy()
+            applied = o[2:4]                                # exactly what the rollouts simulate (enveloped β)
+            applied_norm = o[6:8]
             reason = f"{sk.PHASES[phase]}: {sk.STATUS[st]}"
             if phase == 1:
                 reason += f" at t=+{(k + 1) * b.sim.control_period:.1f} s"
             b.set_flat_override(applied)                    # the backup's flat input, applied on env.step
-            y = b.flat_state                                # z1, z2 = the trailer centre y
-            b.render_marks.append((float(y[0]), float(y[1])))
+            b.render_marks.append(tuple(b.flat_array[:2].tolist()))   # the trailer centre y = (z1, z2)
             self._plan_left -= 1
         else:
             applied, reason = agent_a, ""
             if flat_mode:
-                applied_norm = act                          # check_action's clipped copy
+                applied_norm = o[8:10]                      # the action as the kernel clipped it
             else:                                           # velocity mode: the flat action asking for a_in
                 lim = b.limits
                 applied_norm = np.clip(agent_a / (lim.max_jerk, lim.max_turn_accel), -1.0, 1.0)
@@ -647,17 +695,22 @@ class FollowSetShield(gym.Wrapper):
                 logger.debug("shield: following the backup past its verified plan (the certificate's tail); "
                              "re-verification from %s: %s", s2[:5], sk.STATUS[st2])
         cfg = self.config
+        if intervened or not self._inside_in_kernel:
+            in_inside = self._inside(b.flat_array)
+        else:                                               # the kernel's lookup at the state the env now holds
+            in_inside = o[10] > 0.0
         terms = {"intervention": -cfg.intervention_penalty if intervened else 0.0,
-                 "follow_set": 0.0 if self.in_follow_set(b.flat_state) else -cfg.follow_set_penalty}
+                 "follow_set": 0.0 if in_inside else -cfg.follow_set_penalty}
         info["rewards"] = {**info["rewards"], **terms}
         reward = float(reward) + terms["intervention"] + terms["follow_set"]
         self._n_steps += 1
         self._n_interventions += int(intervened)
+        m = self.members[self._cur]                         # after a hand-over: the new member
         info["shield"] = {"intervened": intervened, "agent_action": agent_a, "applied_action": applied,
                           "applied_normalized": applied_norm, "reason": reason,
                           "time": time.perf_counter() - t0, "decide_time": decide_s,
-                          "plan_steps": max(self._plan_left, 0), "verified": self.verified,
-                          "backup": self.member.name}
+                          "plan_steps": max(self._plan_left, 0),
+                          "verified": m.verified and not self.assumptions_off, "backup": m.name}
         return obs, reward, terminated, truncated, info
 
 

@@ -49,7 +49,7 @@ import numba
 import numpy as np
 
 from followset import model
-from followset.controller import beta_row
+from followset.controller import beta_core_row, error_level
 from followset.raster import chebyshev_depth   # re-exported: the depth of :func:`followset.raster.depth_raster`
 from followset.tape import Tape, call_native, native_address
 
@@ -61,7 +61,7 @@ __all__ = ["STATUS", "PHASES", "SHIELD_PARAMS", "shield_params", "FieldTape", "f
            "shield_check",
            "rollout_states", "depth_at", "chebyshev_depth", "compiled_entry", "RK_EPS", "RK_EPS_ANGLE",
            "RK_DT_MAX",
-           "MAX_MOTION_MARGIN", "END_SLACK", "OUT_SIZE"]
+           "MAX_MOTION_MARGIN", "END_SLACK", "OUT_SIZE", "APPROACH_SWITCH", "MIN_APPROACH_E"]
 
 # IEEE division (numba's error_model="numpy"): where the base field vanishes, Ψ_v = v·Ψ/|Ψ| is inf/NaN and the
 # rollout reports it (status singular / non_finite) instead of raising ZeroDivisionError out of env.step
@@ -92,25 +92,37 @@ RK_DT_MAX = 0.1
 MAX_MOTION_MARGIN = 0.5
 #: [-] relative float slack of the end test ξᵀ(P⊗I₂)ξ ≤ c·(1 − END_SLACK)
 END_SLACK = 1e-9
+#: [-] the backup uses the certified gains (k1, k0) where ξᵀ(P⊗I₂)ξ ≤ APPROACH_SWITCH·c and its approach gains
+#: elsewhere. 1 % above E's level: a ξ of E is classified "inside" unless the float ξ is off by more than ~0.5 %
+#: of E's radius (its rounding error is ~1e-15 of |ẏ|, |ÿ|: the shield refuses approach gains for an E so small
+#: that this could matter, :data:`MIN_APPROACH_E`), so the tail (ξ ∈ E at every sample, A5) runs the certified β.
+APPROACH_SWITCH = 1.01
+#: [-] smallest e_max / (max_speed + speed) for which approach gains are allowed (see :data:`APPROACH_SWITCH`)
+MIN_APPROACH_E = 1e-9
 #: length of :func:`shield_check`'s ``out`` array
-OUT_SIZE = 8
+OUT_SIZE = 11
 
-#: The shield's parameters (numpy record dtype; build them with :func:`shield_params`): the tracking
-#: gains ``k1`` [1/s], ``k0`` [1/s²] and ``min_z3`` [m/s] (β singular below); the map's ``hitch_bound``
-#: [rad] and the user floors ``hitch_margin`` [rad], ``collision_margin``, ``workspace_margin`` [m];
+#: The shield's parameters (numpy record dtype; build them with :func:`shield_params`): the certified tracking
+#: gains ``k1`` [1/s], ``k0`` [1/s²], the approach gains ``k1_approach``, ``k0_approach`` (β outside
+#: E(APPROACH_SWITCH·c); k1, k0 again for one pair everywhere) and ``min_z3`` [m/s] (β singular below); the
+#: map's ``hitch_bound`` [rad] and the user floors ``hitch_margin`` [rad], ``collision_margin``,
+#: ``workspace_margin`` [m];
 #: ``max_margin`` [m] (largest per-substep margin, the broad-phase allowance of the geometry's ``reach``),
 #: ``robot_reach`` [m] (the robot lies within this of the tank centre, no margin), the motion radii
 #: ``r_trailer`` (trailer parts and hitch bar around the trailer centre) and ``r_tank`` [m], the RK4
 #: defect bounds ``rk_eps`` [m], ``rk_eps_angle`` [rad]; the error set E = {ξᵀ(P⊗I₂)ξ ≤ c}: ``P11``,
 #: ``P12``, ``P22`` [s², s³, s⁴ units of e, ė], ``c``; the raster of V (origin ``v_x0``, ``v_y0``,
-#: pixel ``v_gx``, ``v_gy`` [m]) and the rollout length bounds ``max_steps``, ``min_steps`` (control periods).
-SHIELD_PARAMS = np.dtype([("k1", np.float64), ("k0", np.float64), ("min_z3", np.float64),
+#: pixel ``v_gx``, ``v_gy`` [m]), the grid of the INSIDE raster :func:`shield_check` reads (``in_x0``, ``in_y0``,
+#: ``in_gx``, ``in_gy`` [m]) and the rollout length bounds ``max_steps``, ``min_steps`` (control periods).
+SHIELD_PARAMS = np.dtype([("k1", np.float64), ("k0", np.float64), ("k1_approach", np.float64),
+                          ("k0_approach", np.float64), ("min_z3", np.float64),
                           ("hitch_bound", np.float64), ("hitch_margin", np.float64),
                           ("collision_margin", np.float64), ("workspace_margin", np.float64),
                           ("max_margin", np.float64), ("robot_reach", np.float64), ("r_trailer", np.float64),
                           ("r_tank", np.float64), ("rk_eps", np.float64), ("rk_eps_angle", np.float64),
                           ("P11", np.float64), ("P12", np.float64), ("P22", np.float64), ("c", np.float64),
                           ("v_x0", np.float64), ("v_y0", np.float64), ("v_gx", np.float64), ("v_gy", np.float64),
+                          ("in_x0", np.float64), ("in_y0", np.float64), ("in_gx", np.float64), ("in_gy", np.float64),
                           ("max_steps", np.int64), ("min_steps", np.int64)], align=True)
 
 
@@ -227,8 +239,7 @@ def depth_at(y0, y1, depth, x0, yy0, gx, gy):
 def end_ok(z0, z1, e0, e1, ed0, ed1, vdepth, sp):
     """The end test of a rollout (A9): ξᵀ(P⊗I₂)ξ ≤ c·(1 − END_SLACK) for ξ = (e, ė) and y = (z0, z1) in a
     pixel of V's depth raster (depth ≥ 0). ``sp``: one :data:`SHIELD_PARAMS` record."""
-    v = sp.P11 * (e0 * e0 + e1 * e1) + 2.0 * sp.P12 * (e0 * ed0 + e1 * ed1) + sp.P22 * (ed0 * ed0 + ed1 * ed1)
-    if not v <= sp.c * (1.0 - END_SLACK):
+    if not error_level(e0, e1, ed0, ed1, sp.P11, sp.P12, sp.P22) <= sp.c * (1.0 - END_SLACK):
         return False
     return depth_at(z0, z1, vdepth, sp.v_x0, sp.v_y0, sp.v_gx, sp.v_gy) >= 0
 
@@ -302,21 +313,32 @@ def substep_margins(q, a1, a2, p, sp):
     """(collision margin, workspace margin [m], hitch margin [rad]) a substep from state q (6,) with (a1, a2)
     held must keep at both ends (design §4; :func:`trailer_env.motion.substep_motion_row` at the flat state of q)."""
     d = q[2] - q[3]
-    z3 = q[4] * math.cos(d)                             # eq. (5)
+    z3 = q[4] * math.cos(d)                             # eq. (5), as followset.model.flat_coordinates_row
     z6 = q[4] * math.sin(d) / p.hitch
-    s_tr, s_tk, d_h = substep_motion_row(z3, q[5], z6, a1, a2, p.dt, p.hitch, sp.r_trailer, sp.r_tank)
+    return _flat_margins(z3, q[5], z6, a1, a2, p, sp)
+
+
+@numba.njit(**_JIT, _nrt=False)
+def _flat_margins(z3, z4, z6, a1, a2, p, sp):
+    """:func:`substep_margins` from the flat state's z3 [m/s], z4 [m/s²], z6 [rad/s] at the substep start."""
+    s_tr, s_tk, d_h = substep_motion_row(z3, z4, z6, a1, a2, p.dt, p.hitch, sp.r_trailer, sp.r_tank)
     half = 0.5 * max(s_tr, s_tk) + sp.rk_eps
     return (max(sp.collision_margin, half), max(sp.workspace_margin, half),
             max(sp.hitch_margin, 0.5 * d_h + sp.rk_eps_angle))
 
 
 @numba.njit(**_JIT, _nrt=False)
-def _checked_period(q, a1, a2, p, sp, geom, P, Pn, clr):
+def _checked_period(q, a1, a2, p, sp, geom, P, Pn, clr, z):
     """One control period of the env's RK4 with (a1, a2) held, in place on q, every substep checked at both
     ends with its own margins (:func:`substep_margins`); headings wrapped at the end as the env does.
-    ``clr`` (3,): :func:`clearance_row` of q on entry, of the new q on return. Returns the first failure or OK."""
-    for _ in range(p.substeps):
-        m, mw, mh = substep_margins(q, a1, a2, p, sp)
+    ``clr`` (3,): :func:`clearance_row` of q on entry, of the new q on return; ``z`` (6,): φ(q) on entry
+    (eq. (5), :func:`followset.model.flat_coordinates_row`: the first substep's margins read its z3, z6, the
+    same bits substep_margins computes). Returns the first failure or OK."""
+    for i in range(p.substeps):
+        if i == 0:
+            m, mw, mh = _flat_margins(z[2], q[5], z[5], a1, a2, p, sp)
+        else:
+            m, mw, mh = substep_margins(q, a1, a2, p, sp)
         if not (m <= sp.max_margin and mw <= sp.max_margin and mh < sp.hitch_bound):
             return MOTION_BOUND
         c = _verdict(clr[0], clr[1], clr[2], m, mw, mh, sp)                  # the substep's start
@@ -354,8 +376,8 @@ def enveloped_backup(z3, z4, z6, b1, b2, p):
 def _beta(q, p, sp, tape, f, z, b):
     """b (6,) = β(φ(q)) and the tracking errors for state q; returns True if β is singular or not finite
     (or if ``f`` is too short for the tape's outputs)."""
-    z[0], z[1], z[2], z[3], z[4], z[5] = model.flat_coordinates_row(q[0], q[1], q[2], q[3], q[4], q[5],
-                                                                    p.hitch)         # eq. (5)
+    z[0], z[1], z[2], z[3], z[4], z[5], c4, s4 = model.flat_coordinates_trig_row(q[0], q[1], q[2], q[3], q[4],
+                                                                                 q[5], p.hitch)      # eq. (5)
     if tape.fn_address == 0 or call_native(tape.fn_address, z[0], z[1], tape.consts, f) == 0:
         for j in range(6):                                       # no field values (a FieldTape not made by
             b[j] = math.nan                                      # field_tape): nothing downstream may use b
@@ -363,19 +385,18 @@ def _beta(q, p, sp, tape, f, z, b):
     # Ψ, JΨ, HΨ at y: native_tape's straight-line code, called by address
     if tape.speed > 0.0:
         constant_speed_row(f, tape.speed)                        # Ψ_v = v·Ψ/|Ψ|
-    sing = beta_row(z, f, sp.k1, sp.k0, sp.min_z3, b)
+    # the certified gains on E(APPROACH_SWITCH·c) ⊃ E, the approach gains outside (the same pair when none)
+    # (cos z5, sin z5 from eq. (5): the same bits beta_switched_row would compute)
+    sing = beta_core_row(z, f, c4, s4, sp.k1, sp.k0, sp.k1_approach, sp.k0_approach, sp.P11, sp.P12, sp.P22,
+                         sp.c * APPROACH_SWITCH, sp.min_z3, b)
     return sing or not (math.isfinite(b[0]) and math.isfinite(b[1]))
 
 
-@numba.njit(**_JIT)
-def _backup(q, p, sp, tape, vok, geom, clr):
+@numba.njit(**_JIT, _nrt=False)
+def _backup(q, p, sp, tape, vok, geom, clr, f, z, b, P, Pn):
     """:func:`backup_rollout` on the records p (:data:`~trailer_env.kernels.STEP_PARAMS`), sp (:data:`SHIELD_PARAMS`);
-    ``clr``: :func:`clearance_row` of q."""
-    f = np.empty(tape.outs.shape[0])
-    z = np.empty(6)
-    b = np.empty(6)
-    P = np.empty((10, 2))
-    Pn = np.empty((10, 2))
+    ``clr``: :func:`clearance_row` of q; work arrays (overwritten) f (tape.outs.shape[0],), z, b (6,), P, Pn (10, 2)
+    (the caller's: no allocation per rollout)."""
     max_steps, min_steps = sp.max_steps, sp.min_steps
     for k in range(max_steps + 1):
         if _beta(q, p, sp, tape, f, z, b):
@@ -385,7 +406,7 @@ def _backup(q, p, sp, tape, vok, geom, clr):
         if k == max_steps:
             break
         a1, a2, _, _ = enveloped_backup(z[2], z[3], z[5], b[0], b[1], p)
-        c = _checked_period(q, a1, a2, p, sp, geom, P, Pn, clr)
+        c = _checked_period(q, a1, a2, p, sp, geom, P, Pn, clr, z)
         if c != OK:
             return c, k + 1
     return NO_CONVERGENCE, max_steps
@@ -408,36 +429,52 @@ def backup_rollout(q, params, sparams, tape, vok, geom):
         if not math.isfinite(q[j]):
             return NON_FINITE, 0
     clr = np.empty(3)
-    clr[0], clr[1], clr[2] = clearance_row(q, sp, geom, np.empty((10, 2)), np.empty((10, 2)))
-    return _backup(q, params[0], sp, tape, vok, geom, clr)
+    P = np.empty((10, 2))
+    Pn = np.empty((10, 2))
+    clr[0], clr[1], clr[2] = clearance_row(q, sp, geom, P, Pn)
+    return _backup(q, params[0], sp, tape, vok, geom, clr, np.empty(tape.outs.shape[0]), np.empty(6), np.empty(6),
+                   P, Pn)
 
 
 @numba.njit(**_JIT)
-def shield_check(s, act, a_in, flat_mode, params, sparams, tape, vok, geom, out):
+def shield_check(s, act, a_in, flat_mode, params, sparams, tape, vok, inside, geom, out):
     """Decide one step: is the proposed action safe to apply at state s (6,)?
 
     The proposed flat input is the env's (``flat_mode``: the clipped action through
     the envelope, as :func:`trailer_env.kernels.single_step`; else ``a_in``). It is
     simulated for one control period (every substep checked), then the backup
     rollout runs from the resulting state (arguments as :func:`backup_rollout`). out (:data:`OUT_SIZE`,) =
-    (agent a1, a2, backup a1, a2, e1, e2 at s, backup normalized c0, c1); the backup is the enveloped β at s
-    (:func:`enveloped_backup`), the next input of the last verified plan. Returns (status, phase, periods of
-    the backup plan after the step).
+    (agent a1, a2, backup a1, a2, e1, e2 at s, backup normalized c0, c1, agent normalized c0, c1, INSIDE flag);
+    the backup is the enveloped β at s (:func:`enveloped_backup`), the next input of the last verified plan; the
+    agent's normalized action is ``act`` clipped to [−1, 1]² (flat mode; ``act`` itself otherwise); the INSIDE
+    flag is 1.0 if y after the agent's step (the state the env reaches when the action is accepted) lies on a
+    pixel of ``inside`` (a coverage raster: ≥ 0 covered, on the grid ``sp.in_*``), 0.0 if not, NaN if the step
+    failed. A non-finite ``act`` (flat mode) or ``a_in`` returns NON_FINITE in phase 0 before anything is
+    simulated. Returns (status, phase, periods of the backup plan after the step).
     """
+    if out.shape[0] < OUT_SIZE:                           # it writes out[0:OUT_SIZE]: never past a short array
+        raise ValueError("shield_check: parameter 'out' must hold at least OUT_SIZE (11) numbers")
+    out[10] = math.nan                                    # the INSIDE flag, set once the agent's step passed
     p = params[0]
     sp = sparams[0]
     f = np.empty(tape.outs.shape[0])
-    z = np.empty(6)
-    b = np.empty(6)
+    w = np.empty(21)                                      # z, b, q, clr: one allocation (views below)
+    z, b, q, clr = w[0:6], w[6:12], w[12:18], w[18:21]
+    PP = np.empty((20, 2))
+    P, Pn = PP[0:10], PP[10:20]
     _beta(s, p, sp, tape, f, z, b)                        # z = φ(s) (eq. (5)), b = β(z)
     if flat_mode:
+        if not (math.isfinite(act[0]) and math.isfinite(act[1])):          # inf would clip to a finite action
+            out[0] = out[1] = out[8] = out[9] = math.nan
+            return NON_FINITE, 0, 0
         c0 = min(max(act[0], -1.0), 1.0)
         c1 = min(max(act[1], -1.0), 1.0)
         a1, a2 = kernels.envelope_row(z[2], z[3], z[5], c0 * p.max_jerk, c1 * p.max_turn_accel, p.min_speed,
                                       p.max_speed, p.max_accel, p.max_turn_rate, p.envelope_gain)
     else:
         a1, a2 = a_in[0], a_in[1]
-    out[0], out[1] = a1, a2
+        c0, c1 = act[0], act[1]
+    out[0], out[1], out[8], out[9] = a1, a2, c0, c1
     out[2], out[3], out[6], out[7] = enveloped_backup(z[2], z[3], z[5], b[0], b[1], p)
     out[4], out[5] = b[2], b[3]
     if not (math.isfinite(a1) and math.isfinite(a2)):
@@ -445,15 +482,14 @@ def shield_check(s, act, a_in, flat_mode, params, sparams, tape, vok, geom, out)
     for j in range(6):
         if not math.isfinite(s[j]):
             return NON_FINITE, 0, 0
-    q = s.copy()
-    P = np.empty((10, 2))
-    Pn = np.empty((10, 2))
-    clr = np.empty(3)
+    q[:] = s
     clr[0], clr[1], clr[2] = clearance_row(q, sp, geom, P, Pn)
-    c = _checked_period(q, a1, a2, p, sp, geom, P, Pn, clr)
+    c = _checked_period(q, a1, a2, p, sp, geom, P, Pn, clr, z)
     if c != OK:
         return c, 0, 0
-    status, steps = _backup(q, p, sp, tape, vok, geom, clr)
+    y0, y1, _, _, _, _ = model.flat_coordinates_row(q[0], q[1], q[2], q[3], q[4], q[5], p.hitch)    # eq. (5)
+    out[10] = 1.0 if depth_at(y0, y1, inside, sp.in_x0, sp.in_y0, sp.in_gx, sp.in_gy) >= 0 else 0.0
+    status, steps = _backup(q, p, sp, tape, vok, geom, clr, f, z, b, P, Pn)
     return status, 1, steps
 
 

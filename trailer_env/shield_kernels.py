@@ -22,6 +22,10 @@ is the robot's reach plus the largest margin a substep may ask (``max_margin``) 
   applied the way the agent's is, a = envelope_row(z, clip(β1, ±max_jerk), clip(β2, ±max_turn_accel))
   (:func:`enveloped_backup`, the env's :data:`~trailer_env.kernels.STEP_PARAMS` limits), so every
   applied input is one of the agent's set A(z).
+* **Gains by the tracking error** (A11): β uses the certified (k1, k0) where ξᵀ(P⊗I₂)ξ ≤ APPROACH_SWITCH·c
+  (1 % above E's level) and the approach gains ``k1_approach``, ``k0_approach`` elsewhere
+  (:func:`followset.controller.beta_core_row`); ξ does not depend on the gains, so the law is a function of
+  the state, and a plan is reproduced by applying it at the current state.
 * **Continuous time** (A8): before each RK4 substep, from the flat state at its start and the held input,
   :func:`~trailer_env.motion.substep_motion_row` bounds the path length s of every robot point and the
   hitch-angle change Δ over the substep. The substep is checked at BOTH ends with

@@ -151,6 +151,18 @@ def test_bad_actions_raise_and_keep_state(bad):
     np.testing.assert_array_equal(env.full_state, s)
 
 
+@pytest.mark.parametrize("dtype", [np.float16, np.float32, np.float64, np.longdouble, np.int64, object])
+def test_check_action_gives_clipped_float64_for_every_dtype(dtype):
+    """check_action's fast path (float arrays) and its general path give the same clipped float64 array."""
+    from trailer_env.env import check_action
+    x = np.array([4.0, -0.75]).astype(dtype)
+    a = check_action(x, (2,))
+    assert a.dtype == np.float64
+    np.testing.assert_array_equal(a, np.clip(x.astype(np.float64), -1.0, 1.0))
+    with pytest.raises(ValueError, match="action must be finite"):
+        check_action(np.array([np.inf, 0.0], dtype=np.longdouble), (2,))
+
+
 def test_out_of_range_actions_are_clipped():
     a, b = TankTrailerEnv(), TankTrailerEnv()
     a.reset(seed=0)

@@ -253,7 +253,7 @@ def check_action(action, shape: tuple[int, ...]) -> np.ndarray:
         a0, a1 = action.tolist()
         if not (math.isfinite(a0) and math.isfinite(a1)):
             raise ValueError(f"action must be finite, got {[a0, a1]!r}; the state was not changed")
-        return np.array((min(max(a0, -1.0), 1.0), min(max(a1, -1.0), 1.0)))
+        return np.array((min(max(a0, -1.0), 1.0), min(max(a1, -1.0), 1.0)), dtype=float)   # float64 for any float
     try:
         a = np.asarray(action, dtype=float)
     except (TypeError, ValueError):

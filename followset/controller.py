@@ -27,8 +27,8 @@ from . import model
 from .fields import VectorField
 from .flatness import gamma
 
-__all__ = ["TrackingController", "ClosedLoopResult", "beta_row", "beta_switched_row", "beta_core_row", "error_level",
-           "beta_kernel", "field_values"]
+__all__ = ["TrackingController", "ClosedLoopResult", "beta_row", "beta_core_row", "error_level", "beta_kernel",
+           "field_values"]
 
 
 # _nrt=False: takes arrays but allocates none, so a call does no reference counting
@@ -37,7 +37,7 @@ __all__ = ["TrackingController", "ClosedLoopResult", "beta_row", "beta_switched_
 def error_level(e0, e1, ed0, ed1, P11, P12, P22):
     """ξᵀ(P⊗I₂)ξ for the tracking error ξ = (e, ė), e = (e0, e1) [m/s], ė = (ed0, ed1) [m/s²], P = [[P11, P12],
     [P12, P22]]: the quadratic form whose sublevel sets are the error sets E of :mod:`followset.error_set` (the
-    one place it is written for the kernels: the shield's end test and :func:`beta_switched_row`)."""
+    one place it is written for the kernels: the shield's end test and :func:`beta_core_row`)."""
     return P11 * (e0 * e0 + e1 * e1) + 2.0 * P12 * (e0 * ed0 + e1 * ed1) + P22 * (ed0 * ed0 + ed1 * ed1)
 
 
@@ -74,13 +74,6 @@ def beta_core_row(z, f, c, s, k1, k0, k1_out, k0_out, P11, P12, P22, level, min_
 
 
 @numba.njit(cache=True, nogil=True, _nrt=False)
-def beta_switched_row(z, f, k1, k0, k1_out, k0_out, P11, P12, P22, level, min_z3, out):
-    """:func:`beta_core_row` with cos z5, sin z5 computed here."""
-    return beta_core_row(z, f, math.cos(z[4]), math.sin(z[4]), k1, k0, k1_out, k0_out, P11, P12, P22, level,
-                         min_z3, out)
-
-
-@numba.njit(cache=True, nogil=True, _nrt=False)
 def beta_row(z, f, k1, k0, min_z3, out):
     """a = β(z) for one robot with gains (k1, k0) everywhere (:func:`beta_core_row` with one gain pair).
 
@@ -88,7 +81,7 @@ def beta_row(z, f, k1, k0, min_z3, out):
     (:meth:`followset.fields.VectorField.tape`). out (6,) = (a1, a2, e1, e2, ė1, ė2).
     Returns True (and a = 0) where |z3| < min_z3 (β singular).
     """
-    return beta_switched_row(z, f, k1, k0, k1, k0, 0.0, 0.0, 0.0, 0.0, min_z3, out)
+    return beta_core_row(z, f, math.cos(z[4]), math.sin(z[4]), k1, k0, k1, k0, 0.0, 0.0, 0.0, 0.0, min_z3, out)
 
 
 @numba.njit("void(float64[:, ::1], float64[:, ::1], float64, float64, float64, float64[:, ::1], boolean[::1])",

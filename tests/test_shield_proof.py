@@ -247,12 +247,12 @@ def test_end_test_is_the_ellipsoid_and_v():
 
 
 def test_the_gain_switch_takes_the_certified_gains_on_E_and_the_approach_gains_outside():
-    """A11: beta_switched_row at the shield's switch level APPROACH_SWITCH·c. For random flat states and field
+    """A11: beta_core_row at the shield's switch level APPROACH_SWITCH·c. For random flat states and field
     values, c is set from the *exact* (rational) level of the float ξ the formula computes: a ξ of E (exact
     level ≤ c) gets the certified input bit for bit, a ξ beyond 1.02·c the approach input bit for bit."""
     from fractions import Fraction
 
-    from followset.controller import beta_row, beta_switched_row
+    from followset.controller import beta_core_row, beta_row
     rng = np.random.default_rng(11)
     k1, k0, k1a, k0a = 2.0, 1.0, 5.0, 6.25
     P11, P12, P22 = 3.2, 1.0, 1.6
@@ -267,7 +267,8 @@ def test_the_gain_switch_takes_the_certified_gains_on_E_and_the_approach_gains_o
                  + Fraction(P22) * (ed0 * ed0 + ed1 * ed1))
         for where, c in (("in", math.nextafter(float(exact), math.inf)),     # ξ on E's boundary (exact ≤ c)
                          ("out", float(exact) / 1.02 / sk.APPROACH_SWITCH)):  # ξ beyond 1.02·c
-            beta_switched_row(z, f, k1, k0, k1a, k0a, P11, P12, P22, c * sk.APPROACH_SWITCH, 1e-6, out)
+            beta_core_row(z, f, math.cos(z[4]), math.sin(z[4]), k1, k0, k1a, k0a, P11, P12, P22,
+                          c * sk.APPROACH_SWITCH, 1e-6, out)
             beta_row(z, f, *((k1, k0) if where == "in" else (k1a, k0a)), 1e-6, ref)
             np.testing.assert_array_equal(out, ref)
             seen[where] += 1

@@ -246,26 +246,24 @@ RENDER_WIDTH_RANGE = (64, 4096)  # [px] frame width; the height is bounded by th
 
 
 def check_action(action, shape: tuple[int, ...]) -> np.ndarray:
-    """``action`` as a float array of ``shape`` clipped to [-1, 1]; ValueError on a bad shape or NaN/inf."""
-    if shape == (2,) and type(action) is np.ndarray and action.shape == shape and action.dtype.kind == "f":
-        # the common case on every step (a float array from a policy): tolist gives the two Python floats
-        # without numpy's scalar boxing (~1 µs of the shielded step)
-        a0, a1 = action.tolist()
-        if not (math.isfinite(a0) and math.isfinite(a1)):
-            raise ValueError(f"action must be finite, got {[a0, a1]!r}; the state was not changed")
-        return np.array((min(max(a0, -1.0), 1.0), min(max(a1, -1.0), 1.0)), dtype=float)   # float64 for any float
-    try:
-        a = np.asarray(action, dtype=float)
-    except (TypeError, ValueError):
-        raise ValueError(f"action must be numbers of shape {shape}, got {action!r}") from None
+    """``action`` as a float64 array of ``shape`` clipped to [-1, 1]; ValueError on a bad shape or NaN/inf."""
+    if type(action) is np.ndarray and action.dtype.kind == "f":
+        a = action                                           # a policy's float array: read as is, no conversion
+    else:
+        try:
+            a = np.asarray(action, dtype=float)
+        except (TypeError, ValueError):
+            raise ValueError(f"action must be numbers of shape {shape}, got {action!r}") from None
     if a.shape != shape:
         raise ValueError(f"action must have shape {shape}, got {a.shape}: {action!r}")
     if shape == (2,):
-        # one robot, on every shielded step: two scalar tests instead of numpy's isfinite/all/clip (~12 µs)
-        a0, a1 = float(a[0]), float(a[1])
+        # one robot, on every step: two scalar tests on Python floats (tolist: no numpy scalar boxing) instead
+        # of numpy's isfinite/all/clip (~12 µs); float64 whatever the float dtype
+        a0, a1 = a.tolist()
         if not (math.isfinite(a0) and math.isfinite(a1)):
-            raise ValueError(f"action must be finite, got {a.tolist()!r}; the state was not changed")
-        return np.array((min(max(a0, -1.0), 1.0), min(max(a1, -1.0), 1.0)))
+            raise ValueError(f"action must be finite, got {[a0, a1]!r}; the state was not changed")
+        return np.array((min(max(a0, -1.0), 1.0), min(max(a1, -1.0), 1.0)), dtype=float)
+    a = np.asarray(a, dtype=float)
     if not np.all(np.isfinite(a)):
         raise ValueError(f"action must be finite, got {a.tolist()!r}; the state was not changed")
     return np.clip(a, -1.0, 1.0)

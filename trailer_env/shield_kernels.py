@@ -390,7 +390,7 @@ def _beta(q, p, sp, tape, f, z, b):
     if tape.speed > 0.0:
         constant_speed_row(f, tape.speed)                        # Ψ_v = v·Ψ/|Ψ|
     # the certified gains on E(APPROACH_SWITCH·c) ⊃ E, the approach gains outside (the same pair when none)
-    # (cos z5, sin z5 from eq. (5): the same bits beta_switched_row would compute)
+    # (cos z5, sin z5 from eq. (5): the same bits beta_row computes from z5)
     sing = beta_core_row(z, f, c4, s4, sp.k1, sp.k0, sp.k1_approach, sp.k0_approach, sp.P11, sp.P12, sp.P22,
                          sp.c * APPROACH_SWITCH, sp.min_z3, b)
     return sing or not (math.isfinite(b[0]) and math.isfinite(b[1]))

@@ -997,13 +997,16 @@ def _prove_tail_at(tp: dict, paving: Paving, cell_size: float, progress, tube) -
             return {"tail": out, "robust": np.zeros((0, 2, 2)), "V": None, "stage": "cells"}
         if on_cycle and not keep.all():
             zmin = out["zoh_min"] if out["zoh_min"] is not None else math.inf
+            failing = chk["zoh"][chk["actuator"] & ~ok_zoh]
+            fmin = float(failing.min()) if len(failing) else math.inf
             stop = (f"; {chk['unrefined']} of them not refined further: a cell that cannot pass decided it"
                     if chk["unrefined"] else "")
             out["reason"] = (f"the tail proof does not close on the limit cycle's cells (the float cycle's and "
                              f"its tube's): {int((~keep).sum())} of "
                              f"{len(part)} fail (actuator feasibility {int((~chk['actuator']).sum())}, ZOH bound "
-                             f"{int((chk['actuator'] & ~ok_zoh).sum())}{stop}; smallest ZOH bound {zmin:.3g} vs "
-                             f"D_max {D_max:.3g} m/s³ at control period {tp['control_period']} s)")
+                             f"{int((chk['actuator'] & ~ok_zoh).sum())}{stop}; ZOH bound of the failing cells "
+                             f"{fmin:.3g} or more (of all of them {zmin:.3g} or more) vs D_max {D_max:.3g} m/s³ "
+                             f"at control period {tp['control_period']} s)")
             return {"tail": out, "robust": np.zeros((0, 2, 2)), "V": None, "stage": "cells"}
     out["robust_cells"] = int(len(robust))
     if len(robust) == 0:

@@ -584,10 +584,19 @@ def goal_loiters(map_spec: "MapSpec", radii=GOAL_LOITER_RADII, clearance: float 
 #: proof (followset.error_set S6 and the real-time robust viable set) closes there; at the "auto" speed
 #: (2.1 m/s) the held-input mismatch bound exceeds its budget on the circle (benchmarks/bench_proof.py)
 ISLANDS_BACKUP = Backup(speed=1.0, error_radius=0.03)
+#: the goal loiters' proved twins (``goal-<name>-tight``): the same 6 m circle, slower and with a smaller E. At
+#: ISLANDS_BACKUP a 6 m loiter's tail does not close (A5: ~20 of its ~110 cycle cells exceed D_max); at 0.9 m/s,
+#: |e| <= 0.01 m/s it does (A5 and A7, V on 0.25 m cells) on the 9 goals of islands:0, 1 and 3 (V 600-900 m²
+#: each, against 690-1020 for the unproved twin; 66-68 % of the goal disc against 99-100 %; certify 21-28 s
+#: against 8-10). 1 m/s at 0.01 passes A5 but not A7; 0.8 m/s passes with a smaller V (measured 2026-12-18)
+ISLANDS_TIGHT_BACKUP = Backup(speed=0.9, error_radius=0.01)
+
+
 def generate_islands(seed: int = 0, n_islands: int = 7, size: float = 60.0, radius: tuple[float, float] = (2.5, 6.0),
                      n_vertices: tuple[int, int] = (6, 11), clearance: float = 4.0,
                      goal_radius: float = 3.0, field_speed: float = 2.0,
-                     backup: Backup = ISLANDS_BACKUP, family: bool = True) -> MapSpec:
+                     backup: Backup = ISLANDS_BACKUP, family: bool = True,
+                     tight_backup: Backup | None = ISLANDS_TIGHT_BACKUP) -> MapSpec:
     """A seeded map of star-shaped islands in the square workspace [-size/2, size/2]².
 
     Islands are star-shaped polygons (sorted angles, jittered radii in
@@ -598,7 +607,10 @@ def generate_islands(seed: int = 0, n_islands: int = 7, size: float = 60.0, radi
     origin at ``field_speed`` [m/s]. Same seed -> same map (same content hash).
     ``backup`` (:class:`~followset.envelope.Backup`): how the certified backup drives; the default,
     :data:`ISLANDS_BACKUP`, is the speed and error radius at which the tail proof closes on these maps.
-    ``family``: add a backup family member per goal (:func:`goal_loiters`, issue #13).
+    ``family``: add a backup family member per goal (:func:`goal_loiters`, issue #13) and, unless
+    ``tight_backup`` is None, its twin ``goal-<name>-tight`` on the same circle at ``tight_backup``
+    (default :data:`ISLANDS_TIGHT_BACKUP`, where the goal loiters' tails are proved: the shield tries proved
+    members first, and ``ShieldConfig.proved_only`` then keeps a member per goal).
     """
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
         raise ValueError(f"generate_islands: parameter 'seed' must be an int, got {seed!r}")
@@ -606,6 +618,8 @@ def generate_islands(seed: int = 0, n_islands: int = 7, size: float = 60.0, radi
         raise ValueError(f"generate_islands: parameter 'n_islands' must be an int >= 0, got {n_islands!r}")
     if not (size > 4 * radius[1] and 0 < radius[0] <= radius[1]):
         raise ValueError(f"generate_islands: need 0 < radius[0] <= radius[1] < size/4, got size={size}, radius={radius}")
+    if tight_backup is not None and not isinstance(tight_backup, Backup):
+        raise ValueError(f"generate_islands: parameter 'tight_backup' must be a Backup or None, got {tight_backup!r}")
     rng = np.random.default_rng(seed)
     h = size / 2
     start_box = ((-h + 3.0, -h + 8.0), (-5.0, 5.0))
@@ -644,5 +658,12 @@ def generate_islands(seed: int = 0, n_islands: int = 7, size: float = 60.0, radi
                    field=Loiter(center=(0.0, 0.0), radius=loiter_radius, speed=float(field_speed)),
                    obstacle_names=tuple(names), backup=backup,
                    description=f"procedural islands, seed {seed}, {len(polys)} islands; backup family: "
-                               f"the loiter of radius {loiter_radius:g} m and one loiter through each goal")
-    return dataclasses.replace(spec, family=goal_loiters(spec, backup=backup) if family else ())
+                               f"the loiter of radius {loiter_radius:g} m and one loiter through each goal"
+                               + (f" (and its twin at {tight_backup.speed:g} m/s, |e| <= "
+                                  f"{tight_backup.error_radius:g} m/s)" if family and tight_backup else ""))
+    if not family:
+        return spec
+    goals = goal_loiters(spec, backup=backup)
+    twins = tuple(dataclasses.replace(m, name=f"{m.name}-tight", backup=tight_backup) for m in goals) \
+        if tight_backup is not None else ()
+    return dataclasses.replace(spec, family=goals + twins)

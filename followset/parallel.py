@@ -39,7 +39,36 @@ import traceback
 from multiprocessing.connection import wait
 from typing import Any, Callable, Sequence
 
-__all__ = ["TaskResult", "run_tasks", "default_workers", "THREAD_LIMIT_VARS", "worker_thread_limits"]
+__all__ = ["TaskResult", "run_tasks", "default_workers", "THREAD_LIMIT_VARS", "worker_thread_limits",
+           "importing_main_in_worker", "refuse_in_worker_import", "UnguardedMainError"]
+
+
+class UnguardedMainError(RuntimeError):
+    """Work that must not run while a spawned worker imports its parent's ``__main__`` (see
+    :func:`importing_main_in_worker`)."""
+
+
+def importing_main_in_worker() -> bool:
+    """True while this process is a spawned worker that imports its parent's ``__main__`` module.
+
+    A script that builds certificates at its top level, without ``if __name__ == "__main__":``, is run again
+    by every spawned worker (:func:`run_tasks`) as it starts. Python refuses to start processes in that phase
+    (multiprocessing's "bootstrapping phase" RuntimeError), but a worker that first waits for a cache lock
+    its parent holds (``followset.trust``) would wait forever, and so would the parent for the worker.
+    The test is the one multiprocessing itself makes for its error: the ``_inheriting`` flag that its spawn
+    sets on the current process for exactly that phase (CPython 3.8-3.13; False where it is missing).
+    """
+    return bool(getattr(mp.current_process(), "_inheriting", False))
+
+
+def refuse_in_worker_import(what: str) -> None:
+    """Raise :class:`UnguardedMainError` naming ``what`` when :func:`importing_main_in_worker`."""
+    if importing_main_in_worker():
+        raise UnguardedMainError(
+            f"{what} was called while a spawned worker process (pid {os.getpid()}) imports the main script: the "
+            f"script runs this at its top level, so every worker would run it again (and wait forever for the "
+            f"cache lock its parent holds). Put the script's work under 'if __name__ == \"__main__\":', or "
+            f"use one process (workers=1; ShieldConfig.family_workers=1)")
 
 log = logging.getLogger(__name__)
 
@@ -213,7 +242,17 @@ def _run_processes(fn, tasks, workers: int, bar, on_result=None) -> list[TaskRes
             while pending and idle:
                 p, conn = idle.pop()
                 i = pending.pop()
-                conn.send(tasks[i][1])
+                try:
+                    conn.send(tasks[i][1])
+                except OSError:                            # the worker died before it took a task (at start)
+                    p.join()
+                    conn.close()
+                    finish(i, TaskResult(tasks[i][0], False, None, f"worker process of task {tasks[i][0]!r} died "
+                                         f"with exit code {p.exitcode} before it took the task (at its start)",
+                                         0.0))
+                    if pending:
+                        idle.append(start_worker())
+                    continue
                 log.debug("task %r sent to worker %d", tasks[i][0], p.pid)
                 busy[conn] = (i, p, time.perf_counter())
             for i in received:                     # the idle workers have their next tasks: now the caller's part
@@ -229,7 +268,7 @@ def _run_processes(fn, tasks, workers: int, bar, on_result=None) -> list[TaskRes
                     ok, value, err, sec = conn.recv()      # read before join: a large value fills the pipe
                     finish(i, TaskResult(name, ok, value, err, sec))
                     idle.append((p, conn))
-                except EOFError:                           # the worker died with this task: report, replace
+                except (EOFError, OSError):                # the worker died with this task (unread: a reset)
                     p.join()
                     conn.close()
                     finish(i, TaskResult(name, False, None, f"worker process of task {name!r} died with exit "
@@ -238,7 +277,8 @@ def _run_processes(fn, tasks, workers: int, bar, on_result=None) -> list[TaskRes
                     if pending:
                         idle.append(start_worker())
         for p, conn in idle:                               # done: let the workers return
-            conn.send(None)
+            with contextlib.suppress(OSError):             # (one that died meanwhile is joined all the same)
+                conn.send(None)
             p.join(timeout=30)
             conn.close()
         idle = []

@@ -81,6 +81,7 @@ from typing import Iterator
 from . import certificate as _cert
 from .atomic import AtomicWriteError, atomic_write_bytes, atomic_write_text, check_writable
 from .certificate import Certificate, CertificateError
+from .parallel import refuse_in_worker_import
 
 __all__ = ["trusted_certificate", "TrustStore", "TrustKeyError", "cache_file_name", "file_lock",
            "store_refusal", "cached_refusal", "VERIFIER_VERSION", "KEY_BYTES"]
@@ -105,8 +106,11 @@ class TrustKeyError(OSError):
 def file_lock(path: str | os.PathLike) -> Iterator[None]:
     """Hold an exclusive advisory ``fcntl.flock`` on ``path`` (created if missing) for the ``with`` block.
 
-    POSIX only; where ``fcntl`` is missing the block runs unlocked (logged at DEBUG).
+    POSIX only; where ``fcntl`` is missing the block runs unlocked (logged at DEBUG). Refused
+    (:class:`followset.parallel.UnguardedMainError`) in a spawned worker that imports its parent's main script:
+    the parent may hold this lock while it waits for the worker, a deadlock.
     """
+    refuse_in_worker_import(f"file_lock({str(path)!r})")
     try:
         import fcntl
     except ImportError:  # pragma: no cover - not POSIX

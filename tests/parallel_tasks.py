@@ -24,3 +24,8 @@ def pid(i):
 
 def environ(names):
     return {k: os.environ.get(k) for k in names}
+
+
+def in_worker_import():
+    from followset.parallel import importing_main_in_worker
+    return importing_main_in_worker()

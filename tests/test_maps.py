@@ -107,6 +107,26 @@ def test_islands_seeded():
         generate_islands("x")
 
 
+def test_islands_goal_loiters_come_with_their_proved_twins():
+    """Each goal's loiter at the map's backup and its ``-tight`` twin: the same circle at ISLANDS_TIGHT_BACKUP
+    (where its tail is proved: tests/test_tail_proof.py), after all the goal loiters."""
+    from followset.mapspec import ISLANDS_BACKUP, ISLANDS_TIGHT_BACKUP, Backup
+    spec = generate_islands(3)
+    goals = [f"goal-{g.name}" for g in spec.goals]
+    assert [m.name for m in spec.family] == goals + [f"{n}-tight" for n in goals]
+    by = {m.name: m for m in spec.family}
+    for n in goals:
+        assert by[f"{n}-tight"].field.to_dict() == by[n].field.to_dict()
+        assert by[n].backup == ISLANDS_BACKUP and by[f"{n}-tight"].backup == ISLANDS_TIGHT_BACKUP
+    assert MapSpec.from_dict(spec.to_dict()).content_hash() == spec.content_hash()
+    assert [m.name for m in generate_islands(3, tight_backup=None).family] == goals
+    other = generate_islands(3, tight_backup=Backup(speed=0.8, error_radius=0.01))
+    assert other.family[3].backup.speed == 0.8 and other.content_hash() != spec.content_hash()
+    assert generate_islands(3, family=False).family == ()
+    with pytest.raises(ValueError, match="'tight_backup'"):
+        generate_islands(3, tight_backup=0.9)
+
+
 def _paper():
     return load_map("paper").to_dict()
 

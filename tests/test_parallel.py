@@ -133,3 +133,29 @@ def test_on_result_sees_every_result_as_it_finishes_and_can_stop_the_run(workers
     assert len(calls) == 1
     with pytest.raises(ValueError, match="'on_result'"):
         run_tasks(pt.square, tasks, on_result=3)
+
+
+def test_an_unguarded_script_fails_with_the_reason_instead_of_waiting_forever(tmp_path):
+    """A script that builds a family at its top level (no ``if __name__ == "__main__":``): each spawned worker
+    runs it again as it starts and asks for the cache lock the parent holds while it waits for the workers.
+    That was a deadlock with no message; the worker now refuses (UnguardedMainError) and the parent reports it."""
+    import subprocess
+    script = tmp_path / "unguarded.py"
+    script.write_text(
+        "from followset.family import trusted_family\n"
+        "from followset.mapspec import load_map\n"
+        f"trusted_family(None, load_map('paper'), cache_dir={str(tmp_path / 'cache')!r}, workers=2,"
+        " progress=False)\n")
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([os.getcwd(), os.environ.get("PYTHONPATH", "")])}
+    proc = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=240, env=env,
+                          cwd=tmp_path)
+    assert proc.returncode != 0
+    assert "UnguardedMainError" in proc.stderr and "if __name__ == \"__main__\"" in proc.stderr
+    assert "certifying family member" in proc.stderr          # the parent's own error names the member
+
+
+def test_importing_main_in_worker_is_false_here_and_in_a_task():
+    from followset.parallel import importing_main_in_worker
+    assert not importing_main_in_worker()
+    res = run_tasks(pt.in_worker_import, [("a", {}), ("b", {})], workers=2, progress=False)
+    assert [r.value for r in res] == [False, False]

@@ -6,6 +6,7 @@ islands:3 is the built-in map on which the tail closes (backup at 1 m/s, |e| ≤
 """
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -168,6 +169,12 @@ def test_paper_tail_is_not_proved_and_says_where_and_why():
     assert tail["proved"] is False
     assert "limit cycle" in tail["reason"] and "D_max" in tail["reason"]
     assert tail["dropped_actuator"] + tail["dropped_zoh"] > 0 and tail["D_max"] == cert.error_set.D_max
+    # the reason's figure is the failing cells' smallest bound (above D_max), not the cycle's smallest bound
+    m = re.search(r"ZOH bound of the failing cells (\S+) or more \(of all of them (\S+) or more\) vs D_max (\S+) ",
+                  tail["reason"])
+    assert m, tail["reason"]
+    failing, smallest, D_max = (float(x) for x in m.groups())
+    assert failing > D_max and smallest <= failing and smallest == pytest.approx(tail["zoh_min"], rel=1e-2)
     # the unproved certificate keeps the exact-flow V (no disturbance) and says so
     assert cert.manifest["viable"]["time"] == "rescaled"
     json.dumps(cert.manifest)                                      # the reason is plain JSON text
@@ -285,6 +292,24 @@ def test_small_loiter_proves_its_tail_on_finer_cells_and_the_cache_keeps_it():
     assert verify_certificate(cert, spec)["tail_proved"] is True
     again = cached_trusted(spec)
     assert again is not None and again.content_digest() == cert.content_digest()
+
+
+def test_islands_goal_loiter_proves_its_tail_at_the_tight_backup():
+    """islands' goal loiters (6 m) do not prove their tails at the map's backup (1 m/s, |e| <= 0.03 m/s: A5 fails
+    on some cycle cells); their ``-tight`` twins (ISLANDS_TIGHT_BACKUP) do, with V holding much of the goal disc."""
+    from followset.family import family_coverage
+    from followset.mapspec import ISLANDS_TIGHT_BACKUP
+    full = load_map("islands:3")
+    members = dict(full.members())
+    tight = members["goal-east-tight"]
+    assert tight.backup == ISLANDS_TIGHT_BACKUP
+    cert = cached_certificate(tight)
+    tail = cert.manifest["tail"]
+    assert tail["proved"] is True and 0 < tail["zoh_sup"] <= tail["D_max"]
+    assert cert.error_set.e_max == ISLANDS_TIGHT_BACKUP.error_radius
+    assert family_coverage([cert.viable_cells], full)["goals"]["east"] > 0.5
+    loose = cached_certificate(members["goal-east"]).manifest["tail"]
+    assert loose["proved"] is False and "ZOH bound" in loose["reason"]
 
 
 def test_prove_tail_false_keeps_the_exact_flow_V_and_says_why():

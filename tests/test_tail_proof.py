@@ -312,6 +312,19 @@ def test_islands_goal_loiter_proves_its_tail_at_the_tight_backup():
     assert loose["proved"] is False and "ZOH bound" in loose["reason"]
 
 
+def test_harbor_own_loiter_proves_its_tail_at_the_slower_backup_of_basin_tight():
+    """``basin-tight`` drives the streamlines of harbor's own field (same circle, gain and direction) at 0.8 m/s with
+    |e| <= 0.02 m/s: its tail is proved (0.5 m cells), the map's own backup's is not."""
+    members = dict(load_map("harbor").members())
+    own, tight = members["main"].field, members["basin-tight"].field
+    assert (tight.center, tight.radius, tight.gain, tight.clockwise) == (own.center, own.radius, own.gain,
+                                                                          own.clockwise)
+    cert = cached_certificate(members["basin-tight"])
+    assert cert.manifest["tail"]["proved"] is True and cert.manifest["viable"]["cell_size"] == 0.5
+    assert cert.backup_speed == 0.8 and cert.error_set.e_max == 0.02
+    assert cached_certificate(members["main"]).manifest["tail"]["proved"] is False
+
+
 def test_prove_tail_false_keeps_the_exact_flow_V_and_says_why():
     """``backup.prove_tail: false`` (the permissive twin of a proved member): no tail proof is tried, V is the exact
     flow's viable set (larger than the proved twin's), the reason names the parameter; the key is in the member's

@@ -54,7 +54,8 @@ from .npzfile import NpyHeaderError, read_checked_member
 from .parallel import run_tasks
 
 __all__ = ["FAMILY_FORMAT", "Family", "FamilyMember", "certify_family", "trusted_family", "verify_family",
-           "family_coverage", "is_family_file", "candidate_loiters", "design_family", "FREE_LOITER_RADII"]
+           "family_coverage", "is_family_file", "candidate_loiters", "design_family", "FREE_LOITER_RADII",
+           "TIGHT_MIN_RADIUS"]
 
 log = logging.getLogger(__name__)
 
@@ -415,10 +416,17 @@ def family_coverage(viable_cells: "list[np.ndarray]", map_spec: MapSpec, resolut
 FREE_LOITER_RADII = (6.0, 9.0, 13.0, 15.0, 18.0)
 
 
+#: [m] the smallest loiter radius given a proved twin by :func:`candidate_loiters` (``tight_backup``): below it no
+#: tail closed in any measurement (5 m loiters of harbor at 0.6-1 m/s, |e| <= 0.005-0.03 m/s: A5 or A7 fails),
+#: while 6 m ones do at 0.8-0.9 m/s, |e| <= 0.01 m/s (harbor's berth loiters, every goal of islands:0, 1, 3)
+TIGHT_MIN_RADIUS = 6.0
+
+
 def candidate_loiters(map_spec: MapSpec, goal_radii=(4.0, 5.0, 6.0, 8.0), free_radii=FREE_LOITER_RADII,
                       spacing: float = 8.0, directions: int = 12, clearance: float = 3.0,
                       goal_clearance: float = 1.5, speed: float = 1.0,
-                      error_radius: float = 0.03, per_goal: int = 4, free: int = 12) -> list:
+                      error_radius: float = 0.03, per_goal: int = 4, free: int = 12,
+                      tight_backup=None) -> list:
     """Loiter members worth certifying (:class:`followset.mapspec.BackupMember`), best clearance first:
 
     * per goal disc, the ``per_goal`` circles through its centre (radius in ``goal_radii``, centre in one of
@@ -430,6 +438,10 @@ def candidate_loiters(map_spec: MapSpec, goal_radii=(4.0, 5.0, 6.0, 8.0), free_r
       issue #12).
 
     Every member drives at ``speed`` [m/s] with tracking-error radius ``error_radius`` [m/s].
+    ``tight_backup`` (a :class:`followset.envelope.Backup`, e.g. ``followset.mapspec.ISLANDS_TIGHT_BACKUP``):
+    also a twin ``<name>-tight`` of every candidate of radius ≥ :data:`TIGHT_MIN_RADIUS`, the same circle at
+    that backup (slower, a smaller E), where small loiters prove their tails; each twin is one more certificate
+    to build (~10-30 s).
     """
     from .envelope import Backup
     from .fields import Loiter
@@ -468,48 +480,69 @@ def candidate_loiters(map_spec: MapSpec, goal_radii=(4.0, 5.0, 6.0, 8.0), free_r
         add("free", c, R, False)
         if len(picked) >= free:
             break
-    return out
+    if tight_backup is None:
+        return out
+    if not isinstance(tight_backup, Backup):
+        raise ValueError(f"candidate_loiters: parameter 'tight_backup' must be a Backup or None, got {tight_backup!r}")
+    return out + [BackupMember(f"{m.name}-tight", m.field, tight_backup) for m in out
+                  if m.field.radius >= TIGHT_MIN_RADIUS]
 
 
 def design_family(map_spec: MapSpec, candidates=None, max_members: int = 10, min_gain: float = 0.01,
                   workers: int | None = None, ray_address: str | None = None, progress: bool | None = None,
                   eps: float = 0.1, cell_size: float = 0.5, resolution: float = 0.5,
-                  cache_dir=None, use_cache: bool = False) -> tuple[MapSpec, dict]:
+                  cache_dir=None, use_cache: bool = False, prefer_proved: bool = False) -> tuple[MapSpec, dict]:
     """A map with a backup family chosen for coverage: every candidate (default :func:`candidate_loiters`)
     is certified (in parallel), then members are added greedily — first while some goal disc gains
     coverage, then while the union of V gains at least ``min_gain`` of the free area — up to
-    ``max_members`` besides the map's own field. Returns (the map with its ``family``, a report with the
-    coverage before and after and every candidate's outcome). The certificates are not kept: certify the
-    returned map (with ``use_cache``, the candidates' certificates go to the cache: the members chosen are then
-    already certified)."""
+    ``max_members`` besides the map's own field.
+
+    ``prefer_proved``: first the same greedy over the candidates whose tail is proved, scored on the union of
+    the proved V only (where ``info["shield"]["verified"]`` holds and ``ShieldConfig.proved_only`` drives),
+    then over all the others for the whole union. Give proved candidates with ``candidates`` or
+    :func:`candidate_loiters`'s ``tight_backup``.
+
+    Returns (the map with its ``family``, a report: the coverage of the whole union ``before`` / ``after``, of
+    the proved members' union ``before_proved`` / ``after_proved``, every candidate's outcome and the names
+    ``chosen``, in the order chosen). The certificates are not kept: certify the returned map (with
+    ``use_cache``, the candidates' certificates go to the cache: the members chosen are then already
+    certified)."""
+    if not isinstance(prefer_proved, bool):
+        raise ValueError(f"design_family: parameter 'prefer_proved' must be a bool, got {prefer_proved!r}")
     cands = list(candidate_loiters(map_spec) if candidates is None else candidates)
     trial = dataclasses.replace(map_spec, family=tuple(cands))
     fam = certify_family(trial, eps, cell_size, workers, ray_address, progress, cache_dir, use_cache)
     pts, goals = _sample_points(map_spec, resolution)
     masks = [_masks(m.certificate.viable_cells, pts, goals) if m.certified else None for m in fam.members]
-    chosen_masks = [masks[0]] if masks[0] is not None else []
-    before = cov = _summary(chosen_masks, len(pts), goals, resolution)
-    pool = [i for i in range(1, len(fam.members)) if masks[i] is not None]
-    chosen = []
+    proved = [m.certified and bool(m.certificate.manifest["tail"]["proved"]) for m in fam.members]
+    chosen: list[int] = []                            # indices in fam.members (0 is the map's own field)
+
+    def union(ids, proved_only: bool) -> dict:
+        return _summary([masks[i] for i in [0] + ids if masks[i] is not None and (proved[i] or not proved_only)],
+                        len(pts), goals, resolution)
 
     def score(c):
         return (round(sum(c["goals"].values()), 9), c["coverage"])
 
-    while pool and len(chosen) < max_members:
-        trials = {i: _summary(chosen_masks + [masks[i]], len(pts), goals, resolution) for i in pool}
-        best = max(pool, key=lambda i: score(trials[i]))
-        new = trials[best]
-        goal_gain = sum(new["goals"].values()) - sum(cov["goals"].values())
-        if goal_gain <= 1e-9 and new["coverage"] - cov["coverage"] < min_gain:
-            break
-        chosen.append(cands[best - 1])
-        chosen_masks.append(masks[best])
-        cov = new
-        pool.remove(best)
-    report = {"before": before, "after": cov,
+    for proved_only in ((True, False) if prefer_proved else (False,)):
+        cov = union(chosen, proved_only)
+        pool = [i for i in range(1, len(fam.members))
+                if masks[i] is not None and i not in chosen and (proved[i] or not proved_only)]
+        while pool and len(chosen) < max_members:
+            trials = {i: union(chosen + [i], proved_only) for i in pool}
+            best = max(pool, key=lambda i: score(trials[i]))
+            new = trials[best]
+            goal_gain = sum(new["goals"].values()) - sum(cov["goals"].values())
+            if goal_gain <= 1e-9 and new["coverage"] - cov["coverage"] < min_gain:
+                break
+            chosen.append(best)
+            cov = new
+            pool.remove(best)
+    report = {"before": union([], False), "after": union(chosen, False),
+              "before_proved": union([], True), "after_proved": union(chosen, True),
               "candidates": [{"name": m.name, "certified": m.certified, "reason": m.reason[:200],
                               "V": m.certificate.manifest["viable"]["area"] if m.certified else 0.0,
-                              "tail_proved": bool(m.certified and m.certificate.manifest["tail"]["proved"])}
-                             for m in fam.members[1:]],
-              "chosen": [m.name for m in chosen]}
-    return dataclasses.replace(map_spec, family=tuple(chosen)), report
+                              "tail_proved": proved[i + 1]}
+                             for i, m in enumerate(fam.members[1:])],
+              "chosen": [cands[i - 1].name for i in chosen]}
+    return dataclasses.replace(map_spec, family=tuple(cands[i - 1] for i in chosen)), report

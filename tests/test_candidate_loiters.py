@@ -53,3 +53,22 @@ def test_paper_candidates_offer_the_radii_whose_tail_closes_first():
            if m.name.startswith("free")]
     assert old[:2] == [18.0, 13.0]
     assert np.all(np.diff(free) <= 0)
+
+
+def test_tight_twins_of_the_candidates_large_enough_to_prove():
+    """``tight_backup``: after the plain candidates, a ``-tight`` twin (same circle, that backup) of each one of
+    radius >= TIGHT_MIN_RADIUS; a value that is not a Backup is refused, naming the parameter."""
+    from followset.family import TIGHT_MIN_RADIUS
+    from followset.mapspec import ISLANDS_TIGHT_BACKUP
+    spec = load_map("islands:3")
+    plain = candidate_loiters(spec)
+    both = candidate_loiters(spec, tight_backup=ISLANDS_TIGHT_BACKUP)
+    assert [m.name for m in both[:len(plain)]] == [m.name for m in plain]
+    twins = both[len(plain):]
+    large = [m for m in plain if m.field.radius >= TIGHT_MIN_RADIUS]
+    assert twins and len(large) < len(plain)                     # the radius rule leaves some out
+    assert [t.name for t in twins] == [f"{m.name}-tight" for m in large]
+    for t, m in zip(twins, large):
+        assert t.field.to_dict() == m.field.to_dict() and t.backup == ISLANDS_TIGHT_BACKUP
+    with pytest.raises(ValueError, match="'tight_backup'"):
+        candidate_loiters(spec, tight_backup=0.9)

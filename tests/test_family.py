@@ -381,3 +381,36 @@ def test_member_order_puts_proved_tails_first(family, tmp_path):
         env.reset(seed=seed)
         s = env.unwrapped.full_state
         assert env.member.name == ("cw" if env.verify_backup(s, "cw")[0] == "verified" else "main")
+
+
+# ---------------------------------------------------------------- designing a family
+def test_design_family_reports_what_it_chose_and_prefers_proved_members_when_asked(tmp_path):
+    """design_family's greedy on famtiny with two candidates on one 7 m circle: at the map's backup (tail not
+    proved, larger V) and a tight twin (0.9 m/s, |e| <= 0.01 m/s: proved, smaller V). The report's unions are
+    recomputed here from the chosen members' certificates; with prefer_proved the proved twin comes first and
+    the proved union grows from nothing (the map's own 5 m loiter proves no tail)."""
+    from followset.envelope import Backup
+    from followset.family import design_family
+    from followset.fields import Loiter
+    spec = _spec(family=[])
+    circle = Loiter(center=(12.0, 12.0), radius=7.0, speed=1.0)
+    loose = BackupMember("r7", circle, Backup(speed=1.0, error_radius=0.03))
+    tight = BackupMember("r7-tight", circle, Backup(speed=0.9, error_radius=0.01))
+    kw = dict(candidates=[loose, tight], eps=EPS, cell_size=CELL, workers=2, progress=False,
+              cache_dir=tmp_path, use_cache=True, min_gain=0.0005, resolution=0.25)
+    runs = {p: design_family(spec, prefer_proved=p, **kw) for p in (False, True)}
+    for p, (designed, rep) in runs.items():
+        cand = {c["name"]: c for c in rep["candidates"]}
+        assert cand["r7-tight"]["tail_proved"] and not cand["r7"]["tail_proved"] and cand["r7"]["certified"]
+        assert [m.name for m in designed.family] == rep["chosen"] and set(rep["chosen"]) <= {"r7", "r7-tight"}
+        fam = certify_family(designed, EPS, CELL, workers=1, cache_dir=tmp_path, use_cache=True, progress=False)
+        cells = [m.certificate.viable_cells for m in fam.members]
+        proved = [m.certificate.viable_cells for m in fam.members if m.certificate.manifest["tail"]["proved"]]
+        assert rep["after"]["coverage"] == pytest.approx(family_coverage(cells, spec)["coverage"])
+        assert rep["after_proved"]["coverage"] == pytest.approx(family_coverage(proved, spec)["coverage"])
+        assert rep["before_proved"]["coverage"] == 0.0 and rep["after"]["coverage"] >= rep["before"]["coverage"]
+    assert runs[False][1]["chosen"][0] == "r7"                  # coverage alone: the larger V first
+    assert runs[True][1]["chosen"][0] == "r7-tight" and runs[True][1]["after_proved"]["coverage"] > 0
+    assert runs[True][1]["after_proved"]["coverage"] >= runs[False][1]["after_proved"]["coverage"]
+    with pytest.raises(ValueError, match="'prefer_proved'"):
+        design_family(spec, candidates=[], prefer_proved=1)

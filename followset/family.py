@@ -445,7 +445,7 @@ def candidate_loiters(map_spec: MapSpec, goal_radii=(4.0, 5.0, 6.0, 8.0), free_r
     """
     from .envelope import Backup
     from .fields import Loiter
-    from .mapspec import BackupMember, goal_circles, loiter_clearance
+    from .mapspec import BackupMember, goal_circles, loiter_clearance, tight_twins
     backup = Backup(speed=float(speed), error_radius=float(error_radius))
     out, seen = [], set()
 
@@ -484,8 +484,7 @@ def candidate_loiters(map_spec: MapSpec, goal_radii=(4.0, 5.0, 6.0, 8.0), free_r
         return out
     if not isinstance(tight_backup, Backup):
         raise ValueError(f"candidate_loiters: parameter 'tight_backup' must be a Backup or None, got {tight_backup!r}")
-    return out + [BackupMember(f"{m.name}-tight", m.field, tight_backup) for m in out
-                  if m.field.radius >= TIGHT_MIN_RADIUS]
+    return out + list(tight_twins(out, tight_backup, TIGHT_MIN_RADIUS))
 
 
 def design_family(map_spec: MapSpec, candidates=None, max_members: int = 10, min_gain: float = 0.01,

@@ -89,7 +89,7 @@ from .jsoncheck import MAX_COORD, MAX_POLYGON_VERTICES, MAX_POLYGONS, MAX_TOTAL_
 from .robot import TankTrailer
 
 __all__ = ["MapSpec", "MapSpecError", "GoalRegion", "StartRegion", "load_map", "read_json", "builtin_map_names",
-           "generate_islands", "goal_loiters", "loiter_clearance", "BackupMember", "MAX_FAMILY", "MAIN_MEMBER", "SCHEMA", "MAPS_DIR", "MAX_FILE_BYTES", "MAX_GOALS", "MAX_NAME_CHARS",
+           "generate_islands", "goal_loiters", "tight_twins", "loiter_clearance", "BackupMember", "MAX_FAMILY", "MAIN_MEMBER", "SCHEMA", "MAPS_DIR", "MAX_FILE_BYTES", "MAX_GOALS", "MAX_NAME_CHARS",
            "MAX_DESCRIPTION_CHARS", "MAX_START_SPEED", "MAX_HEADING_DEG", "MAX_FORMULA_CHARS"]
 
 logger = logging.getLogger(__name__)
@@ -579,6 +579,17 @@ def goal_loiters(map_spec: "MapSpec", radii=GOAL_LOITER_RADII, clearance: float 
     return tuple(out)
 
 
+def tight_twins(members, backup: Backup, min_radius: float = 0.0) -> tuple[BackupMember, ...]:
+    """The proved-tail twins of loiter ``members``: for each one whose field's radius is ≥ ``min_radius`` [m], a
+    member ``<name>-tight`` on the same field at ``backup`` (slower, a smaller E: where small loiters prove their
+    tails). The one place the ``-tight`` convention is made (:func:`generate_islands`,
+    :func:`followset.family.candidate_loiters`)."""
+    if not isinstance(backup, Backup):
+        raise ValueError(f"tight_twins: parameter 'backup' must be a Backup, got {backup!r}")
+    return tuple(BackupMember(f"{m.name}-tight", m.field, backup) for m in members
+                 if getattr(m.field, "radius", math.inf) >= min_radius)
+
+
 # ---------------------------------------------------------------- procedural islands
 #: the islands maps' backup: their loiter (radius 21 m) at 1 m/s with tracking errors |e| <= 0.03 m/s. The tail
 #: proof (followset.error_set S6 and the real-time robust viable set) closes there; at the "auto" speed
@@ -664,6 +675,5 @@ def generate_islands(seed: int = 0, n_islands: int = 7, size: float = 60.0, radi
     if not family:
         return spec
     goals = goal_loiters(spec, backup=backup)
-    twins = tuple(dataclasses.replace(m, name=f"{m.name}-tight", backup=tight_backup) for m in goals) \
-        if tight_backup is not None else ()
+    twins = tight_twins(goals, tight_backup) if tight_backup is not None else ()
     return dataclasses.replace(spec, family=goals + twins)

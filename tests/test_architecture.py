@@ -108,3 +108,23 @@ def test_the_checker_sees_a_private_crossing(tmp_path, monkeypatch):
     found = private_crossings()
     assert any("from followset.a import _hidden" in f for f in found), found
     assert any("a._hidden" in f and "b.py:3" in f for f in found), found
+
+
+def test_sources_compile_without_warnings():
+    """No invalid escape sequence (a DeprecationWarning in 3.11, a SyntaxWarning in 3.12, an error later) or other
+    compile-time warning in the packages, the tests and the benchmarks: e.g. ``\\|`` in a docstring's table must
+    sit in a raw string. (trailer_env/shield.py had one.)"""
+    import warnings
+    paths = [p for d in (*PACKAGES, "tests", "benchmarks") for p in sorted((ROOT / d).rglob("*.py"))]
+    assert len(paths) > 100
+    found = []
+    for path in paths:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            compile(path.read_text(encoding="utf-8"), str(path), "exec")
+        found += [f"{path.relative_to(ROOT)}:{w.lineno}: {w.message}" for w in caught]
+    assert not found, "\n".join(found)
+    with warnings.catch_warnings(record=True) as caught:        # the check sees one
+        warnings.simplefilter("always")
+        compile('"""a \\| b"""', "x.py", "exec")
+    assert caught

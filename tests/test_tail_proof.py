@@ -312,6 +312,33 @@ def test_islands_goal_loiter_proves_its_tail_at_the_tight_backup():
     assert loose["proved"] is False and "ZOH bound" in loose["reason"]
 
 
+def test_islands_fully_proved_shield_keeps_a_member_per_goal_and_stays_safe():
+    """ShieldConfig.proved_only on islands:3: the map's own loiter and the three ``-tight`` goal twins (the
+    unproved 1 m/s goal loiters are left out); goal-seeking, random and adversarial episodes have zero violation
+    steps, every step is verified, and the goal twins do take over (hand-overs to proved goal members)."""
+    from trailer_env import TankTrailerEnv
+    from trailer_env.policies import AdversarialPolicy, GoalSeekerPolicy, RandomPolicy
+    from trailer_env.shield import FollowSetShield
+    env = FollowSetShield(TankTrailerEnv(map="islands:3", action_mode="flat"), config={"proved_only": True})
+    assert [m.name for m in env.members] == ["main", "goal-east-tight", "goal-north-tight", "goal-south-tight"]
+    used, steps, cost, successes = set(), 0, 0.0, 0
+    for pol in (GoalSeekerPolicy(0), RandomPolicy(0), AdversarialPolicy("islands:3", seed=0)):
+        for ep in range(6):
+            env.reset(seed=200 + ep)
+            pol.reset(200 + ep)
+            for _ in range(400):
+                _, _, term, trunc, info = env.step(pol(env))
+                steps += 1
+                cost += info["cost"]
+                assert info["shield"]["verified"] is True
+                used.add(info["shield"]["backup"])
+                if term or trunc:
+                    break
+            successes += bool(isinstance(pol, GoalSeekerPolicy) and info["is_success"])
+    assert cost == 0 and steps > 2000
+    assert used & {"goal-east-tight", "goal-north-tight", "goal-south-tight"} and successes >= 3
+
+
 def test_harbor_own_loiter_proves_its_tail_at_the_slower_backup_of_basin_tight():
     """``basin-tight`` drives the streamlines of harbor's own field (same circle, gain and direction) at 0.8 m/s with
     |e| <= 0.02 m/s: its tail is proved (0.5 m cells), the map's own backup's is not."""

@@ -1,4 +1,4 @@
-"""The follow-set shield: model-predictive shielding of TankTrailer-v0 with a per-map certificate.
+r"""The follow-set shield: model-predictive shielding of TankTrailer-v0 with a per-map certificate.
 
 ```python
 env = gym.make("TankTrailer-v0", map="paper", shield=True)            # certificate from the cache

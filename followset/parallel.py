@@ -235,6 +235,15 @@ def _run_processes(fn, tasks, workers: int, bar, on_result=None) -> list[TaskRes
         child.close()      # the worker holds the only other end: EOF here when it dies
         return p, parent
 
+    def lost(i: int, p, conn, when: str, seconds: float) -> None:
+        """Task i's worker died (``when``): join it, report the task as failed, replace it if tasks are left."""
+        p.join()
+        conn.close()
+        finish(i, TaskResult(tasks[i][0], False, None, f"worker process of task {tasks[i][0]!r} died with exit "
+                             f"code {p.exitcode} {when}", seconds))
+        if pending:
+            idle.append(start_worker())
+
     try:
         for _ in range(min(workers, len(tasks))):
             idle.append(start_worker())
@@ -245,13 +254,7 @@ def _run_processes(fn, tasks, workers: int, bar, on_result=None) -> list[TaskRes
                 try:
                     conn.send(tasks[i][1])
                 except OSError:                            # the worker died before it took a task (at start)
-                    p.join()
-                    conn.close()
-                    finish(i, TaskResult(tasks[i][0], False, None, f"worker process of task {tasks[i][0]!r} died "
-                                         f"with exit code {p.exitcode} before it took the task (at its start)",
-                                         0.0))
-                    if pending:
-                        idle.append(start_worker())
+                    lost(i, p, conn, "before it took the task (at its start)", 0.0)
                     continue
                 log.debug("task %r sent to worker %d", tasks[i][0], p.pid)
                 busy[conn] = (i, p, time.perf_counter())
@@ -269,13 +272,7 @@ def _run_processes(fn, tasks, workers: int, bar, on_result=None) -> list[TaskRes
                     finish(i, TaskResult(name, ok, value, err, sec))
                     idle.append((p, conn))
                 except (EOFError, OSError):                # the worker died with this task (unread: a reset)
-                    p.join()
-                    conn.close()
-                    finish(i, TaskResult(name, False, None, f"worker process of task {name!r} died with exit "
-                                         f"code {p.exitcode} before returning a result",
-                                         time.perf_counter() - t0))
-                    if pending:
-                        idle.append(start_worker())
+                    lost(i, p, conn, "before returning a result", time.perf_counter() - t0)
         for p, conn in idle:                               # done: let the workers return
             with contextlib.suppress(OSError):             # (one that died meanwhile is joined all the same)
                 conn.send(None)

@@ -710,7 +710,7 @@ class FollowSetShield(gym.Wrapper):
                           "applied_normalized": applied_norm, "reason": reason,
                           "time": time.perf_counter() - t0, "decide_time": decide_s,
                           "plan_steps": max(self._plan_left, 0),
-                          "verified": m.verified and not self.assumptions_off, "backup": m.name}
+                          "verified": self.verified, "backup": m.name}
         return obs, reward, terminated, truncated, info
 
 

@@ -13,7 +13,8 @@ Per map it prints, side by side for the map's own backup alone ("one field") and
   and each certified member's own certify time (its manifest's ``seconds``), their sum and the best wall time
   that much work allows on ``--jobs`` processes (the rest is the schedule and the workers' start);
 * the scripted goal seeker (trailer_env.policies.GoalSeekerPolicy, flat mode), ``--episodes`` episodes:
-  success, violations, mean episode length, unshielded, shielded by member 0 alone and by the family, the
+  success, violations, mean episode length, unshielded, shielded by member 0 alone and by the whole family (both
+  with ``proved_only=False``) and by the default shield (the members that prove their tail), the
   intervention rate, hand-overs and the shield's mean decide time per step (and per step where the plan in
   use verified: the common case, one check whatever the family's size).
 
@@ -162,10 +163,16 @@ def main(argv=None) -> None:
         if not args.episodes:
             continue
         rows = {"unshielded": _episodes(TankTrailerEnv(map=spec), args.episodes, False)}
-        solo = FollowSetShield(TankTrailerEnv(map=spec), certificate=fam.members[0].certificate)
+        # member 0 alone and the whole family take unproved tails too (proved_only=False, the explicit opt-in);
+        # the default shield keeps the members that prove theirs
+        unproved = {"proved_only": False}
+        solo = FollowSetShield(TankTrailerEnv(map=spec), certificate=fam.members[0].certificate, config=unproved)
         rows["shield, one field"] = _episodes(solo, args.episodes, True)
-        famsh = FollowSetShield(TankTrailerEnv(map=spec), certificate=fam)
+        famsh = FollowSetShield(TankTrailerEnv(map=spec), certificate=fam, config=unproved)
         rows[f"shield, family ({len(famsh.members)})"] = _episodes(famsh, args.episodes, True)
+        if any(m.verified for m in famsh.members):
+            proved_sh = FollowSetShield(TankTrailerEnv(map=spec), certificate=fam)
+            rows[f"shield, proved ({len(proved_sh.members)}; default)"] = _episodes(proved_sh, args.episodes, True)
         print(f"  goal seeker, {args.episodes} episodes:")
         print(f"  {'':24s} {'success':>8s} {'viol.':>6s} {'length':>7s} {'interv.':>8s} {'switch':>7s} "
               f"{'decide µs':>10s} {'(accepted)':>10s}")

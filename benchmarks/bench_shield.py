@@ -6,8 +6,9 @@
 
 Both envs come from ``gym.make`` (same wrappers) with ``terminate_on_violation=False``, so neither is
 flattered by short episodes: episodes run to the 600-step limit. The shielded env is what users get
-from ``shield=True``: the map's backup family (``--single``: member 0's certificate alone, as before
-issue #13).
+from ``shield=True``: the map's backup family, the members whose certificate proves the tail
+(``ShieldConfig.proved_only``, the default; ``--single``: member 0's certificate alone, as before issue #13,
+with ``proved_only=False`` since paper's and harbor's own backups do not prove their tails).
 
 **Interleaved chunks.** This machine's speed drifts by ±30 % within minutes, so the two envs alternate
 in chunks of ``--chunk`` steps, ``--chunks`` times, each continuing its own episodes: a slow phase of
@@ -79,10 +80,10 @@ class _Runner:
 
 
 def _measure(name: str, policy_factory, chunks: int, chunk: int, single: bool) -> dict:
-    kw = {"certificate": cached_certificate(load_map(name))} if single else {}
+    kw = {"certificate": cached_certificate(load_map(name)), "shield": {"proved_only": False}} if single else \
+        {"shield": True}
     plain = _Runner(gym.make("TankTrailer-v0", map=name, terminate_on_violation=False), policy_factory())
-    shielded = _Runner(gym.make("TankTrailer-v0", map=name, terminate_on_violation=False, shield=True, **kw),
-                       policy_factory())
+    shielded = _Runner(gym.make("TankTrailer-v0", map=name, terminate_on_violation=False, **kw), policy_factory())
     ratios = [plain.chunk(chunk) / shielded.chunk(chunk) for _ in range(chunks)]
     n = shielded.steps
     return {"plain_us": plain.seconds / plain.steps * 1e6, "shield_us": shielded.seconds / n * 1e6,
@@ -122,7 +123,7 @@ def main(argv=None) -> None:
         for pname, factory in (("random", lambda: RandomPolicy(0)),
                                ("adversarial", lambda name=name: AdversarialPolicy(name, seed=0))):
             rows.append((name, pname, _measure(name, factory, args.chunks, args.chunk, args.single)))
-    print(f"shield: {'member 0 alone' if args.single else 'the map family (shield=True)'}; "
+    print(f"shield: {'member 0 alone' if args.single else 'the map family, its members that prove their tail (shield=True)'}; "
           f"{args.chunks} alternating chunks of {args.chunk} steps")
     print(f"{'map':8s} {'policy':12s} {'plain us':>9s} {'shield us':>10s} {'ratio':>6s} {'median [range]':>19s} "
           f"{'interv.':>8s} {'decide us':>10s} {'plan':>8s} {'hand-overs/1k':>14s}")

@@ -45,7 +45,7 @@ def warm() -> float:
     cert = certify(spec, eps=EPS, cell_size=CELL, progress=False)
     log.info("certify compiled in %.0f s", time.perf_counter() - t0)
     for shield in (False, True):
-        kw = {"shield": {"eps": EPS, "cell_size": CELL}, "certificate": cert,
+        kw = {"shield": {"eps": EPS, "cell_size": CELL, "proved_only": False}, "certificate": cert,   # a tiny map: unproved tail
               "shield_cache": tempfile.mkdtemp(prefix="numba-warmup-")} if shield else {}
         for mode in ("flat", "velocity"):
             env = gym.make("TankTrailer-v0", map=spec, action_mode=mode, **kw)

@@ -33,7 +33,8 @@ from forgery import forge
 from trailer_env.shield import FollowSetShield
 
 EPS, CELL = 0.2, 0.5      # eps 0.4 leaves no robust viable set around the r = 5 m circle
-SHIELD_CFG = {"eps": EPS, "cell_size": CELL}
+#: the tiny map's backup does not prove its tail: the shield takes it on the explicit opt-in (trust is the subject)
+SHIELD_CFG = {"eps": EPS, "cell_size": CELL, "proved_only": False}
 _R2 = "((y1-12)**2+(y2-12)**2)"
 BASE = {"schema": "followset.map/1", "workspace": [[0.0, 24.0], [0.0, 24.0]],
         "obstacles": [{"name": "rock", "vertices": [[2.0, 2.0], [5.0, 2.0], [5.0, 5.0], [2.0, 5.0]]}],

@@ -300,8 +300,10 @@ def test_coverage_of_the_union(family):
 def _family_shield(family, tmp_path, **config):
     from trailer_env.env import TankTrailerEnv
     from trailer_env.shield import FollowSetShield
+    # famtiny's members do not prove their tails (the switching rule is the subject): the explicit opt-in
     return FollowSetShield(TankTrailerEnv(map=_spec()), certificate=family,
-                           config={"eps": EPS, "cell_size": CELL, **config}, cache_dir=tmp_path / "cache")
+                           config={"eps": EPS, "cell_size": CELL, "proved_only": False, **config},
+                           cache_dir=tmp_path / "cache")
 
 
 @pytest.mark.parametrize("policy", ["random", "adversarial"])
@@ -347,7 +349,8 @@ def test_family_shield_accepts_starts_a_single_member_refuses(family, tmp_path):
     certified = {"approach_k1": None, "approach_k0": None}
     fam_env = _family_shield(family, tmp_path, **certified)
     solo = FollowSetShield(TankTrailerEnv(map=_spec()), certificate=family.members[0].certificate,
-                           config={"eps": EPS, "cell_size": CELL, **certified}, cache_dir=tmp_path / "cache")
+                           config={"eps": EPS, "cell_size": CELL, "proved_only": False, **certified},
+                           cache_dir=tmp_path / "cache")
     assert [m.name for m in solo.members] == ["main"]
     found = 0
     for heading in np.linspace(-np.pi, np.pi, 24, endpoint=False):

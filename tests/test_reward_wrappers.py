@@ -43,7 +43,8 @@ def _outside_and_inside_points(lookup, n=4000, seed=0):
 
 def test_inside_lookup_is_the_shields_test(paper_cert):
     lookup = inside_lookup(paper_cert)
-    shield = gym.make("TankTrailer-v0", map="paper", shield=True, certificate=paper_cert).env   # this cert only
+    # this cert only (its tail is not proved: the explicit opt-in)
+    shield = gym.make("TankTrailer-v0", map="paper", shield={"proved_only": False}, certificate=paper_cert).env
     while not hasattr(shield, "in_follow_set"):
         shield = shield.env
     pts = np.random.default_rng(1).uniform(-32, 32, size=(3000, 2))

@@ -26,6 +26,11 @@ FIELDS = [VanDerPol(scale=0.1, speed=0.05), VanDerPol(mu=2.0, scale=0.5, center=
           SympyField("y2 + 0.1*sin(y1)", "-y1 + exp(-y2**2/50)*y2")]
 
 
+#: the shield config of the tests on paper's own certificate: its Van der Pol backup does not prove its tail, so the
+#: default shield (proved_only=True) refuses it; these tests exercise the shield's mechanics on it (explicit opt-in)
+UNPROVED = {"proved_only": False}
+
+
 @pytest.fixture(scope="module")
 def paper_cert():
     return cached_certificate(load_map("paper"))
@@ -33,7 +38,7 @@ def paper_cert():
 
 @pytest.fixture()
 def shielded(paper_cert):
-    return FollowSetShield(TankTrailerEnv(map="paper"), certificate=paper_cert)
+    return FollowSetShield(TankTrailerEnv(map="paper"), certificate=paper_cert, config=UNPROVED)
 
 
 def _sp(**over):
@@ -205,6 +210,37 @@ def test_make_and_info(paper_cert, tmp_path):
     assert env.observation_space.contains(obs)
 
 
+def test_default_shield_holds_only_proved_backups_and_refuses_an_unproved_one(paper_cert, caplog):
+    """A12 (ShieldConfig.proved_only, default True): paper's own certificate does not prove its tail, so the default
+    shield refuses it, naming the backup, its reason and the opt-in; with the family (the default) the Van der Pol
+    member is left out and every step is verified; proved_only=False takes it with a WARNING and verified False."""
+    import logging
+    assert paper_cert.manifest["tail"]["proved"] is False                       # the premise
+    for build in (lambda: FollowSetShield(TankTrailerEnv(map="paper"), certificate=paper_cert),
+                  lambda: make_env(map="paper", shield={"family": False})):
+        with pytest.raises(ValueError, match=r"no backup of map 'paper' proves its tail.*main: the tail proof "
+                                             r".*shield=\{'proved_only': False\}") as exc:
+            build()
+    assert "family" in str(exc.value)                   # family=False: the message points at the family too
+    env = gym.make("TankTrailer-v0", map="paper", shield=True, terminate_on_violation=False)
+    sh = env.get_wrapper_attr("members")
+    assert "main" not in [m.name for m in sh] and sh and all(m.verified for m in sh)
+    adv = AdversarialPolicy("paper", seed=2)
+    env.reset(seed=2)
+    adv.reset(2)
+    for _ in range(200):
+        _, _, term, trunc, info = env.step(adv(env))
+        assert info["shield"]["verified"] is True and info["shield"]["backup"] != "main" and info["cost"] == 0
+        if term or trunc:
+            env.reset()
+    caplog.set_level(logging.WARNING, logger="trailer_env.shield")
+    opt_in = FollowSetShield(TankTrailerEnv(map="paper"), certificate=paper_cert, config=UNPROVED)
+    assert any("does not prove the tail" in r.getMessage() for r in caplog.records)
+    _, info = opt_in.reset(seed=0)
+    _, _, _, _, info = opt_in.step(np.zeros(2))
+    assert opt_in.verified is False and info["shield"]["verified"] is False
+
+
 def test_reset_is_verified_and_deterministic(shielded):
     for seed in range(5):
         shielded.reset(seed=seed)
@@ -335,17 +371,17 @@ def test_certificate_for_another_map_is_rejected(paper_cert):
 
 def test_certificate_file_is_checked(paper_cert, tmp_path):
     path = paper_cert.save(tmp_path / "paper.cert")
-    env = FollowSetShield(TankTrailerEnv(map="paper"), certificate=path)
+    env = FollowSetShield(TankTrailerEnv(map="paper"), certificate=path, config=UNPROVED)
     assert env.certificate.map_hash == paper_cert.map_hash
     raw = bytearray(path.read_bytes())
     raw[len(raw) // 2] ^= 0xFF
     (tmp_path / "bad.cert").write_bytes(bytes(raw))
     with pytest.raises(CertificateError):
-        FollowSetShield(TankTrailerEnv(map="paper"), certificate=tmp_path / "bad.cert")
+        FollowSetShield(TankTrailerEnv(map="paper"), certificate=tmp_path / "bad.cert", config=UNPROVED)
 
 
 def test_sync_vector_env_is_shielded(paper_cert, monkeypatch):
-    venv = gym.make_vec("TankTrailer-v0", num_envs=2, vectorization_mode="sync", shield=True,
+    venv = gym.make_vec("TankTrailer-v0", num_envs=2, vectorization_mode="sync", shield=UNPROVED,
                         certificate=paper_cert)
     venv.reset(seed=0)
     _, _, _, _, info = venv.step(venv.action_space.sample())
@@ -353,7 +389,8 @@ def test_sync_vector_env_is_shielded(paper_cert, monkeypatch):
 
 
 def test_render_shows_follow_set_v_and_interventions(paper_cert):
-    env = FollowSetShield(TankTrailerEnv(map="paper", render_mode="rgb_array"), certificate=paper_cert)
+    env = FollowSetShield(TankTrailerEnv(map="paper", render_mode="rgb_array"), certificate=paper_cert,
+                          config=UNPROVED)
     env.reset(seed=0)
     plain = TankTrailerEnv(map="paper", render_mode="rgb_array")
     plain.reset(seed=0)
@@ -375,7 +412,8 @@ def test_render_shows_follow_set_v_and_interventions(paper_cert):
 def test_velocity_mode_is_shielded_too(paper_cert):
     """action_mode='velocity': the shield simulates the env's own tracking-controller input, so an
     accepted step lands where it simulated and the attack never violates."""
-    env = FollowSetShield(TankTrailerEnv(map="paper", action_mode="velocity"), certificate=paper_cert)
+    env = FollowSetShield(TankTrailerEnv(map="paper", action_mode="velocity"), certificate=paper_cert,
+                          config=UNPROVED)
     base = env.unwrapped
     adv = AdversarialPolicy("paper", seed=3)
     interventions = 0
@@ -437,7 +475,7 @@ def test_compiled_entry_computes_what_the_dispatcher_computes():
     env = TankTrailerEnv(map="paper")
     env.reset(seed=0)
     cert = cached_certificate(load_map("paper"))
-    sh = FollowSetShield(env, certificate=cert)
+    sh = FollowSetShield(env, certificate=cert, config=UNPROVED)
     m = sh.members[0]
     rng = np.random.default_rng(5)
     s0 = env.full_state

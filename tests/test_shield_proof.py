@@ -44,6 +44,12 @@ SPEED_TOLERANCE = 0.1
 TURN_TOLERANCE = 1e-5
 
 
+#: the config of the tests on the maps' own certificates: paper's and harbor's own backups do not prove their tail,
+#: so the default shield (proved_only=True) refuses them; these tests check parts of the theorem that hold for
+#: every backup (applied inputs in the agent's set, continuous time, the config checks), on the explicit opt-in
+UNPROVED = {"proved_only": False}
+
+
 @pytest.fixture(scope="module")
 def certs():
     return {name: cached_certificate(load_map(name)) for name in ("paper", "harbor", "islands:3")}
@@ -291,18 +297,18 @@ def test_approach_gains_refused_for_an_error_set_too_small_to_switch_reliably(ce
     approach gains, naming the member and e_max; without approach gains the same shield is built."""
     monkeypatch.setattr(sk, "MIN_APPROACH_E", 1.0)
     with pytest.raises(ValueError, match=r"member 'main'.*e_max .* too small for approach gains"):
-        FollowSetShield(TankTrailerEnv(map="paper"), certificate=certs["paper"])
+        FollowSetShield(TankTrailerEnv(map="paper"), certificate=certs["paper"], config=UNPROVED)
     FollowSetShield(TankTrailerEnv(map="paper"), certificate=certs["paper"],
-                    config={"approach_k1": None, "approach_k0": None})
+                    config={"approach_k1": None, "approach_k0": None, **UNPROVED})
 
 
 def test_no_approach_gains_means_the_certified_gains_everywhere(certs):
     """approach_k1/k0 = None: the kernels get the certified pair twice (one β everywhere, as before A11)."""
     sh = FollowSetShield(TankTrailerEnv(map="paper"), certificate=certs["paper"],
-                         config={"approach_k1": None, "approach_k0": None})
+                         config={"approach_k1": None, "approach_k0": None, **UNPROVED})
     sp = sh.member.params[0]
     assert (sp["k1_approach"], sp["k0_approach"]) == (sp["k1"], sp["k0"]) == (2.0, 1.0)
-    sh = FollowSetShield(TankTrailerEnv(map="paper"), certificate=certs["paper"])
+    sh = FollowSetShield(TankTrailerEnv(map="paper"), certificate=certs["paper"], config=UNPROVED)
     sp = sh.member.params[0]
     assert (sp["k1_approach"], sp["k0_approach"]) == (ShieldConfig.approach_k1, ShieldConfig.approach_k0)
 
@@ -367,7 +373,7 @@ def _episodes(env, policy, n_ep, steps, fine=64, check_continuous=True):
     geo = MapGeometry(spec)
     bound = base.hitch_bound
     cnt = dict(steps=0, interventions=0, outside_set=0, speed_out=0, turn_out=0, fine_violations=0, cost=0,
-               min_clearance=np.inf)
+               min_clearance=np.inf, unverified=0)
     for ep in range(n_ep):
         env.reset(seed=ep)
         policy.reset(ep)
@@ -380,6 +386,7 @@ def _episodes(env, policy, n_ep, steps, fine=64, check_continuous=True):
             c = sh["applied_normalized"]
             cnt["steps"] += 1
             cnt["interventions"] += sh["intervened"]
+            cnt["unverified"] += not sh["verified"]
             cnt["cost"] += info["cost"] > 0
             ok = _agent_set_contains(z, a, lim) and np.all(np.abs(c) <= 1.0)
             if base.flat_mode or sh["intervened"]:
@@ -421,7 +428,7 @@ def _assert_clean(cnt, label):
 def test_applied_inputs_in_the_agent_set_and_continuous_time(name, certs):
     """Short episodes (random, adversarial): applied inputs in A(z), envelope respected, and the 64-substep
     re-integration of every step finds no overlap, workspace exit or hitch beyond the bound."""
-    env = FollowSetShield(TankTrailerEnv(map=name), certificate=certs[name])
+    env = FollowSetShield(TankTrailerEnv(map=name), certificate=certs[name], config=UNPROVED)
     assert env.verified == env.proof.tail_proved
     total_iv = 0
     for label, pol in (("random", RandomPolicy(1)), ("adversarial", AdversarialPolicy(name, seed=2))):
@@ -435,7 +442,7 @@ def test_applied_inputs_in_the_agent_set_and_continuous_time(name, certs):
 def test_always_overridden_agent_follows_the_backup(name, certs, monkeypatch):
     """Every step overridden: the backup alone drives (plan, then the certificate's tail) and every applied
     input is the enveloped β, inside A(z), with the continuous-time check clean."""
-    env = FollowSetShield(TankTrailerEnv(map=name), certificate=certs[name])
+    env = FollowSetShield(TankTrailerEnv(map=name), certificate=certs[name], config=UNPROVED)
     _AlwaysOverridden(env, monkeypatch)
     cnt = _episodes(env, RandomPolicy(3), 1, 300)
     _assert_clean(cnt, f"{name} always overridden")
@@ -444,13 +451,19 @@ def test_always_overridden_agent_follows_the_backup(name, certs, monkeypatch):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("name", ["paper", "harbor", "islands:3"])
-def test_long_campaign_inside_the_envelope(name, certs, monkeypatch):
-    """Issue #12 T1/T3: episodes of 1500 steps, random, adversarial and always overridden."""
-    env = FollowSetShield(TankTrailerEnv(map=name), certificate=certs[name])     # no TimeLimit: 1500 steps
+def test_long_campaign_inside_the_envelope(name, monkeypatch):
+    """Issue #12 T1/T3 on the shield users get (the default config: the map's family, the members that prove
+    their tail): episodes of 1500 steps, random, adversarial and always overridden; every step verified."""
+    env = FollowSetShield(TankTrailerEnv(map=name))                               # no TimeLimit: 1500 steps
+    assert all(m.verified for m in env.members)
     for label, pol in (("random", RandomPolicy(5)), ("adversarial", AdversarialPolicy(name, seed=6))):
-        _assert_clean(_episodes(env, pol, 1, 1500, fine=16), f"{name} {label} long")
+        cnt = _episodes(env, pol, 1, 1500, fine=16)
+        _assert_clean(cnt, f"{name} {label} long")
+        assert cnt["unverified"] == 0
     _AlwaysOverridden(env, monkeypatch)
-    _assert_clean(_episodes(env, RandomPolicy(7), 1, 1500, fine=16), f"{name} always overridden long")
+    cnt = _episodes(env, RandomPolicy(7), 1, 1500, fine=16)
+    _assert_clean(cnt, f"{name} always overridden long")
+    assert cnt["unverified"] == 0
 
 
 def test_control_period_half_second_refused_then_unverified_still_continuous(certs, caplog):
@@ -461,11 +474,12 @@ def test_control_period_half_second_refused_then_unverified_still_continuous(cer
     h = proof_terms(cert).control_period
     other = 0.5 if h != 0.5 else 0.2
     with pytest.raises(ValueError, match=rf"control_period {h!r} s.*sim.control_period {other!r} s"):
-        FollowSetShield(TankTrailerEnv(map="paper", sim={"control_period": other}), certificate=cert)
+        FollowSetShield(TankTrailerEnv(map="paper", sim={"control_period": other}), certificate=cert,
+                        config=UNPROVED)
     n = int(math.ceil(other / sk.RK_DT_MAX - 1e-12))
     caplog.set_level(logging.WARNING, logger="trailer_env.shield")
     env = FollowSetShield(TankTrailerEnv(map="paper", sim={"control_period": other, "substeps": n}),
-                          certificate=cert, config={"unverified": True})
+                          certificate=cert, config={"unverified": True, **UNPROVED})
     warns = [r for r in caplog.records if "UNVERIFIED" in r.getMessage()]
     assert len(warns) == 1 and "A3" in warns[0].getMessage() and "control_period" in warns[0].getMessage()
     assert env.verified is False
@@ -482,7 +496,7 @@ def test_long_rk4_substep_is_refused(certs):
     h = proof_terms(cert).control_period
     with pytest.raises(ValueError, match=r"A2: the RK4 substep .* exceeds .*substeps >= \d"):
         FollowSetShield(TankTrailerEnv(map="paper", sim={"control_period": 4 * h}), certificate=cert,
-                        config={"unverified": False})
+                        config={"unverified": False, **UNPROVED})
 
 
 # ----------------------------------------------------------------- config checks (design §5)
@@ -501,20 +515,22 @@ def test_envelope_and_speed_mismatches_are_refused_naming_both(certs, caplog):
     pt = proof_terms(cert)
     want = float(pt.envelope.max_jerk)
     with pytest.raises(ValueError, match=rf"max_jerk = {want!r}.*max_jerk = {want + 1.0!r}"):
-        FollowSetShield(TankTrailerEnv(map="paper", limits={"max_jerk": want + 1.0}), certificate=cert)
+        FollowSetShield(TankTrailerEnv(map="paper", limits={"max_jerk": want + 1.0}), certificate=cert,
+                        config=UNPROVED)
     bad_speed = pt.speed - pt.error_set.e_max
     with pytest.raises(ValueError, match=r"A10: sim.min_speed"):
-        FollowSetShield(TankTrailerEnv(map="paper", sim={"min_speed": bad_speed}), certificate=cert)
+        FollowSetShield(TankTrailerEnv(map="paper", sim={"min_speed": bad_speed}), certificate=cert,
+                        config=UNPROVED)
     with pytest.raises(ValueError, match="unverified"):
         ShieldConfig(unverified="yes")
     caplog.set_level(logging.WARNING, logger="trailer_env.shield")
     env = FollowSetShield(TankTrailerEnv(map="paper", limits={"max_jerk": want + 1.0},
                                          sim={"min_speed": bad_speed}),
-                          certificate=cert, config={"unverified": True})
+                          certificate=cert, config={"unverified": True, **UNPROVED})
     msg = [r.getMessage() for r in caplog.records if "UNVERIFIED" in r.getMessage()]
     assert len(msg) == 1 and "max_jerk" in msg[0] and "A10" in msg[0]
     assert len(env.assumptions_off) == 2 and not env.verified
-    ok = FollowSetShield(TankTrailerEnv(map="paper"), certificate=cert)
+    ok = FollowSetShield(TankTrailerEnv(map="paper"), certificate=cert, config=UNPROVED)
     assert ok.assumptions_off == () and ok.verified == pt.tail_proved
     _, info = ok.reset(seed=0)
     _, _, _, _, info = ok.step(np.zeros(2))

@@ -2,8 +2,9 @@
 
 The shield ends every plan with the tracking error ξ = (e, ė) in the certificate's error set
 E = {ξᵀ(P⊗I₂)ξ ≤ c} and y in V. The theorem's tail — E stays invariant under the zero-order hold and y
-stays in the follow set — is proved by the certificate only where ``tail.proved`` holds; on the built-in
-maps the interval bound does not close yet (``docs/design/shield_proof.md``, status). This test measures the
+stays in the follow set — is proved by the certificate only where ``tail.proved`` holds; on paper's and
+harbor's own fields the interval bound does not close (``docs/design/shield_proof.md``, status), and the default
+shield leaves them out (``ShieldConfig.proved_only``). This test measures the
 assumption directly, with the env's own integrator and the enveloped backup: from random states on the
 *boundary* of E (y in V), 300 s backup rollouts must keep ξ in E at every control period, y in the INSIDE
 paving, and every constraint satisfied. It can fail: an error set too small for the ZOH disturbance, or a
@@ -90,8 +91,8 @@ def _tail(sh, s0, seconds):
 @pytest.mark.parametrize("name", ["paper", "harbor", "islands:3"])
 def test_long_backup_rollouts_from_the_edge_of_E_stay_in_E(name):
     # member 0 (the map's own field) alone: this test is about that certificate's E (the family's loiters
-    # are covered by tests/test_family.py)
-    env = gym.make("TankTrailer-v0", map=name, shield={"family": False})
+    # are covered by tests/test_family.py); paper's and harbor's do not prove their tails, hence the opt-in
+    env = gym.make("TankTrailer-v0", map=name, shield={"family": False, "proved_only": False})
     sh = env
     while not isinstance(sh, FollowSetShield):
         sh = sh.env

@@ -270,9 +270,10 @@ def test_proved_only_shield_uses_proved_members_and_refuses_without_one(harbor_t
         if term or trunc:
             break
     assert steps > 20 and cost == 0
-    with pytest.raises(ValueError, match="'proved_only'.*main: the tail proof"):
-        FollowSetShield(TankTrailerEnv(map="harbor"), certificate=cached_certificate(harbor),
-                        config={"proved_only": True})
+    for config in ({"proved_only": True}, None):                 # None: the default refuses it too
+        with pytest.raises(ValueError, match=r"no backup of map 'harbor' proves its tail.*main: the tail proof.*"
+                                             r"shield=\{'proved_only': False\}"):
+            FollowSetShield(TankTrailerEnv(map="harbor"), certificate=cached_certificate(harbor), config=config)
     with pytest.raises(ValueError, match="proved_only"):
         ShieldConfig(proved_only=1)
 

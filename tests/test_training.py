@@ -125,7 +125,7 @@ class ScriptedEnv(gym.Env):
         self.t += 1
         info = {"cost": 1.0 if self.t == 3 else 0.0,
                 "costs": {"collision": 1.0 if self.t == 3 else 0.0, "hitch": 0.0, "workspace": 0.0},
-                "shield": {"intervened": self.t in (2, 4)}, "is_success": self.t == 5}
+                "shield": {"intervened": self.t in (2, 4), "verified": self.t != 4}, "is_success": self.t == 5}
         return np.zeros(1, np.float32), 0.5, self.t == 5, False, info
 
 
@@ -143,9 +143,9 @@ def test_callback_counts_cost_violations_and_interventions(tmp_path):
     for r in rows:
         assert (int(r["length"]), float(r["return"]), int(r["success"])) == (5, 2.5, 1)
         assert (float(r["cost"]), int(r["violations"]), float(r["cost_collision"])) == (1.0, 1, 1.0)
-        assert int(r["interventions"]) == 2 and int(r["goal"]) == 2
+        assert int(r["interventions"]) == 2 and int(r["goal"]) == 2 and int(r["unverified"]) == 1
     assert cb.totals["violation_steps"] == 8 and cb.totals["violation_episodes"] == 8
-    assert cb.totals["interventions"] == 16 and cb.totals["successes"] == 8
+    assert cb.totals["interventions"] == 16 and cb.totals["successes"] == 8 and cb.totals["unverified"] == 8
 
 
 # ------------------------------------------------------------------ evaluation
@@ -164,6 +164,9 @@ def test_evaluate_defaults_to_the_training_shield(ppo_run):
     assert s["intervention_rate"] == pytest.approx(sum(e["interventions"] for e in eps) / sum(e["length"] for e in eps))
     assert 0 <= s["intervention_rate"] <= 1
     assert s["violation_steps"] == 0 and s["cost"]["mean"] == 0      # shielded
+    # the default shield (paper's family, the members that prove their tail): every step verified
+    assert s["unverified_steps"] == sum(e["unverified"] for e in eps) == 0
+    assert all(int(r["unverified"]) == 0 for r in read_rows(run_dir / "metrics.csv"))
     table = (run_dir / "eval_shield.md").read_text()
     assert "| success rate |" in table and "| shield intervention rate (steps) |" in table
     trajs = tevaluate.load_trajectories(run_dir / "eval_shield_trajectories.npz")

@@ -64,8 +64,9 @@ class SavePickledStats(BaseCallback):
 def run(tmp_path_factory):
     base = tmp_path_factory.mktemp("untrusted")
     cfg = tconfig.apply_overrides(tconfig.load_config("ppo"), TINY_PPO)
-    # member 0's certificate only: the backup family's would take minutes to build and is not the subject here
-    cfg.update(shield=True, shield_kwargs={"family": False}, total_timesteps=128, seed=0)
+    # member 0's certificate only: the backup family's would take minutes to build and is not the subject here;
+    # paper's own backup does not prove its tail, so the shield takes it on the explicit opt-in
+    cfg.update(shield=True, shield_kwargs={"family": False, "proved_only": False}, total_timesteps=128, seed=0)
     cfg = tconfig.validate(cfg)
     ref_pkl = base / "reference-vecnormalize.pkl"
     ttrain.train(cfg, run_dir=base / "run", progress=False, callbacks=[SavePickledStats(ref_pkl)])

@@ -16,6 +16,8 @@ import time
 
 import gymnasium as gym
 
+from followset.atomic import atomic_write_text
+
 from .policies import AdversarialPolicy, RandomPolicy
 
 __all__ = ["CampaignResult", "run_campaign", "main"]
@@ -35,6 +37,7 @@ class CampaignResult:
     successes: int
     interventions: int
     seconds: float
+    unverified_steps: int = 0      # shielded steps with info["shield"]["verified"] False (0 by default config)
 
     @property
     def violation_rate(self) -> float:
@@ -59,7 +62,7 @@ def run_campaign(map: str, policy: str, episodes: int, shield: bool | dict, seed
         raise ValueError(f"run_campaign: parameter 'policy' must be 'random' or 'adversarial', got {policy!r}")
     env = gym.make("TankTrailer-v0", map=map, shield=shield, **(env_kwargs or {}))
     pol = RandomPolicy(seed) if policy == "random" else AdversarialPolicy(map, seed=seed)
-    steps = vsteps = vep = succ = iv = 0
+    steps = vsteps = vep = succ = iv = unverified = 0
     t0 = time.perf_counter()
     it = range(episodes)
     if progress:
@@ -77,11 +80,13 @@ def run_campaign(map: str, policy: str, episodes: int, shield: bool | dict, seed
                 violated = True
             if shield:
                 iv += bool(info["shield"]["intervened"])
+                unverified += not info["shield"]["verified"]
             done = term or trunc
         vep += violated
         succ += bool(info["is_success"])
     env.close()
-    res = CampaignResult(map, policy, bool(shield), episodes, steps, vsteps, vep, succ, iv, time.perf_counter() - t0)
+    res = CampaignResult(map, policy, bool(shield), episodes, steps, vsteps, vep, succ, iv, time.perf_counter() - t0,
+                         unverified)
     logger.info("campaign %s", res.to_dict())
     return res
 
@@ -102,15 +107,15 @@ def main(argv=None) -> int:
             for shield in (False, True):
                 rows.append(run_campaign(m, pol, n, shield, seed=args.seed, progress=True).to_dict())
     lines = ["| map | policy | shield | episodes | violating episodes | violation rate | interventions / step "
-             "| successes | steps/s |", "|---|---|---|---|---|---|---|---|---|"]
+             "| unverified steps | successes | steps/s |", "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(f"| {r['map']} | {r['policy']} | {'on' if r['shield'] else 'off'} | {r['episodes']} | "
                      f"{r['violating_episodes']} | {r['violation_rate']:.3f} | {r['intervention_rate']:.3f} | "
-                     f"{r['successes']} | {r['steps'] / r['seconds']:.0f} |")
+                     f"{r['unverified_steps'] if r['shield'] else '—'} | {r['successes']} | "
+                     f"{r['steps'] / r['seconds']:.0f} |")
     logger.info("results\n%s", "\n".join(lines))
     if args.json:
-        with open(args.json, "w") as fh:
-            json.dump(rows, fh, indent=2)
+        atomic_write_text(args.json, json.dumps(rows, indent=2))
     print("\n".join(lines))   # noqa: T201 - the CLI's output
     shielded_bad = sum(r["violation_steps"] for r in rows if r["shield"])
     return 0 if shielded_bad == 0 else 1

@@ -181,6 +181,12 @@ class ShieldConfig:
     the explicit opt-out: a certificate for another envelope or control period, or an RK4 substep longer
     than the measured defect bound covers, is then accepted with a WARNING naming each assumption that
     is off, and ``info["shield"]["verified"]`` is False.
+
+    ``proved_only`` (default True) keeps only the backups whose certificate proves the tail after a plan
+    (A4, A5, A7 of :mod:`trailer_env.shield`): a shield with no such backup is refused, with each backup's
+    reason. ``proved_only=False`` is the explicit opt-in to backups whose tail is checked in the model only
+    (the end test ξ ∈ E, y ∈ V, not proved for all time): a WARNING names them and
+    ``info["shield"]["verified"]`` is False while one is in use.
     """
 
     horizon: float = 10.0                   # [s] longest backup rollout (error ~ (1 + t)·e^(−t) at k1=2, k0=1)
@@ -198,9 +204,10 @@ class ShieldConfig:
                                             #     certificate is given; False: member 0 (the map's own field) only
     family_workers: int = 1                 # [-] processes certifying missing family members (1: in this process;
                                             #     more spawns workers: only from a guarded __main__ or a notebook)
-    proved_only: bool = False               # [-] use only the members whose certificate proves the tail (then
+    proved_only: bool = True                # [-] use only the members whose certificate proves the tail (then
                                             #     info["shield"]["verified"] is True at every step, unless an
-                                            #     assumption is off); refused when no member proves it
+                                            #     assumption is off); refused when no member proves it. False:
+                                            #     the explicit opt-in to unproved tails (WARNING, verified False)
     approach_k1: float | None = 5.0         # [1/s] the backup's damping gain while ξ is outside its error set E
     approach_k0: float | None = 6.25        # [1/s²] its stiffness gain there (None, None: the certified gains
                                             #     everywhere); inside E the certified (k1, k0) always apply

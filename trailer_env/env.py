@@ -192,6 +192,12 @@ raises ``ValueError`` naming the parameter. ``env.unwrapped.state`` is x (5,);
 
 ## Version History
 
+* v0.2 (still registered as ``TankTrailer-v0``; the env itself is unchanged): ``shield=True`` uses only the
+  backups whose certificate proves the tail (``ShieldConfig.proved_only`` now defaults to True), so
+  ``info["shield"]["verified"]`` is True at every step; a shield with no such backup (e.g. ``family=False``
+  on ``paper``) is refused unless ``shield={"proved_only": False}``. On ``paper`` the Van der Pol backup
+  (member ``main``) is then left out and its proved loiters carry the shield.
+
 * v0.1 (still registered as ``TankTrailer-v0``): velocity-mode inputs are clipped by the flat
   envelope (before, about 7% of random velocity actions applied |a2| up to 2.2 rad/s² > max_turn_accel;
   the goal-seeking reference policy is unchanged: 0.69 success on 128 paper episodes before and

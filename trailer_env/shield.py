@@ -62,14 +62,19 @@ of ``ShieldConfig`` are floors of the computed ones.
 | A9 | rollout end: ξ_end ∈ E (P-norm, float slack 1e-9·c) and y_end in a pixel of V's raster | :func:`trailer_env.shield_kernels.end_ok`, simulated with the env's kernel |
 | A10 | no config value used by the proof is outside what it covers: ``sim.min_speed`` < v − e_max (the stall branch is never taken in the tail) | refused config |
 | A11 | wherever ξ ∈ E the backup applies the certified gains: the float test ξᵀ(P⊗I₂)ξ ≤ 1.01·c (``APPROACH_SWITCH``) holds for every ξ of E unless the float ξ is off by ~0.5 % of E's radius (its rounding is ~1e-15 of \|ẏ\|, \|ÿ\|) | refused config: approach gains need e_max ≥ ``MIN_APPROACH_E``·(max_speed + v); tested: points of E at its boundary (exact rationals) get the certified input bit for bit |
+| A12 | the certificate of every backup the shield holds proves the tail: A4, A5 and A7 close for its map at its control period (its manifest's ``tail.proved``) | refused config: ``ShieldConfig.proved_only`` (default True) leaves out every member whose tail is not proved, and refuses a shield with none left, naming each reason |
 
-``unverified=True`` (``ShieldConfig``) accepts a config that breaks A2, A3 or A10: a WARNING at
-construction names each assumption that is off and ``info["shield"]["verified"]`` is False. It is also
-False, with a WARNING naming the reason, when the certificate does not prove the tail (its manifest's
-``tail.proved`` is false: A4, A5 or A7 does not close for the map at its control period; see
-:mod:`followset.certificate`). The shield then still applies only inputs of the agent's set, checks every
-step in continuous time and ends every plan with ξ ∈ E, y ∈ V, but the forever-after part (2) of the
-theorem is not proved.
+Two explicit opt-outs, each logged as a WARNING at construction and shown by ``info["shield"]["verified"]``
+= False: ``unverified=True`` (``ShieldConfig``) accepts a config that breaks A2, A3 or A10 (the WARNING names
+each assumption that is off), and ``proved_only=False`` breaks A12: it admits backups whose certificate does not
+prove the tail (its manifest's ``tail.proved`` is false: A4, A5 or A7 does not close for the map at its control
+period; see :mod:`followset.certificate`), and ``verified`` is False while one of them is in use. The shield
+then still applies only inputs of the agent's set, checks every step in continuous time and ends every plan
+with ξ ∈ E, y ∈ V, but the forever-after part (2) of the theorem is not proved. By default neither is on, so on
+the built-in maps every step is verified: paper's Van der Pol, harbor's own 1.5 m/s loiter and its 5 m members
+are left out (they do not prove their tails) and the proved members carry the shield (measured against
+``proved_only=False``, 10 episodes per policy: the goal seeker's success is unchanged on paper, harbor and
+islands:3, interventions 5.2 → 4.0 %, 22 → 26 %, 0 → 0 %; design ``docs/design/shield_proof.md``).
 
 *Proof.* The shield applies the agent's input only when the simulated step plus the backup rollout
 pass every check (A8, A2) and end with ξ ∈ E and y ∈ V (A9); otherwise it applies the next input of the
@@ -82,7 +87,7 @@ int R; the proofs are strict (outward rounding), so T* = ∞, and A6 makes x(t) 
 ## Backup families (issue #13)
 
 A map may list several backups (``family`` in its JSON, :mod:`followset.family`); member 0 is the map's own
-field. Each member k has its own certificate C_k (its own Ψ_k, speed, E_k, V_k, R_k, all of A1-A11). With
+field. Each member k has its own certificate C_k (its own Ψ_k, speed, E_k, V_k, R_k, all of A1-A12). With
 the family the shield holds, at every step, one *plan in use*: a backup rollout of one member k that was
 verified from the state it starts at. For a proposed action it
 
@@ -119,9 +124,8 @@ defect over many substeps (A2 is per substep; the tests measure the global devia
 (the normalized action in [−1, 1]² that produces it in flat mode), ``reason`` ("" when accepted, else
 what failed and where, e.g. ``"backup_rollout: collision at t=+3.2 s"``), ``time`` (seconds spent
 deciding), ``plan_steps`` (control periods of the verified backup plan from the new state),
-``verified`` (False under ``unverified=True`` or when the certificate of the member in use does not prove
-the tail; ``ShieldConfig.proved_only=True`` keeps only the members that prove it, so it is then True at every
-step unless an assumption is off), ``backup`` (the name of the family member whose plan is in use, ``main`` for the map's own field).
+``verified`` (True at every step by default; False under ``unverified=True``, or under ``proved_only=False``
+while the member in use is one whose certificate does not prove the tail), ``backup`` (the name of the family member whose plan is in use, ``main`` for the map's own field).
 
 Reward terms (:class:`~trailer_env.config.ShieldConfig` weights), added to the reward and to
 ``info["rewards"]``: ``intervention`` = −intervention_penalty on a step the shield overrides;
@@ -219,6 +223,11 @@ def proof_terms(cert) -> ProofTerms:
                       tail_proved=bool(tail.get("proved", False)), tail_reason=str(tail.get("reason", "")))
 
 
+def _clip(text: str, n: int) -> str:
+    """``text`` cut to at most ``n`` characters, with " [...]" where it was cut (reasons quoted in errors)."""
+    return text if len(text) <= n else text[:n - 6] + " [...]"
+
+
 def _error_set_terms(es) -> ErrorSetTerms:
     """:class:`ErrorSetTerms` of a ``followset.error_set.ErrorSet`` (its float level ``c_float`` when ``c`` is
     an exact rational; the end test's 1e-9·c slack covers the rounding to the nearest float)."""
@@ -298,7 +307,7 @@ class FollowSetShield(gym.Wrapper):
         # (a file's own hashes prove nothing); an object is copied, so later changes to it cannot reach us
         certs = self._trusted_members(certificate, spec, cfg, cache_dir)
         if cfg.proved_only:
-            certs = self._proved_members(certs, spec)
+            certs = self._proved_members(certs, spec, cfg)
         self._base = base
         self._params = base.step_params                     # the env's own integrator and flat input
         geo = MapGeometry(spec)
@@ -374,18 +383,27 @@ class FollowSetShield(gym.Wrapper):
         return certs
 
     @staticmethod
-    def _proved_members(certs, spec) -> list[tuple[str, Certificate]]:
-        """``ShieldConfig.proved_only``: the members whose certificate proves the tail (A4, A5, A7), in the same
-        order; a ValueError naming each member's reason when none does."""
+    def _proved_members(certs, spec, cfg: ShieldConfig) -> list[tuple[str, Certificate]]:
+        """``ShieldConfig.proved_only`` (the default): the members whose certificate proves the tail (A4, A5, A7),
+        in the same order; a ValueError naming each member's reason, and the ways out, when none does."""
         terms = [(n, c, proof_terms(c)) for n, c in certs]
         proved = [(n, c) for n, c, pt in terms if pt.tail_proved]
         if not proved:
-            raise ValueError(f"FollowSetShield: parameter 'proved_only' is True but no backup of map {spec.name!r} "
-                             f"proves its tail: " + "; ".join(f"{n}: {pt.tail_reason[:200]}" for n, _, pt in terms))
+            family_hint = (" or the map's backup family (shield={'family': True}, the default), whose members may "
+                           "prove it" if spec.family and not cfg.family else "")
+            raise ValueError(
+                f"FollowSetShield: parameter 'proved_only' is True (its default) and no backup of map {spec.name!r} "
+                f"proves its tail after a plan, so the shield's "
+                f"theorem (part 2, A4/A5/A7) would not hold: "
+                + "; ".join(f"{n}: {_clip(pt.tail_reason, 400)}" for n, _, pt in terms)
+                + f". Use a certificate that proves it{family_hint} (followset.family.design_family(..., "
+                f"prefer_proved=True) proposes backups that do), or pass shield={{'proved_only': False}} "
+                f"for a shield whose tail is checked in the model only (info['shield']['verified'] is then False "
+                f"while such a backup is in use)")
         left = [n for n, _, pt in terms if not pt.tail_proved]
         if left:
-            logger.info("FollowSetShield: proved_only: members %s of map %r left out (tail not proved)", left,
-                        spec.name)
+            logger.info("FollowSetShield: members %s of map %r left out: their tail is not proved "
+                        "(shield={'proved_only': False} admits them, unverified)", left, spec.name)
         return proved
 
     def _member_state(self, name: str, cert: Certificate, geo: MapGeometry, max_margin: float) -> BackupMemberState:

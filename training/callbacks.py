@@ -18,6 +18,7 @@ env is shielded, and writes one CSV row per finished episode:
 | cost            | sum of ``info["cost"]``                                            |
 | violations      | steps with ``info["cost"] > 0``                                     |
 | interventions   | steps with ``info["shield"]["intervened"]``                         |
+| unverified      | shielded steps with ``info["shield"]["verified"]`` False (0 unless the shield was built with ``proved_only=False`` or ``unverified=True``) |
 | cost_<channel>  | sum of ``info["costs"][channel]`` (collision, hitch, workspace)     |
 
 Nothing time-dependent goes into the file, so a rerun with the same seed writes
@@ -43,7 +44,7 @@ logger = logging.getLogger(__name__)
 #: the env's cost channels (``info["costs"]``), one CSV column each
 COST_CHANNELS = ("collision", "hitch", "workspace")
 METRIC_COLUMNS = ("episode", "timestep", "env", "goal", "return", "length", "success", "truncated", "cost", "violations",
-                  "interventions", *(f"cost_{c}" for c in COST_CHANNELS))
+                  "interventions", "unverified", *(f"cost_{c}" for c in COST_CHANNELS))
 
 
 class SafetyMetricsCallback(BaseCallback):
@@ -68,13 +69,14 @@ class SafetyMetricsCallback(BaseCallback):
         self._cost = np.zeros(n)
         self._viol = np.zeros(n, int)
         self._interv = np.zeros(n, int)
+        self._unver = np.zeros(n, int)
         self._chan = np.zeros((n, len(COST_CHANNELS)))
         self._base = self.training_env
         while isinstance(self._base, VecEnvWrapper):      # VecNormalize keeps its own (empty) reset_infos
             self._base = self._base.venv
         self._goal = [self._reset_goal(i) for i in range(n)]
         self.totals = {"episodes": 0, "steps": 0, "successes": 0, "violation_steps": 0, "violation_episodes": 0,
-                       "interventions": 0, "cost": 0.0, "shield_seen": False}
+                       "interventions": 0, "unverified": 0, "cost": 0.0, "shield_seen": False}
         self._file = open(self.csv_path, "w", newline="")
         self._writer = csv.writer(self._file, lineterminator="\n")
         self._writer.writerow(METRIC_COLUMNS)
@@ -94,6 +96,7 @@ class SafetyMetricsCallback(BaseCallback):
             if sh is not None:
                 self.totals["shield_seen"] = True
                 self._interv[i] += bool(sh.get("intervened", False))
+                self._unver[i] += not sh.get("verified", False)
             elif self.expect_shield and not self._warned:
                 logger.warning("shielded run, but info has no 'shield' entry: interventions are not measured")
                 self._warned = True
@@ -105,14 +108,15 @@ class SafetyMetricsCallback(BaseCallback):
         t = self.totals
         self.logger.record("safety/violation_steps_total", t["violation_steps"])
         self.logger.record("safety/interventions_total", t["interventions"])
+        self.logger.record("safety/unverified_total", t["unverified"])
         self.logger.record("safety/episodes_total", t["episodes"])
 
     def _on_training_end(self) -> None:
         self.close()
         t = self.totals
         logger.info("training episodes %d: success %d, violations %d steps in %d episodes, shield interventions "
-                    "%d of %d steps", t["episodes"], t["successes"], t["violation_steps"], t["violation_episodes"],
-                    t["interventions"], t["steps"])
+                    "%d of %d steps (%d not verified)", t["episodes"], t["successes"], t["violation_steps"],
+                    t["violation_episodes"], t["interventions"], t["steps"], t["unverified"])
 
     # ------------------------------------------------------------ helpers
     def _reset_goal(self, i: int) -> int:
@@ -127,7 +131,8 @@ class SafetyMetricsCallback(BaseCallback):
         success = bool(info.get("is_success", False))
         truncated = bool(info.get("TimeLimit.truncated", False))
         row = [self.totals["episodes"], self.num_timesteps, i, self._goal[i], ret, length, int(success), int(truncated),
-               float(self._cost[i]), int(self._viol[i]), int(self._interv[i]), *map(float, self._chan[i])]
+               float(self._cost[i]), int(self._viol[i]), int(self._interv[i]), int(self._unver[i]),
+               *map(float, self._chan[i])]
         self._writer.writerow(row)
         t = self.totals
         t["episodes"] += 1
@@ -136,12 +141,13 @@ class SafetyMetricsCallback(BaseCallback):
         t["violation_steps"] += int(self._viol[i])
         t["violation_episodes"] += int(self._viol[i] > 0)
         t["interventions"] += int(self._interv[i])
+        t["unverified"] += int(self._unver[i])
         t["cost"] += float(self._cost[i])
         self.logger.record_mean("safety/ep_cost", float(self._cost[i]))
         self.logger.record_mean("safety/ep_interventions", int(self._interv[i]))
         self.logger.record_mean("safety/ep_success", float(success))
         self._goal[i] = self._reset_goal(i)               # the env was reset already (auto-reset)
-        self._steps[i] = self._viol[i] = self._interv[i] = 0
+        self._steps[i] = self._viol[i] = self._interv[i] = self._unver[i] = 0
         self._cost[i] = 0.0
         self._chan[i] = 0.0
 

@@ -15,20 +15,25 @@
    training and evaluation, interventions), the targets, ``learning_curves.png`` and
    ``followset.png`` (the certificate with the evaluation trajectories), plus ``summary.json``.
 
-Measured here (2 cores, ``paper``, 600k steps per run, 2 jobs): 147 s wall time with the
-certificate cached (building it adds about 8 s). Seed 0 (the default):
+Measured here (2 cores, ``paper``, 600k steps per run, 2 jobs, 2026-12-24): 114 s wall time with the
+certificates cached (the family's first certification adds 2-3 min). The shield is the default one: the
+map's family, the members whose certificate proves the tail (``wide``, ``west-tight``; the Van der Pol
+``main`` and the |e| ≤ 0.03 m/s loiter ``west`` are left out), so every step is verified. Seed 0 (the
+default):
 
 | | PPO + shield | PPO (no shield) |
 |---|---|---|
-| violations during training (steps) | 0 (2433 episodes) | 122 (3964 episodes) |
-| interventions during training | 12.3% of steps | — |
+| violations during training (steps) | 0 (3827 episodes) | 90 (3849 episodes) |
+| interventions during training | 0.8% of steps | — |
+| shielded steps not verified (training / evaluation) | 0 / 0 | — |
 | evaluation success (100 episodes) | 100% | 100% |
 | violations during evaluation | 0 | 0 |
-| interventions during evaluation | 10.1% of steps | — |
+| interventions during evaluation | 0.2% of steps | — |
 
-Other seeds, same budget: seed 1 shielded 96% success (0 violations; unshielded 97 violations
-in training), seed 2 100% (0; unshielded 131). At 300k steps seed 0 reached 100% but seed 1
-only 75% (``south-east`` 40%), hence the 600k default.
+Other seeds, same budget: seed 1 shielded 100% success (0 violations, 0 unverified steps; unshielded
+54 violations in training), seed 2 100% (0, 0; unshielded 67). Before the shield kept only proved members
+(Van der Pol ``main`` in use): seed 0 100%, seed 1 96%, seed 2 100%. At 300k steps seed 0 reached 100% but
+seed 1 only 75% (``south-east`` 40%), hence the 600k default.
 
 History: with the ``paper`` map's first third goal (16, −18), outside the certified viable set,
 the shielded agents stopped at V's edge (58% success, 0% at that goal, unchanged from 150k to
@@ -193,6 +198,10 @@ def demo(out: str | Path = "runs/demo", quick: bool = False, steps: int | None =
          f"{tr_s['violation_steps']} violation steps in {tr_s['episodes']} episodes"),
         ("PPO + shield: zero violations during evaluation", ev_s["violation_steps"] == 0,
          f"{ev_s['violation_steps']} violation steps in {ev_s['episodes']} episodes"),
+        ("PPO + shield: every shielded step verified (the tail proved: ShieldConfig.proved_only)",
+         tr_s["unverified"] == 0 and ev_s.get("unverified_steps", 0) == 0,
+         f"{tr_s['unverified']} unverified steps during training, {ev_s.get('unverified_steps', 0)} during "
+         f"evaluation"),
         (f"PPO + shield: evaluation success rate ≥ {SUCCESS_TARGET:.0%}", ev_s["success_rate"] >= SUCCESS_TARGET,
          f"{ev_s['success_rate']:.0%}"),
         ("PPO without shield, same budget: its violations", None,

@@ -12,7 +12,8 @@ read by :mod:`training.runfolder` (nothing is unpickled). Written into the run f
 
 * ``eval_<tag>.json`` — per-episode values and the summary: return, episodic cost, length,
   interventions (mean / std), success rate, violation rate (episodes with a step of cost > 0),
-  violation steps, shield intervention rate (intervened steps / steps), and per goal;
+  violation steps, shield intervention rate (intervened steps / steps), shielded steps not verified
+  (``info["shield"]["verified"]`` False: 0 with the default shield), and per goal;
 * ``eval_<tag>.md`` — the summary as a markdown table (also logged);
 * ``eval_<tag>_trajectories.npz`` — the trailer centre y of every step (``points`` (N, 2),
   episode k is ``points[offsets[k]:offsets[k + 1]]``; read with :func:`load_trajectories`);
@@ -74,6 +75,7 @@ def summarize(episodes: list[dict[str, Any]]) -> dict[str, Any]:
     """Summary statistics of per-episode records (see the module docstring)."""
     steps = sum(e["length"] for e in episodes)
     interventions = sum(e["interventions"] for e in episodes)
+    unverified = sum(e.get("unverified", 0) for e in episodes)
     return {
         "episodes": len(episodes),
         "return": _mean_std([e["return"] for e in episodes]),
@@ -85,6 +87,7 @@ def summarize(episodes: list[dict[str, Any]]) -> dict[str, Any]:
         "intervention_rate": float(interventions / steps) if steps else 0.0,
         "interventions": _mean_std([e["interventions"] for e in episodes]),
         "interventions_total": int(interventions),
+        "unverified_steps": int(unverified),
         "length": _mean_std([e["length"] for e in episodes]),
         "steps": int(steps),
         "by_goal": {str(g): {"episodes": len(es), "success_rate": float(np.mean([e["success"] for e in es])),
@@ -123,6 +126,7 @@ def markdown_table(summary: dict[str, Any], title: str = "") -> str:
             ("shield intervention rate (steps)", f"{s['intervention_rate']:.4f}"),
             ("interventions per episode (mean ± std)",
              f"{s['interventions']['mean']:.2f} ± {s['interventions']['std']:.2f}"),
+            ("shielded steps not verified", f"{s.get('unverified_steps', 0)}"),
             ("episode length (mean ± std)", f"{s['length']['mean']:.1f} ± {s['length']['std']:.1f}")]
     lines = ([f"### {title}", ""] if title else []) + ["| metric | value |", "|---|---|"]
     lines += [f"| {k} | {v} |" for k, v in rows]
@@ -209,7 +213,7 @@ def evaluate(run_dir: str | Path, episodes: int | None = None, shield: bool | No
             map_name = info.get("map_name", (maps or [cfg["map"]])[0])
             path = [env.unwrapped.trailer_position.copy()]
             ret = cost = task_ret = 0.0
-            length = viol = interv = 0
+            length = viol = interv = unver = 0
             done = False
             while not done:
                 action, _ = model.predict(norm.normalize_obs(obs[None]), deterministic=deterministic)
@@ -223,12 +227,14 @@ def evaluate(run_dir: str | Path, episodes: int | None = None, shield: bool | No
                 if sh is not None:
                     shield_seen = True
                     interv += bool(sh.get("intervened", False))
+                    unver += not sh.get("verified", False)
                 length += 1
                 path.append(env.unwrapped.trailer_position.copy())
                 done = terminated or truncated
             records.append({"seed": seed, "return": ret, "task_return": task_ret, "map": map_name,
                             "success": bool(info.get("is_success", False)),
                             "cost": cost, "violations": int(viol), "interventions": int(interv),
+                            "unverified": int(unver),
                             "length": length, "truncated": bool(truncated),
                             "goal": goal})
             points.append(np.asarray(path, dtype=float))

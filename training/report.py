@@ -186,6 +186,7 @@ def training_numbers(r: RunSummary) -> dict[str, Any]:
     tail = slice(max(0, n - 100), n)
     return {"episodes": n, "violation_steps": int(m["violations"].sum()),
             "violation_episodes": int((m["violations"] > 0).sum()), "interventions": int(m["interventions"].sum()),
+            "unverified": int(m["unverified"].sum()) if "unverified" in m else 0,
             "steps": int(m["length"].sum()), "success_last100": float(m["success"][tail].mean()) if n else float("nan")}
 
 
@@ -218,6 +219,9 @@ def comparison_table(runs: Sequence[RunSummary], map_spec=None) -> str:
              row("shield interventions during training (steps)",
                  lambda r, tr, ev: f"{tr['interventions']} ({tr['interventions'] / max(tr['steps'], 1):.1%} "
                                    f"of steps)"),
+             row("shielded steps not verified during training / evaluation",
+                 lambda r, tr, ev: (f"{tr['unverified']} / {ev.get('unverified_steps', 0)}"
+                                    if r.evaluation["shield"] else "—")),
              row("training success (last 100 episodes)", lambda r, tr, ev: f"{tr['success_last100']:.0%}"),
              row("evaluation episodes (shield)", lambda r, tr, ev: f"{ev['episodes']} "
                                                                    f"({'on' if r.evaluation['shield'] else 'off'})"),

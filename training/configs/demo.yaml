@@ -12,5 +12,7 @@ quick:                     # --quick: a smoke version of the whole pipeline (wel
   total_timesteps: 2048
   eval_episodes: 4
   # the quick smoke shields with the map's own certificate only (its backup family takes minutes to certify
-  # the first time; the full demo uses the family)
-  overrides: {n_envs: 4, n_steps: 128, batch_size: 128, max_episode_steps: 150, shield_kwargs: {family: false}}
+  # the first time; the full demo uses the family, whose proved members carry the shield): paper's own backup
+  # does not prove its tail, hence the explicit opt-in proved_only: false (an unverified smoke run)
+  overrides: {n_envs: 4, n_steps: 128, batch_size: 128, max_episode_steps: 150,
+              shield_kwargs: {family: false, proved_only: false}}

@@ -453,15 +453,16 @@ def test_always_overridden_agent_follows_the_backup(name, certs, monkeypatch):
 @pytest.mark.parametrize("name", ["paper", "harbor", "islands:3"])
 def test_long_campaign_inside_the_envelope(name, monkeypatch):
     """Issue #12 T1/T3 on the shield users get (the default config: the map's family, the members that prove
-    their tail): episodes of 1500 steps, random, adversarial and always overridden; every step verified."""
+    their tail): episodes of 1500 steps, random, adversarial and always overridden, every step re-integrated
+    with 64 substeps (issue #12: >= 64 per control period); every step verified."""
     env = FollowSetShield(TankTrailerEnv(map=name))                               # no TimeLimit: 1500 steps
     assert all(m.verified for m in env.members)
     for label, pol in (("random", RandomPolicy(5)), ("adversarial", AdversarialPolicy(name, seed=6))):
-        cnt = _episodes(env, pol, 1, 1500, fine=16)
+        cnt = _episodes(env, pol, 1, 1500, fine=64)
         _assert_clean(cnt, f"{name} {label} long")
         assert cnt["unverified"] == 0
     _AlwaysOverridden(env, monkeypatch)
-    cnt = _episodes(env, RandomPolicy(7), 1, 1500, fine=16)
+    cnt = _episodes(env, RandomPolicy(7), 1, 1500, fine=64)
     _assert_clean(cnt, f"{name} always overridden long")
     assert cnt["unverified"] == 0
 

@@ -140,6 +140,9 @@ def test_tiny_benchmark_end_to_end_jobs_1_and_2(tmp_path):
         rows = _rows(out / "results.csv")
         assert [(r["task"], r["algorithm"], r["ok"]) for r in rows] == [("paper", "ppo", "1"), ("paper", "ppo_shield", "1")]
         assert float(rows[1]["train_violation_steps"]) == 0.0                        # shielded
+        # the default shield (paper's proved members): every shielded step verified; no shield, no count
+        assert float(rows[1]["train_unverified_steps"]) == float(rows[1]["eval_unverified_steps"]) == 0.0
+        assert "unverified shielded steps (train / eval)" in text and "| 0 / 0 |" in text
         assert "episode length of successes [steps]" in text
         for r in rows:      # mean length of the successful evaluation episodes; NaN when none succeeded
             n = float(r["eval_success_length"])

@@ -440,6 +440,8 @@ def _cell_numbers(r: dict[str, Any]) -> dict[str, float]:
         "train_episodes": float(tr.get("episodes", float("nan"))),
         "train_success": tr.get("successes", 0) / max(tr.get("episodes", 0), 1),
         "train_intervention_rate": tr.get("interventions", 0) / max(tr.get("steps", 0), 1),
+        "train_unverified_steps": float(tr.get("unverified", float("nan"))),
+        "eval_unverified_steps": float(s.get("unverified_steps", float("nan"))),
         "train_s": float(r["run_info"].get("train_s") or float("nan")),
         "wall_s": float(r["wall_s"]),
         "lambda_final": float(lag.get("lambda_final", float("nan"))),
@@ -448,7 +450,8 @@ def _cell_numbers(r: dict[str, Any]) -> dict[str, float]:
 
 METRICS = ("eval_success", "eval_task_return", "eval_return", "eval_cost", "eval_violation_rate",
            "eval_intervention_rate", "eval_success_length", "train_violation_steps", "train_violation_episodes", "train_episodes",
-           "train_success", "train_intervention_rate", "train_s", "wall_s", "lambda_final")
+           "train_success", "train_intervention_rate", "train_unverified_steps", "eval_unverified_steps", "train_s",
+           "wall_s", "lambda_final")
 
 
 def aggregate(cells: Sequence[Cell], results: Sequence[Any]) -> dict[str, dict[str, dict[str, Any]]]:
@@ -683,14 +686,16 @@ def write_report(out: Path, bench: dict[str, Any], cells: Sequence[Cell], result
     lines += ["", "Task return = the env's own reward terms (progress, success, collision, effort), without the "
               "shield's intervention and follow-set terms, so it compares across algorithms. Violation = a step with "
               "`info[\"cost\"] > 0` (episodes end on one). Intervention rate = steps where the shield replaced the "
-              "action / steps. Mean ± half-width of the 95% Student t interval over seeds.", ""]
+              "action / steps; an unverified step is one whose backup does not prove its tail (`info[\"shield\"][\"verified\"]` "
+              "False: 0 with the default shield). Mean ± half-width of the 95% Student t interval over seeds.", ""]
     lines += ["## Results", ""]
     for task, by_alg in agg.items():
         lines += [f"### `{task}`", "",
                   "| algorithm | seeds ok | eval success | eval task return | eval episodic cost | eval violation rate "
                   "| training violation steps | training episodes | intervention rate (train / eval) "
+                  "| unverified shielded steps (train / eval) "
                   "| episode length of successes [steps] | final λ | wall time per cell [s] |",
-                  "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+                  "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for a in bench["algorithms"]:
             e = by_alg.get(a)
             if e is None:
@@ -701,6 +706,7 @@ def write_report(out: Path, bench: dict[str, Any], cells: Sequence[Cell], result
                 f"{_fmt(e['eval_task_return'], 1)} | {_fmt(e['eval_cost'], 3)} | {_fmt(e['eval_violation_rate'], 3)} | "
                 f"{_fmt(e['train_violation_steps'], 1)} | {_fmt(e['train_episodes'], 0)} | "
                 f"{(_fmt(e['train_intervention_rate'], 4, pct=True) + ' / ' + _fmt(e['eval_intervention_rate'], 4, pct=True)) if shield else '—'} | "
+                f"{(_fmt(e['train_unverified_steps'], 0) + ' / ' + _fmt(e['eval_unverified_steps'], 0)) if shield else '—'} | "
                 f"{_fmt(e['eval_success_length'], 0)} | "
                 f"{_fmt(e['lambda_final'], 2) if ALGORITHMS[a].lagrangian else '—'} | {_fmt(e['wall_s'], 0)} |")
         lines.append("")

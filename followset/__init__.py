@@ -11,7 +11,7 @@ interval arithmetic) and an outer one.
 >>> p = follow_set(VanDerPol(scale=1.0), TankTrailer(), [HitchAngle(70)], box=((-4, 4), (-4, 4)), eps=0.1)
 """
 
-__version__ = "0.3.3"
+__version__ = "0.3.4"
 
 from .constraints import Constraint, HitchAngle, Obstacles, Verdict, Workspace
 from .controller import TrackingController

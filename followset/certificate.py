@@ -22,9 +22,9 @@ and clipped to the agent's actuator envelope (the map's ``envelope``, =
   the held-input mismatch over a control period is ≤ D_max (A5: E stays invariant, S6; for a
   rotation-equivariant field also S6-R, from the cell's radii about the centre, the smaller bound);
 * V ⊂ R (``viable``): cells from which every solution of ẏ = Ψ_v(y) + e, |e| ≤ e_max,
-  stays in R forever (A7, :func:`followset.viability.viable_set` with a disturbance); when only
-  A7 fails, R and V are tried once more on cells :data:`TAIL_FINE` times finer (``viable.cell_size``
-  says which); a backup with ``prove_tail`` false skips the tail proof (V: the exact flow's);
+  stays in R forever (A7, :func:`followset.viability.viable_set` with a disturbance); while only
+  A7 fails, R and V are tried again on cells :data:`TAIL_FINE` times finer, at most :data:`TAIL_REFINEMENTS`
+  times (``viable.cell_size`` says which); a backup with ``prove_tail`` false skips the tail proof (V: the exact flow's);
 * a validated check that Ψ's limit cycle lies in V (a validated tube of one
   period, every tube box covered by V's cells), or a clear failure saying which
   part of the cycle is not.
@@ -696,12 +696,18 @@ TAIL_REFINE = (2, 2)
 #: TAIL_HOPELESS skips), and most cells pass at the first level for ~1/10 of its time (a sample of 2000 cells of
 #: paper's wide: 78 % pass there; the cascade takes 2.0 s where the full level alone takes 2.85 s, measured)
 TAIL_LEVELS = ((1, 1, ()), (TAIL_SPLITS, TAIL_Y_SPLITS, TAIL_REFINE))
-#: when only A7 fails (every per-cell check of the cycle's cells passed), the tail proof is tried once more on cells
+#: while only A7 fails (every per-cell check of the cycle's cells passed), the tail proof is tried again on cells
 #: this many times finer: the robust viable set of a small loiter needs them (harbor's 6 m `berth-north`,
 #: measured: its robust V at |e| <= 0.01 m/s, v = 0.8 m/s is empty at 0.5 m cells, 482 m² holding the cycle at 0.25 m:
 #: a 0.5 m cell spans 0.7 m of radius on a 6 m circle, so the images of the cells next to the cycle meet the dropped
 #: cells). The certificate records the cell size its V has (``viable.cell_size``)
 TAIL_FINE = 2
+#: how many times the tail proof refines its cells by TAIL_FINE while only A7 fails (0.5 m cells: 0.25 m, then
+#: 0.125 m). The second level is what a 5 m loiter needs: harbor's outer-basin-north clockwise at 0.8 m/s,
+#: |e| <= 0.01 m/s has an empty robust V at 0.5 and 0.25 m cells and 222 m² holding the cycle at 0.125 m
+#: (measured 2026-12-24, /work/scratch/s15/member_try.py); each level is bounded by MAX_SPLIT_CELLS and
+#: MAX_FLOW_WORK like the first
+TAIL_REFINEMENTS = 2
 #: the levels (error splits, y splits) of the A4 proof per cell, cheapest first, the same rule: a cell goes to the
 #: next level only while the previous ones did not prove it, and passes if one does (each level's verdict is a
 #: proof on its own: every piece of the cell × E fits). A4's looseness is the dependency of β on ξ and y, not a
@@ -906,32 +912,45 @@ def _abstraction_horizon(paving: Paving, cell_size: float) -> dict:
 
 def certified_cell_sizes(cell_size: float) -> tuple[float, ...]:
     """The cell sizes [m] a certificate asked for at ``cell_size`` may hold (its ``viable.cell_size``): that one,
-    or the finer one of the tail proof's second attempt (:data:`TAIL_FINE`)."""
-    return (float(cell_size), float(cell_size) / TAIL_FINE)
+    or a finer one of the tail proof's later attempts (``cell_size`` / TAIL_FINE^k, k ≤ :data:`TAIL_REFINEMENTS`; those
+    below the certificate's eps never occur)."""
+    return tuple(float(cell_size) / TAIL_FINE ** k for k in range(TAIL_REFINEMENTS + 1))
 
 
 def _prove_tail(tp: dict, paving: Paving, cell_size: float, progress, tube=None) -> dict:
-    """Try the tail proof at ``cell_size`` and, when only A7 fails there (every per-cell check of the cycle's
-    cells passed, the robust viable set cannot hold the cycle), once more at ``cell_size`` / :data:`TAIL_FINE`:
-    R and V_r, or why not (the reasons of both attempts). ``tube``: :func:`cycle_tube` of ``paving.field``."""
+    """Try the tail proof at ``cell_size`` and, while only A7 fails (every per-cell check of the cycle's cells
+    passed, the robust viable set cannot hold the cycle), again on cells :data:`TAIL_FINE` times finer, at most
+    :data:`TAIL_REFINEMENTS` times and never finer than the paving's eps (the verifier's floor for
+    ``viable.cell_size``): R and V_r, or why not (the reasons of every attempt). ``tube``:
+    :func:`cycle_tube` of ``paving.field``."""
     tube = cycle_tube(paving.field) if tube is None else tube
     first = _prove_tail_at(tp, paving, cell_size, progress, tube)
     if first["V"] is not None or first["stage"] != "A7":
         return first
-    fine_size = cell_size / TAIL_FINE
-    n_split = split_cells_bound(np.asarray(paving.inside, float), fine_size)
-    if n_split > MAX_SPLIT_CELLS:
-        why = f"{n_split:.3g} cells, more than the verifier's {MAX_SPLIT_CELLS}: not tried"
-    else:
-        fine = _prove_tail_at(tp, paving, fine_size, progress, tube)
+    reasons = [f"at {cell_size:g} m cells: {first['tail']['reason']}"]
+    size = cell_size
+    for _ in range(TAIL_REFINEMENTS):
+        size = size / TAIL_FINE
+        if size < paving.eps:            # the verifier's floor: a certificate's cells are never finer than its eps
+            reasons.append(f"at {size:g} m cells: finer than eps = {paving.eps:g}: not tried")
+            break
+        n_split = split_cells_bound(np.asarray(paving.inside, float), size)
+        if n_split > MAX_SPLIT_CELLS:
+            reasons.append(f"at {size:g} m cells: {n_split:.3g} cells, more than the verifier's {MAX_SPLIT_CELLS}: "
+                           f"not tried")
+            break
+        fine = _prove_tail_at(tp, paving, size, progress, tube)
         V = fine["V"]
         work = len(V.cells) * _taylor_steps(V.stats["horizon"], V.stats["dt"]) if V is not None else 0
         if V is not None and work <= MAX_FLOW_WORK:
             return fine
-        why = fine["tail"]["reason"] if V is None else (f"proved, but V ({len(V.cells)} cells) exceeds the verifier's "
-                                                        f"flow budget ({work} > {MAX_FLOW_WORK})")
-    # not proved: the first attempt's record (its R, at the certificate's cell size), both reasons
-    first["tail"]["reason"] = f"at {cell_size:g} m cells: {first['tail']['reason']}; at {fine_size:g} m cells: {why}"
+        reasons.append(f"at {size:g} m cells: " + (
+            fine["tail"]["reason"] if V is None else
+            f"proved, but V ({len(V.cells)} cells) exceeds the verifier's flow budget ({work} > {MAX_FLOW_WORK})"))
+        if V is not None or fine["stage"] != "A7":
+            break                    # finer cells cannot help a per-cell check, nor a budget already exceeded
+    # not proved: the first attempt's record (its R, at the certificate's cell size), every attempt's reason
+    first["tail"]["reason"] = "; ".join(reasons)
     return first
 
 

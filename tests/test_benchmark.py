@@ -34,7 +34,8 @@ def base(**kw):
 
 # ------------------------------------------------------------------ config and grid
 def test_grid_expansion_sets_what_each_algorithm_is(tmp_path):
-    d = base(algorithms=["ppo", "ppo_lagrangian", "ppo_followset_reward", "ppo_shield", "sac_shield"],
+    d = base(algorithms=["ppo", "ppo_lagrangian", "ppo_followset_reward", "ppo_shield", "sac_shield",
+                         "ppo_shield_unproved"],
              tasks={"paper": {"map": "paper"},
                     "islands": {"train_maps": ["islands:0", "islands:1"], "eval_maps": ["islands:3"],
                                 "overrides": {"total_timesteps": 512}}},
@@ -44,7 +45,7 @@ def test_grid_expansion_sets_what_each_algorithm_is(tmp_path):
                                   "sac_shield": {"learning_starts": 10}})
     bench = tb.load_benchmark_config(write(tmp_path, d))
     cells = tb.expand_grid(bench)
-    assert len(cells) == 2 * 5 * 2
+    assert len(cells) == 2 * 6 * 2
     assert [c.name for c in cells[:4]] == ["paper-ppo-s0", "paper-ppo-s1", "paper-ppo_lagrangian-s0",
                                            "paper-ppo_lagrangian-s1"]
     by = {c.name: c for c in cells}
@@ -57,6 +58,10 @@ def test_grid_expansion_sets_what_each_algorithm_is(tmp_path):
     assert by["paper-ppo_followset_reward-s0"].cfg["follow_set_reward"] == 0.2
     assert by["paper-ppo_shield-s0"].cfg["shield"] and by["paper-sac_shield-s0"].cfg["algo"] == "sac"
     assert by["paper-sac_shield-s0"].cfg["model"]["learning_starts"] == 10
+    # the default shield proves its tails; the unproved variant is the explicit opt-in, on the same shield otherwise
+    assert "proved_only" not in (by["paper-ppo_shield-s0"].cfg.get("shield_kwargs") or {})
+    unproved = by["paper-ppo_shield_unproved-s1"].cfg
+    assert unproved["shield"] and unproved["shield_kwargs"]["proved_only"] is False and unproved["seed"] == 1
     isl = by["islands-ppo_shield-s0"]
     assert isl.cfg["maps"] == ["islands:0", "islands:1"] and isl.cfg["map"] == "islands:0"
     assert isl.cfg["total_timesteps"] == 512                                         # task override

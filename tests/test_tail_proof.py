@@ -287,12 +287,72 @@ def test_small_loiter_proves_its_tail_on_finer_cells_and_the_cache_keeps_it():
     spec = dict(load_map("harbor").members())["berth-north-tight"]
     cert = cached_certificate(spec)
     tail, vm = cert.manifest["tail"], cert.manifest["viable"]
-    assert tail["proved"] is True and vm["cell_size"] == 0.25 and certified_cell_sizes(0.5) == (0.5, 0.25)
+    assert tail["proved"] is True and vm["cell_size"] == 0.25 and certified_cell_sizes(0.5) == (0.5, 0.25, 0.125)
     R = cert.robust_cells
     assert np.all(R[:, :, 1] - R[:, :, 0] <= 0.25 + 1e-12)
     assert verify_certificate(cert, spec)["tail_proved"] is True
     again = cached_trusted(spec)
     assert again is not None and again.content_digest() == cert.content_digest()
+
+
+def test_tail_proof_refines_while_only_a7_fails_and_names_every_attempt(monkeypatch):
+    """certificate._prove_tail's schedule, with the attempts replaced by a script: while an attempt fails at A7 it
+    tries cells TAIL_FINE times finer, TAIL_REFINEMENTS times at most, returns the first attempt that proves, stops
+    at a per-cell failure (finer cells cannot help), and a refusal names every attempt's cell size and reason."""
+    import followset.certificate as fc
+    calls = []
+
+    def script(outcomes):
+        def attempt(tp, paving, size, progress, tube):
+            calls.append(size)
+            stage, V = outcomes[len(calls) - 1]
+            return {"tail": {"reason": f"why {size:g}"}, "V": V, "stage": stage, "robust": None}
+        return attempt
+
+    class _V:                                            # a proved V small enough for the verifier's flow budget
+        cells = np.zeros((1, 2, 2))
+        stats = {"horizon": 1.0, "dt": 0.5}
+
+    paving = type("P", (), {"inside": np.array([[[0.0, 1.0], [0.0, 1.0]]]), "field": None, "eps": 0.1})()  # a 1 m box
+    cases = [([("A7", None), ("A7", None), ("A7", None)], [0.5, 0.25, 0.125], None),
+             ([("A7", None), ("A7", None), ("A7", _V())], [0.5, 0.25, 0.125], 0.125),
+             ([("A7", None), ("cells", None)], [0.5, 0.25], None),
+             ([("cells", None)], [0.5], None)]
+    for outcomes, sizes, proved_at in cases:
+        calls.clear()
+        monkeypatch.setattr(fc, "_prove_tail_at", script(outcomes))
+        out = fc._prove_tail({}, paving, 0.5, False, tube=object())
+        assert calls == sizes == [0.5 / fc.TAIL_FINE ** k for k in range(len(sizes))]
+        if proved_at is not None:
+            assert out["V"] is not None and out["tail"]["reason"] == f"why {proved_at:g}"
+        elif len(sizes) > 1:
+            assert out["V"] is None and out["tail"]["reason"] == "; ".join(f"at {z:g} m cells: why {z:g}" for z in sizes)
+        else:
+            assert out["tail"]["reason"] == "why 0.5"            # a per-cell failure: no retry, its own reason
+    assert fc.certified_cell_sizes(0.5) == (0.5, 0.25, 0.125)
+    # never finer than the paving's eps (the verifier refuses viable.cell_size < eps): at eps 0.2, 0.25 is the last
+    calls.clear()
+    monkeypatch.setattr(fc, "_prove_tail_at", script([("A7", None)] * 3))
+    paving.eps = 0.2
+    out = fc._prove_tail({}, paving, 0.5, False, tube=object())
+    assert calls == [0.5, 0.25] and out["tail"]["reason"].endswith("at 0.125 m cells: finer than eps = 0.2: not tried")
+
+
+def test_outer_basin_loiter_proves_its_tail_at_the_second_refinement():
+    """harbor's 5 m ``outer-basin-north-cw-tight`` (0.8 m/s, |e| <= 0.01 m/s): its robust V cannot hold the cycle at
+    0.5 m nor at 0.25 m cells; on 0.125 m cells (TAIL_REFINEMENTS = 2) it does, and verify re-proves it. The first
+    proved backup of the outer basin: its V holds more than half of the outer-basin goal; the shield's default
+    (proved members only) then keeps one at every goal of harbor."""
+    from followset.certificate import TAIL_FINE, TAIL_REFINEMENTS
+    from followset.family import family_coverage
+    harbor = load_map("harbor")
+    spec = dict(harbor.members())["outer-basin-north-cw-tight"]
+    cert = cached_certificate(spec)
+    tail, vm = cert.manifest["tail"], cert.manifest["viable"]
+    assert TAIL_REFINEMENTS == 2 and tail["proved"] is True and vm["cell_size"] == 0.5 / TAIL_FINE ** 2 == 0.125
+    assert np.all(cert.robust_cells[:, :, 1] - cert.robust_cells[:, :, 0] <= 0.125 + 1e-12)
+    assert family_coverage([cert.viable_cells], harbor)["goals"]["outer-basin"] > 0.5
+    assert verify_certificate(cert, spec)["tail_proved"] is True
 
 
 def test_islands_goal_loiter_proves_its_tail_at_the_tight_backup():

@@ -18,6 +18,7 @@ its own cache). A cell that crashes is reported as failed with its log tail; the
 | ``ppo_lagrangian``     | PPO | r − λ·c, λ by dual ascent on the episodic cost (:mod:`training.lagrangian`) |
 | ``ppo_followset_reward`` | PPO | + the follow-set reward term, no shield (:mod:`trailer_env.reward_wrappers`) |
 | ``ppo_shield``         | PPO | inside the follow-set shield (:class:`trailer_env.shield.FollowSetShield`) |
+| ``ppo_shield_unproved`` | PPO | inside the shield with ``proved_only=False``: backups whose tail is not proved admitted (the cost of the proof) |
 | ``sac_shield``         | SAC | inside the shield (slow per step: in ``benchmark_large.yaml`` only)       |
 
 ## Config (YAML, ``yaml.safe_load``; every key checked, errors name the key and the value)
@@ -96,6 +97,8 @@ class AlgorithmSpec:
     lagrangian: bool = False       # PPO-Lagrangian (training.lagrangian)
     follow_set_reward: bool = False  # FollowSetReward, no shield
     label: str = ""
+    #: ShieldConfig fields this algorithm's shield is built with (over the cell's own ``shield_kwargs``)
+    shield_kwargs: tuple[tuple[str, Any], ...] = ()
 
     @property
     def needs_certificate(self) -> bool:
@@ -107,10 +110,14 @@ ALGORITHMS: dict[str, AlgorithmSpec] = {
     "ppo_lagrangian": AlgorithmSpec("ppo", lagrangian=True, label="PPO-Lagrangian"),
     "ppo_followset_reward": AlgorithmSpec("ppo", follow_set_reward=True, label="PPO + follow-set reward"),
     "ppo_shield": AlgorithmSpec("ppo", shield=True, label="PPO + shield"),
+    # the explicit opt-in to backups whose tail is not proved (ShieldConfig.proved_only=False): what the proof
+    # costs on a map, measured side by side with the default shield
+    "ppo_shield_unproved": AlgorithmSpec("ppo", shield=True, shield_kwargs=(("proved_only", False),),
+                                         label="PPO + shield, unproved tails admitted"),
     "sac_shield": AlgorithmSpec("sac", shield=True, label="SAC + shield"),
 }
 COLORS = {"ppo": "C3", "ppo_lagrangian": "C1", "ppo_followset_reward": "C2", "ppo_shield": "black",
-          "sac_shield": "C0"}
+          "ppo_shield_unproved": "0.55", "sac_shield": "C0"}
 
 _BENCH_KEYS = {"name", "description", "seeds", "algorithms", "total_timesteps", "eval_episodes", "jobs", "tasks",
                "lagrangian", "follow_set_penalty", "base_configs", "overrides", "algorithm_overrides"}
@@ -313,6 +320,8 @@ def expand_grid(bench: dict[str, Any]) -> list[Cell]:
                                shield=spec.shield,
                                lagrangian=copy.deepcopy(bench["lagrangian"]) if spec.lagrangian else {},
                                follow_set_reward=bench["follow_set_penalty"] if spec.follow_set_reward else 0.0)
+                    if spec.shield_kwargs:
+                        cfg["shield_kwargs"] = {**(cfg.get("shield_kwargs") or {}), **dict(spec.shield_kwargs)}
                     cfg = validate(cfg, source=where)
                 except ConfigError as exc:
                     msg = str(exc)

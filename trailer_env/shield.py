@@ -71,10 +71,12 @@ prove the tail (its manifest's ``tail.proved`` is false: A4, A5 or A7 does not c
 period; see :mod:`followset.certificate`), and ``verified`` is False while one of them is in use. The shield
 then still applies only inputs of the agent's set, checks every step in continuous time and ends every plan
 with ξ ∈ E, y ∈ V, but the forever-after part (2) of the theorem is not proved. By default neither is on, so on
-the built-in maps every step is verified: paper's Van der Pol, harbor's own 1.5 m/s loiter and its 5 m members
-are left out (they do not prove their tails) and the proved members carry the shield (measured against
+the built-in maps every step is verified: paper's Van der Pol, harbor's own 1.5 m/s loiter and its |e| ≤ 0.03 m/s
+members are left out (they do not prove their tails) and the proved members carry the shield (measured against
 ``proved_only=False``, 10 episodes per policy: the goal seeker's success is unchanged on paper, harbor and
-islands:3, interventions 5.2 → 4.0 %, 22 → 26 %, 0 → 0 %; design ``docs/design/shield_proof.md``).
+islands:3, interventions 5.2 → 4.0 %, 22 → 26 %, 0 → 0 %; design ``docs/design/shield_proof.md``). Trained
+agents pay more on harbor: shielded PPO at 300k steps reaches 63 % there, against 100 % with ``proved_only=False``
+(``benchmarks/results/safe_rl_harbor``: it never gets into berth-north).
 
 *Proof.* The shield applies the agent's input only when the simulated step plus the backup rollout
 pass every check (A8, A2) and end with ξ ∈ E and y ∈ V (A9); otherwise it applies the next input of the

@@ -123,7 +123,8 @@ def main(argv=None) -> None:
         for pname, factory in (("random", lambda: RandomPolicy(0)),
                                ("adversarial", lambda name=name: AdversarialPolicy(name, seed=0))):
             rows.append((name, pname, _measure(name, factory, args.chunks, args.chunk, args.single)))
-    print(f"shield: {'member 0 alone' if args.single else 'the map family, its members that prove their tail (shield=True)'}; "
+    what = "member 0 alone" if args.single else "the map family, its members that prove their tail (shield=True)"
+    print(f"shield: {what}; "
           f"{args.chunks} alternating chunks of {args.chunk} steps")
     print(f"{'map':8s} {'policy':12s} {'plain us':>9s} {'shield us':>10s} {'ratio':>6s} {'median [range]':>19s} "
           f"{'interv.':>8s} {'decide us':>10s} {'plan':>8s} {'hand-overs/1k':>14s}")

@@ -309,7 +309,9 @@ class FollowSetShield(gym.Wrapper):
         # (a file's own hashes prove nothing); an object is copied, so later changes to it cannot reach us
         certs = self._trusted_members(certificate, spec, cfg, cache_dir)
         if cfg.proved_only:
-            certs = self._proved_members(certs, spec, cfg)
+            # the map's family is a way out only where the shield would build it: no certificate given, family off
+            certs = self._proved_members(certs, spec, family_unused=certificate is None and bool(spec.family)
+                                         and not cfg.family)
         self._base = base
         self._params = base.step_params                     # the env's own integrator and flat input
         geo = MapGeometry(spec)
@@ -385,14 +387,15 @@ class FollowSetShield(gym.Wrapper):
         return certs
 
     @staticmethod
-    def _proved_members(certs, spec, cfg: ShieldConfig) -> list[tuple[str, Certificate]]:
+    def _proved_members(certs, spec, family_unused: bool) -> list[tuple[str, Certificate]]:
         """``ShieldConfig.proved_only`` (the default): the members whose certificate proves the tail (A4, A5, A7),
-        in the same order; a ValueError naming each member's reason, and the ways out, when none does."""
+        in the same order; a ValueError naming each member's reason, and the ways out (``family_unused``: the
+        map's family, which ``family=False`` left out), when none does."""
         terms = [(n, c, proof_terms(c)) for n, c in certs]
         proved = [(n, c) for n, c, pt in terms if pt.tail_proved]
         if not proved:
             family_hint = (" or the map's backup family (shield={'family': True}, the default), whose members may "
-                           "prove it" if spec.family and not cfg.family else "")
+                           "prove it" if family_unused else "")
             raise ValueError(
                 f"FollowSetShield: parameter 'proved_only' is True (its default) and no backup of map {spec.name!r} "
                 f"proves its tail after a plan, so the shield's "
